@@ -1,0 +1,1 @@
+//! cavepi-perception (being written).

@@ -1,0 +1,1 @@
+//! cavepi-sim
