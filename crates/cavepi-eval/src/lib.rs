@@ -1,1 +1,10 @@
-//! cavepi-eval
+//! cavepi-eval: what a mission's numbers mean and how they look.
+//!
+//! * [`stats`]: summary statistics (mean, standard deviation, 95th percentile, maximum)
+//!   with the conventions `summary.json` states.
+//! * [`plots`]: PNG plots (time series and a top view of the line and the path) drawn with
+//!   plotters and an embedded DejaVu Sans font, so they render the same on any machine.
+#![deny(missing_docs)]
+
+pub mod plots;
+pub mod stats;
