@@ -1,1 +1,194 @@
-fn main() {}
+//! `cavepi`: the command-line program. Thin glue over the library crates.
+
+mod report;
+
+use anyhow::{bail, Context, Result};
+use cavepi_sim::runner::RunConfig;
+use cavepi_sim::world::{World, WorldSpec, BUILTIN_WORLDS, DEFAULT_WORLD};
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+/// cavepi: autonomy and digital twin for AUVs that follow cave guide lines (CavePI, RSS 2025).
+#[derive(Parser)]
+#[command(version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run a closed-loop mission in the digital twin and report how well the line was followed.
+    ///
+    /// Writes summary.json, config.toml, samples.csv, tracking.png, depth.png and
+    /// trajectory.png into --out and prints a summary table.
+    Sim(SimArgs),
+    /// List the built-in worlds.
+    Worlds,
+    /// Inspect a world.
+    World {
+        #[command(subcommand)]
+        cmd: WorldCmd,
+    },
+    /// Print the default run configuration (every key `--set` accepts) as TOML.
+    Config,
+    /// Render one down- or front-camera frame of a world and its true rope mask as PNG.
+    Snapshot(SnapshotArgs),
+}
+
+#[derive(Subcommand)]
+enum WorldCmd {
+    /// Print a world's TOML (a built-in name or a file); validates it on the way.
+    Show {
+        /// Built-in world name or path to a .toml file.
+        name: String,
+    },
+}
+
+#[derive(clap::Args)]
+struct SimArgs {
+    /// Built-in world name (see `cavepi worlds`) or path to a world TOML file.
+    #[arg(long, default_value = DEFAULT_WORLD)]
+    world: String,
+    /// Seed of every noise source; the same seed gives the same result bit for bit.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Mission length in simulated seconds (default: the world's mission.duration_s).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Planner: `paper` (Algorithm 1: farthest contour centroid) or `deployed` (the
+    /// authors' code: fitted segments).
+    #[arg(long)]
+    planner: Option<String>,
+    /// Output folder (default: runs/<world>-<seed>/).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// A run configuration TOML file (as printed by `cavepi config`); --set applies on top.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override one configuration key, e.g. `--set autopilot.heading_kp=3.0`
+    /// or `--set perception_latency_s=0.5` (repeatable; see `cavepi config`).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    /// Skip the PNG plots.
+    #[arg(long)]
+    no_plots: bool,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct SnapshotArgs {
+    /// Built-in world name or path to a world TOML file.
+    #[arg(long, default_value = DEFAULT_WORLD)]
+    world: String,
+    /// Vehicle body origin north,east,down in metres (default: the world's start at the target depth).
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    at: Option<Vec<f64>>,
+    /// Vehicle heading, degrees (default: the world's start heading).
+    #[arg(long)]
+    yaw_deg: Option<f64>,
+    /// Which camera: down or front.
+    #[arg(long, default_value = "down")]
+    camera: String,
+    /// Output PNG (the mask goes beside it as NAME-mask.png).
+    #[arg(long, default_value = "snapshot.png")]
+    out: PathBuf,
+    /// Seed of the pixel noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn main() {
+    if let Err(e) = real_main() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn real_main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Sim(a) => sim(a),
+        Cmd::Worlds => {
+            for (name, text) in BUILTIN_WORLDS {
+                let spec = WorldSpec::from_toml(text, name)?;
+                println!("{name:<16} {}", spec.description);
+            }
+            Ok(())
+        }
+        Cmd::World { cmd: WorldCmd::Show { name } } => {
+            match cavepi_sim::world::builtin_toml(&name) {
+                Some(t) => print!("{t}"),
+                None => {
+                    WorldSpec::load(&name)?;
+                    print!("{}", std::fs::read_to_string(&name)?);
+                }
+            }
+            Ok(())
+        }
+        Cmd::Config => {
+            print!("{}", toml::to_string_pretty(&RunConfig::default())?);
+            Ok(())
+        }
+        Cmd::Snapshot(a) => snapshot(a),
+    }
+}
+
+fn load_config(path: Option<&PathBuf>, sets: &[String]) -> Result<RunConfig> {
+    let base = match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            toml::from_str::<RunConfig>(&text).with_context(|| format!("{}", p.display()))?
+        }
+        None => RunConfig::default(),
+    };
+    Ok(base.with_overrides(sets)?)
+}
+
+fn sim(a: SimArgs) -> Result<()> {
+    let world = World::load(&a.world)?;
+    let mut sets = a.sets.clone();
+    if let Some(p) = &a.planner {
+        if p.parse::<cavepi_control::planner::PlannerKind>().is_err() {
+            bail!("--planner {p}: expected `paper` or `deployed`");
+        }
+        sets.insert(0, format!("planner.kind=\"{p}\""));
+    }
+    if let Some(d) = a.duration {
+        sets.insert(0, format!("duration_s={d}"));
+    }
+    let cfg = load_config(a.config.as_ref(), &sets)?;
+    let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", world.spec.name, a.seed)));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet)
+}
+
+fn snapshot(a: SnapshotArgs) -> Result<()> {
+    use cavepi_core::frames::{Euler, Vec3};
+    let world = World::load(&a.world)?;
+    let cfg = RunConfig::default();
+    let s = &world.spec.vehicle;
+    let at = a.at.unwrap_or_else(|| vec![s.start_m[0], s.start_m[1], world.spec.mission.target_depth_m]);
+    let yaw = a.yaw_deg.unwrap_or(s.start_yaw_deg).to_radians();
+    let r_nb = Euler::new(0.0, 0.0, yaw).rot_body_to_ned();
+    let (cam, rot) = match a.camera.as_str() {
+        "down" => (cfg.sensors.down_camera, cavepi_core::frames::rot_down_optical_to_body()),
+        "front" => (cfg.sensors.front_camera, cavepi_core::frames::rot_front_optical_to_body()),
+        other => bail!("--camera {other}: expected `down` or `front`"),
+    };
+    let pose = cavepi_sim::render::CameraPose {
+        pos_ned_m: Vec3::new(at[0], at[1], at[2]) + r_nb * Vec3::from(cam.pos_body_m),
+        rot_opt_to_ned: r_nb * rot,
+    };
+    let mut rng = cavepi_core::rng::Rng::new(a.seed, 4);
+    let shading = cavepi_sim::render::Shading { noise_sd: cam.noise_sd, ..Default::default() };
+    let frame = cavepi_sim::render::render(&world, &cam.pinhole(), &pose, &shading, Some(&mut rng));
+    cavepi_eval::images::save_rgb(&a.out, &frame.image)?;
+    let stem = a.out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "snapshot".into());
+    let mask_path = a.out.with_file_name(format!("{stem}-mask.png"));
+    cavepi_eval::images::save_gray(&mask_path, &frame.rope_mask)?;
+    println!("wrote {} and {}", a.out.display(), mask_path.display());
+    Ok(())
+}

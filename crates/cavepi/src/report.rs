@@ -1,0 +1,124 @@
+//! Running a mission with a progress bar and writing what it produced.
+
+use anyhow::{Context, Result};
+use cavepi_eval::plots::{time_series, top_view, Series, TopView};
+use cavepi_sim::runner::{run, Outcome, RunConfig, Summary};
+use cavepi_sim::world::World;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::Write;
+use std::path::Path;
+use std::time::Instant;
+
+/// Runs the mission, prints the summary table and writes the files into `out`.
+pub fn run_and_report(world: &World, cfg: &RunConfig, seed: u64, out: &Path, plots: bool, bar: bool) -> Result<()> {
+    let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
+    eprintln!(
+        "cavepi sim: world {} | seed {seed} | planner {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",
+        world.spec.name,
+        cfg.planner.kind.as_str(),
+        cfg.perception_rate_hz,
+        cfg.perception_latency_s,
+        cfg.sensors.down_camera.width_px,
+        cfg.sensors.down_camera.height_px,
+        cfg.autopilot.heading_kp,
+        cfg.autopilot.heading_ki,
+        cfg.autopilot.heading_kd,
+        cfg.autopilot.depth_kp,
+        cfg.autopilot.depth_ki,
+        cfg.autopilot.depth_kd,
+        cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m),
+    );
+    let pb = if bar { ProgressBar::new(duration.ceil() as u64) } else { ProgressBar::hidden() };
+    pb.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} sim s ({per_sec}, eta {eta})")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    let wall = Instant::now();
+    let mut outcome = run(world, cfg, seed, &mut |t| pb.set_position(t as u64))?;
+    pb.finish_and_clear();
+    outcome.summary.wall_time_s = wall.elapsed().as_secs_f64();
+    write_outputs(world, &outcome, out, plots)?;
+    print_table(&outcome.summary);
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool) -> Result<()> {
+    let s = &o.summary;
+    let json = serde_json::to_string_pretty(s)?;
+    std::fs::write(out.join("summary.json"), json + "\n").context("writing summary.json")?;
+    let cfg: RunConfig = serde_json::from_value(s.config.clone())?;
+    std::fs::write(out.join("config.toml"), toml::to_string_pretty(&cfg)?).context("writing config.toml")?;
+    let mut csv = std::io::BufWriter::new(std::fs::File::create(out.join("samples.csv")).context("samples.csv")?);
+    writeln!(csv, "t_s,cam_n_m,cam_e_m,depth_m,depth_target_m,tracking_error_cm,yaw_deg,phase,tracking,progress_m")?;
+    for x in &o.samples {
+        writeln!(
+            csv,
+            "{:.3},{:.4},{:.4},{:.4},{:.4},{:.2},{:.2},{:?},{:?},{:.3}",
+            x.t_s, x.cam_n_m, x.cam_e_m, x.depth_m, x.depth_target_m, x.tracking_error_cm, x.yaw_deg, x.phase, x.tracking, x.progress_m
+        )?;
+    }
+    csv.flush()?;
+    if !plots {
+        return Ok(());
+    }
+    let follow: Vec<_> = o.samples.iter().filter(|x| x.phase == cavepi_control::autopilot::Phase::Follow).collect();
+    let err: Vec<(f64, f64)> = follow.iter().map(|x| (x.t_s, x.tracking_error_cm)).collect();
+    time_series(
+        &out.join("tracking.png"),
+        &format!("{}: tracking error (ground truth, + = right of the line); red: line lost", s.world),
+        "time [s]",
+        "tracking error [cm]",
+        &[Series { label: "camera centre to line", points: &err, color: (30, 80, 200) }],
+        &o.lost_intervals,
+    )?;
+    let depth: Vec<(f64, f64)> = o.samples.iter().map(|x| (x.t_s, x.depth_m)).collect();
+    let target: Vec<(f64, f64)> = o.samples.iter().map(|x| (x.t_s, x.depth_target_m)).collect();
+    time_series(
+        &out.join("depth.png"),
+        &format!("{}: depth (down is up the axis)", s.world),
+        "time [s]",
+        "depth [m]",
+        &[
+            Series { label: "depth", points: &depth, color: (30, 80, 200) },
+            Series { label: "target", points: &target, color: (200, 40, 40) },
+        ],
+        &[],
+    )?;
+    let mut line: Vec<(f64, f64)> = world.caveline.points.iter().map(|p| (p[0], p[1])).collect();
+    if world.caveline.closed {
+        line.push(line[0]);
+    }
+    let walls: Vec<_> = world.walls.planes.iter().map(|w| ((w.a[0], w.a[1]), (w.b[0], w.b[1]))).collect();
+    let path: Vec<(f64, f64)> = o.samples.iter().map(|x| (x.cam_n_m, x.cam_e_m)).collect();
+    let start = path.first().copied().unwrap_or((0.0, 0.0));
+    top_view(
+        &out.join("trajectory.png"),
+        &TopView { title: &format!("{}: top view", s.world), line: &line, walls: &walls, path: &path, start, lost: &o.lost_at },
+    )?;
+    Ok(())
+}
+
+fn print_table(s: &Summary) {
+    let t = &s.tracking_error_cm;
+    let d = &s.depth_error_cm;
+    let laps = if s.lap_time_s.is_empty() {
+        "-".to_string()
+    } else {
+        s.lap_time_s.iter().map(|x| format!("{x:.1}")).collect::<Vec<_>>().join(", ")
+    };
+    println!();
+    println!("  {:<28} {}", "world", s.world);
+    println!("  {:<28} {}", "planner", s.planner);
+    println!("  {:<28} {}", "seed", s.seed);
+    println!("  {:<28} {:.1} s sim, {:.1} s wall ({:.1}x real time)", "time", s.sim_time_s, s.wall_time_s, s.sim_time_s / s.wall_time_s.max(1e-9));
+    println!("  {:<28} {}", "follow phase from", s.follow_start_s.map_or("never".into(), |x| format!("{x:.1} s")));
+    println!("  {:<28} mean {:.1}  sd {:.1}  p95 {:.1}  max {:.1}  (n {})", "tracking error [cm]", t.mean, t.std, t.p95, t.max, t.n);
+    println!("  {:<28} mean {:.1}  sd {:.1}  max {:.1}", "depth error [cm]", d.mean, d.std, d.max);
+    println!("  {:<28} {:.2} of {:.2} m ({})", "progress along line", s.progress_m, s.line_length_m, if s.line_closed { "loop" } else { "open line" });
+    println!("  {:<28} {}  [{laps}] s", "laps", s.laps);
+    println!("  {:<28} {} events, {:.1} s", "line lost", s.line_lost_events, s.line_lost_time_s);
+    println!("  {:<28} {}", "collisions", s.collisions);
+    println!("  {:<28} {}", "completed", if s.completed { "yes" } else { "no" });
+}
