@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The one test command (README.md): exactly what CI runs, in tiers.
+#   0. environment: a Python virtual environment with the peers we test against
+#      (numpy, opencv-python-headless), created here if missing
+#   1. formatting and lints, warnings as errors
+#   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
+#      the closed-loop missions in the digital twin
+# A peer test that cannot run fails; it never passes quietly.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+echo "== tier 0: environment"
+if ! command -v cargo >/dev/null; then
+  echo "cargo is required (https://rustup.rs)" >&2
+  exit 1
+fi
+if ! command -v python3 >/dev/null; then
+  echo "python3 missing: installing it with apt-get" >&2
+  apt-get update -q && apt-get install -y -q python3 python3-venv python3-pip
+fi
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv || { apt-get update -q && apt-get install -y -q python3-venv && python3 -m venv .venv; }
+fi
+.venv/bin/python -m pip install -q --disable-pip-version-check -r tests/peers/requirements.txt
+export CAVEPI_PYTHON="$PWD/.venv/bin/python"
+"$CAVEPI_PYTHON" -c 'import cv2, numpy; print("peers: opencv", cv2.__version__, "numpy", numpy.__version__)'
+
+echo "== tier 1: format and lints"
+cargo fmt --all --check
+cargo clippy --workspace --all-targets --release -- -D warnings
+
+echo "== tier 2: tests (release)"
+cargo test --workspace --release
