@@ -14,7 +14,10 @@
 //! Two variants ([`PlannerKind`]):
 //!
 //! * [`PlannerKind::Paper`] (default), Algorithm 1: the waypoint is the centroid of the
-//!   contour farthest from the image centre; psi points at it from the centre. Nothing seen:
+//!   contour farthest from the image centre; psi points at it from the centre. The contours
+//!   are those of the segmentation map itself ([`LineObservation::regions`], area
+//!   centroids), not of its Canny edges: an edge contour of a rope is a one-pixel curve
+//!   traced out and back, whose area centroid is undefined or dominated by tiny loops. Nothing seen:
 //!   `line_seen = false`, direction [`TrackingSignal::Lost`], no waypoint, psi 0.
 //! * [`PlannerKind::Deployed`], the authors' code: works on the fitted segments. One
 //!   segment: psi is the segment's own direction `atan2(-(y2 - y1), x2 - x1)` and the waypoint
@@ -180,7 +183,7 @@ impl Planner {
         let (cx, cy) = image_centre(obs.width_px, obs.height_px);
         // Farthest centroid; the first one wins a tie (stable in the contour order).
         let mut best: Option<([f64; 2], f64)> = None;
-        for c in &obs.contours {
+        for c in &obs.regions {
             let [u, v] = c.centroid_px;
             if !(u.is_finite() && v.is_finite()) {
                 continue;
@@ -252,7 +255,7 @@ mod tests {
     }
 
     fn obs(contours: Vec<ContourSummary>) -> LineObservation {
-        LineObservation { t_capture_s: 1.0, t_s: 1.2, width_px: W, height_px: H, contours }
+        LineObservation { t_capture_s: 1.0, t_s: 1.2, width_px: W, height_px: H, regions: contours.clone(), contours }
     }
 
     fn seg(x1: f64, y1: f64, x2: f64, y2: f64) -> Segment {

@@ -160,8 +160,13 @@ pub struct LineObservation {
     pub width_px: u32,
     /// Image height, px.
     pub height_px: u32,
-    /// Contours sorted by bounding-box x, right to left (as the deployed code does).
+    /// Contours of the mask's Canny edges, sorted by bounding-box x, right to left, each
+    /// with its fitted segment: the deployed code's input.
     pub contours: Vec<ContourSummary>,
+    /// External contours of the segmentation mask itself (its connected regions), in the
+    /// same order, with area centroids: Algorithm 1's "contours of the segmentation map".
+    #[serde(default)]
+    pub regions: Vec<ContourSummary>,
 }
 
 /// The planner's tracking label (the deployed autopilot's `tracking` signal).

@@ -1,1 +1,17 @@
-//! cavepi-sim
+//! cavepi-sim: the digital twin.
+//!
+//! World model and loader ([`world`]), vehicle parameters and Fossen 6-DOF dynamics
+//! ([`vehicle`], [`dynamics`]), T200-like thrusters ([`thruster`]), an ArduSub-like flight
+//! controller ([`flight_controller`]), hull contact ([`contact`]), sensors ([`sensors`]),
+//! the ray-casting renderer ([`render`]) and the lockstep mission runner ([`runner`]).
+#![deny(missing_docs)]
+
+pub mod contact;
+pub mod dynamics;
+pub mod flight_controller;
+pub mod render;
+pub mod runner;
+pub mod sensors;
+pub mod thruster;
+pub mod vehicle;
+pub mod world;

@@ -84,10 +84,10 @@ struct SnapshotArgs {
     #[arg(long, default_value = DEFAULT_WORLD)]
     world: String,
     /// Vehicle body origin north,east,down in metres (default: the world's start at the target depth).
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     at: Option<Vec<f64>>,
     /// Vehicle heading, degrees (default: the world's start heading).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     yaw_deg: Option<f64>,
     /// Which camera: down or front.
     #[arg(long, default_value = "down")]
@@ -170,6 +170,11 @@ fn snapshot(a: SnapshotArgs) -> Result<()> {
     let world = World::load(&a.world)?;
     let cfg = RunConfig::default();
     let s = &world.spec.vehicle;
+    if let Some(v) = &a.at {
+        if v.len() != 3 {
+            bail!("--at: expected north,east,down in metres, got {} values", v.len());
+        }
+    }
     let at = a.at.unwrap_or_else(|| vec![s.start_m[0], s.start_m[1], world.spec.mission.target_depth_m]);
     let yaw = a.yaw_deg.unwrap_or(s.start_yaw_deg).to_radians();
     let r_nb = Euler::new(0.0, 0.0, yaw).rot_body_to_ned();

@@ -1,0 +1,200 @@
+//! The deployed post-processing chain, from a 0/255 mask to contour summaries.
+//!
+//! Mirrors the reference `postprocess` after the mask: `cv2.Canny(mask, 50, 150)` ->
+//! `cv2.findContours(RETR_EXTERNAL, CHAIN_APPROX_SIMPLE)` -> sort by bounding-box x,
+//! descending (the robot's forward direction is image +x) -> a least-squares segment for
+//! every contour of at least 5 points, and a centroid per contour.
+//!
+//! Deviation from the reference, on purpose: the reference drops the centroid of a
+//! contour whose polygon area `m00` is zero, which silently misaligns its `centroids` list
+//! with its `contours` list. A one-pixel-wide edge traced out and back (the usual Canny
+//! contour of a rope running off the image on both sides) encloses no area, so here it
+//! gets the mean of its points instead and every summary has a centroid.
+
+use crate::canny::canny;
+use crate::contours::{bounding_rect, find_external_contours, moments, Contour};
+use crate::linefit::fit_segment;
+use cavepi_core::messages::{ContourSummary, GrayImage};
+use serde::{Deserialize, Serialize};
+
+/// Tunables of the mask post-processing; the defaults are the deployed values.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ContourConfig {
+    /// Canny lower hysteresis threshold on the L1 Sobel magnitude (deployed: 50).
+    pub canny_low: f64,
+    /// Canny upper hysteresis threshold (deployed: 150).
+    pub canny_high: f64,
+    /// Fewest simple-chain points for a line fit (deployed: 5).
+    pub min_fit_points: usize,
+}
+
+impl Default for ContourConfig {
+    fn default() -> Self {
+        Self { canny_low: 50.0, canny_high: 150.0, min_fit_points: 5 }
+    }
+}
+
+/// Below this |m00| a polygon counts as enclosing no area (m00 is a multiple of 0.5 for
+/// integer points, so any threshold in (0, 0.5) is equivalent).
+const MIN_AREA: f64 = 1e-9;
+
+/// Summarises one contour: centroid, bounding box, point count and (when it has at least
+/// `min_fit_points` points) its fitted segment.
+pub fn summarise_contour(c: &Contour, min_fit_points: usize) -> ContourSummary {
+    let m = moments(c);
+    let centroid_px = if m.m00.abs() > MIN_AREA { [m.m10 / m.m00, m.m01 / m.m00] } else { point_mean(c) };
+    let n_points = c.points.len();
+    ContourSummary {
+        centroid_px,
+        bbox_px: bounding_rect(c),
+        n_points,
+        segment: if n_points >= min_fit_points { fit_segment(&c.points) } else { None },
+    }
+}
+
+/// Mean of the contour's points ([0, 0] for none, which the tracer never produces).
+fn point_mean(c: &Contour) -> [f64; 2] {
+    if c.points.is_empty() {
+        return [0.0, 0.0];
+    }
+    let n = c.points.len() as f64;
+    let sx: f64 = c.points.iter().map(|p| p[0] as f64).sum();
+    let sy: f64 = c.points.iter().map(|p| p[1] as f64).sum();
+    [sx / n, sy / n]
+}
+
+/// The external contours of the mask's Canny edges, sorted by bounding-box x from right
+/// to left, as the reference sorts them (`sorted(..., reverse=True)` is stable: contours
+/// with equal x keep OpenCV's order).
+pub fn sorted_edge_contours(mask: &GrayImage, cfg: &ContourConfig) -> Vec<Contour> {
+    let edges = canny(mask, cfg.canny_low, cfg.canny_high);
+    let mut contours = find_external_contours(&edges);
+    contours.sort_by_key(|c| std::cmp::Reverse(bounding_rect(c)[0]));
+    contours
+}
+
+/// Mask -> contour summaries, right to left (see the module docs).
+pub fn summarise_mask(mask: &GrayImage, cfg: &ContourConfig) -> Vec<ContourSummary> {
+    sorted_edge_contours(mask, cfg).iter().map(|c| summarise_contour(c, cfg.min_fit_points)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn band_mask(w: u32, h: u32, f: impl Fn(u32, u32) -> bool) -> GrayImage {
+        let mut im = GrayImage::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                if f(x, y) {
+                    im.data[(y * w + x) as usize] = 255;
+                }
+            }
+        }
+        im
+    }
+
+    #[test]
+    fn config_defaults_and_serde() {
+        let c = ContourConfig::default();
+        assert_eq!((c.canny_low, c.canny_high, c.min_fit_points), (50.0, 150.0, 5));
+        let d: ContourConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(d, c);
+        let d: ContourConfig = serde_json::from_str(r#"{"min_fit_points": 3}"#).unwrap();
+        assert_eq!(d.min_fit_points, 3);
+        assert!(serde_json::from_str::<ContourConfig>(r#"{"canny_lo": 3}"#).is_err());
+    }
+
+    #[test]
+    fn odd_masks_do_not_panic() {
+        let cfg = ContourConfig::default();
+        assert!(summarise_mask(&GrayImage::new(0, 0), &cfg).is_empty());
+        assert!(summarise_mask(&GrayImage { width: 1, height: 1, data: vec![255] }, &cfg).is_empty());
+        let white = GrayImage { width: 40, height: 30, data: vec![255; 1200] };
+        assert!(summarise_mask(&white, &cfg).is_empty());
+        assert!(summarise_mask(&GrayImage::new(40, 30), &cfg).is_empty());
+    }
+
+    #[test]
+    fn vertical_band_gives_two_zero_area_edges_right_to_left() {
+        // A band x in [20, 29] over the full height: Canny puts edges at x = 19 and 29.
+        let m = band_mask(64, 48, |x, _| (20..=29).contains(&x));
+        let s = summarise_mask(&m, &ContourConfig::default());
+        assert_eq!(s.len(), 2, "{s:?}");
+        assert_eq!(s[0].bbox_px, [29, 0, 1, 48]);
+        assert_eq!(s[1].bbox_px, [19, 0, 1, 48]);
+        // Out and back along a vertical line: 2 points, centroid = their mean.
+        assert_eq!(s[0].n_points, 2);
+        assert_eq!(s[0].centroid_px, [29.0, 23.5]);
+        assert!(s[0].segment.is_none());
+    }
+
+    #[test]
+    fn blob_has_area_centroid_and_segment() {
+        let m = band_mask(64, 48, |x, y| (10..=40).contains(&x) && (20..=25).contains(&y));
+        let s = summarise_mask(&m, &ContourConfig::default());
+        assert_eq!(s.len(), 1);
+        let c = s[0].centroid_px;
+        assert!((c[0] - 25.0).abs() < 1.0 && (c[1] - 22.5).abs() < 1.0, "{c:?}");
+        assert!(s[0].n_points >= 4);
+        let cfg = ContourConfig { min_fit_points: 1, ..Default::default() };
+        let seg = summarise_mask(&m, &cfg)[0].segment.unwrap();
+        assert!(seg.x1 <= seg.x2);
+    }
+
+    #[test]
+    fn equal_x_keeps_opencv_order() {
+        // Two identical horizontal bars one above the other: same bbox x; OpenCV lists
+        // the lower one first and the stable sort must keep it first.
+        let m = band_mask(64, 48, |x, y| (10..=40).contains(&x) && ((5..=8).contains(&y) || (30..=33).contains(&y)));
+        let s = summarise_mask(&m, &ContourConfig::default());
+        assert_eq!(s.len(), 2);
+        assert_eq!(s[0].bbox_px[0], s[1].bbox_px[0]);
+        assert!(s[0].bbox_px[1] > s[1].bbox_px[1]);
+    }
+}
+
+/// External contours of the mask itself (its connected regions, Suzuki-Abe, simple chain),
+/// sorted by bounding-box x descending like [`summarise_mask`], with area centroids.
+pub fn summarise_regions(mask: &GrayImage, cfg: &ContourConfig) -> Vec<ContourSummary> {
+    let mut contours = find_external_contours(mask);
+    contours.sort_by_key(|c| std::cmp::Reverse(bounding_rect(c)[0]));
+    contours.iter().map(|c| summarise_contour(c, cfg.min_fit_points)).collect()
+}
+
+/// Clears the aft part of a down-camera mask, keeping the columns `u >= (1 - forward_frac) w`
+/// (image +u is the robot's forward direction).
+///
+/// Why: a camera looking straight down sees the line behind the robot as well as ahead of
+/// it, and Algorithm 1's contour centroid is then pulled towards the line already covered
+/// (at a corner ahead it points sideways, on a straight line it sits on the image centre
+/// where psi is undefined). Searching only ahead of the camera keeps the waypoint ahead.
+/// `forward_frac = 1` keeps the whole image (the paper's literal algorithm).
+pub fn forward_roi(mask: &mut GrayImage, forward_frac: f64) {
+    let w = mask.width as usize;
+    if w == 0 {
+        return;
+    }
+    let keep_from = (((1.0 - forward_frac.clamp(0.0, 1.0)) * w as f64).round() as usize).min(w);
+    for row in mask.data.chunks_mut(w) {
+        row[..keep_from].fill(0);
+    }
+}
+
+#[cfg(test)]
+mod roi_tests {
+    use super::*;
+
+    #[test]
+    fn roi_keeps_the_forward_half() {
+        let mut m = GrayImage { width: 4, height: 2, data: vec![255; 8] };
+        forward_roi(&mut m, 0.5);
+        assert_eq!(m.data, vec![0, 0, 255, 255, 0, 0, 255, 255]);
+        let mut m = GrayImage { width: 4, height: 1, data: vec![255; 4] };
+        forward_roi(&mut m, 1.0);
+        assert_eq!(m.data, vec![255; 4]);
+        forward_roi(&mut m, 0.0);
+        assert_eq!(m.data, vec![0; 4]);
+    }
+}

@@ -1,0 +1,586 @@
+//! The lockstep mission runner: the twin and the autonomy in one deterministic loop.
+//!
+//! ```text
+//!  every physics step (dt = physics_dt_s):
+//!     flight controller -> PWM -> thrusters (lag) -> tau -> RK4 -> contact
+//!  every perception period (1 / perception_rate_hz):
+//!     render down camera -> classical segmenter -> contours
+//!     -> LineObservation, delivered perception_latency_s later
+//!  every control tick (control_period_s, 20 Hz):
+//!     delivered observations -> planner -> Guidance
+//!     IMU, Bar30, Ping2 -> SensorFrame -> autopilot -> ActuatorCommand -> flight controller
+//!  every log period: ground truth for the summary and the plots
+//! ```
+//!
+//! Time is the step counter times dt: no clock is read, so the same world, seed and config
+//! give the same result bit for bit. Wall time is the caller's business.
+
+use crate::contact::ContactParams;
+use crate::dynamics::{RigidBodyState, Vehicle};
+use crate::flight_controller::{FcParams, FlightController};
+use crate::render::{render, CameraPose, Shading};
+use crate::sensors::{self, SensorParams};
+use crate::thruster::ThrusterBank;
+use crate::vehicle::VehicleParams;
+use crate::world::World;
+use cavepi_control::autopilot::{Autopilot, AutopilotConfig, Phase};
+use cavepi_control::planner::{Planner, PlannerConfig};
+use cavepi_core::frames::{Euler, Vec3};
+use cavepi_core::messages::{DiverCommand, Guidance, LineObservation, SensorFrame, SonarReading, TrackingSignal};
+use cavepi_core::rng::Rng;
+use cavepi_eval::stats::Stats;
+use cavepi_perception::pipeline::ContourConfig;
+use cavepi_perception::rope::RopeMaskConfig;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// The classical perception's parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PerceptionConfig {
+    /// Colour segmentation of the rope.
+    pub rope: RopeMaskConfig,
+    /// Edges, contours and line fits.
+    pub contours: ContourConfig,
+    /// Fraction of the down image, from its forward edge, searched for the line (0.4: the forward
+    /// half ahead of the camera; 1.0: the whole image, the paper's literal Algorithm 1).
+    /// See `cavepi_perception::pipeline::forward_roi`.
+    pub forward_roi_frac: f64,
+}
+
+impl Default for PerceptionConfig {
+    fn default() -> Self {
+        Self { rope: RopeMaskConfig::default(), contours: ContourConfig::default(), forward_roi_frac: 0.4 }
+    }
+}
+
+/// Everything a run depends on besides the world and the seed. Defaults are the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Physics step, s (<= 5 ms).
+    pub physics_dt_s: f64,
+    /// Autopilot tick, s (the deployed code re-sends MANUAL_CONTROL at 20 Hz).
+    pub control_period_s: f64,
+    /// Down-camera frames processed per second (the paper's integrated throughput, 3.6 Hz).
+    pub perception_rate_hz: f64,
+    /// Capture-to-planner latency, s (one 0.275 s cycle of the integrated system).
+    pub perception_latency_s: f64,
+    /// Ground-truth log rate, Hz.
+    pub log_rate_hz: f64,
+    /// When the diver shows the QR code "1" (arm), s.
+    pub arm_at_s: f64,
+    /// Mission length, s (None: the world's `mission.duration_s`).
+    pub duration_s: Option<f64>,
+    /// Depth target, m (None: the world's `mission.target_depth_m`).
+    pub target_depth_m: Option<f64>,
+    /// On an open line, end the mission this long after the camera reaches the line's end, s.
+    pub end_after_line_end_s: f64,
+    /// Stop after this many laps of a closed line (None: the world's `mission.stop_after_laps`, 0 = never).
+    pub stop_after_laps: Option<u32>,
+    /// The vehicle.
+    pub vehicle: VehicleParams,
+    /// The flight controller.
+    pub fc: FcParams,
+    /// The sensors and cameras.
+    pub sensors: SensorParams,
+    /// Hull contact.
+    pub contact: ContactParams,
+    /// Classical perception.
+    pub perception: PerceptionConfig,
+    /// The planner (paper or deployed).
+    pub planner: PlannerConfig,
+    /// The autopilot.
+    pub autopilot: AutopilotConfig,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            physics_dt_s: 0.005,
+            control_period_s: 0.05,
+            perception_rate_hz: 3.6,
+            perception_latency_s: 0.275,
+            log_rate_hz: 10.0,
+            arm_at_s: 1.0,
+            duration_s: None,
+            target_depth_m: None,
+            end_after_line_end_s: 5.0,
+            stop_after_laps: None,
+            vehicle: VehicleParams::default(),
+            fc: FcParams::default(),
+            sensors: SensorParams::default(),
+            contact: ContactParams::default(),
+            perception: PerceptionConfig::default(),
+            planner: PlannerConfig::default(),
+            autopilot: AutopilotConfig::default(),
+        }
+    }
+}
+
+/// A configuration that cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// A value out of range.
+    #[error("config key `{key}`: {why}")]
+    Invalid {
+        /// Dotted key.
+        key: String,
+        /// What is wrong.
+        why: String,
+    },
+    /// The vehicle parameters are not physical.
+    #[error("vehicle: {0}")]
+    Vehicle(#[from] crate::vehicle::ParamError),
+}
+
+impl RunConfig {
+    /// Checks the timing parameters (the parts' own `validate` check theirs).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, why: &str| Err(ConfigError::Invalid { key: key.into(), why: why.into() });
+        if !(self.physics_dt_s > 0.0 && self.physics_dt_s <= 0.005) {
+            return bad("physics_dt_s", "must be in (0, 0.005] s");
+        }
+        if !(self.control_period_s >= self.physics_dt_s && self.control_period_s <= 1.0) {
+            return bad("control_period_s", "must be between physics_dt_s and 1 s");
+        }
+        if !(self.perception_rate_hz > 0.0 && self.perception_rate_hz <= 100.0) {
+            return bad("perception_rate_hz", "must be in (0, 100] Hz");
+        }
+        if !(self.perception_latency_s >= 0.0 && self.perception_latency_s < 10.0) {
+            return bad("perception_latency_s", "must be in [0, 10) s");
+        }
+        if !(self.log_rate_hz > 0.0 && self.log_rate_hz <= 100.0) {
+            return bad("log_rate_hz", "must be in (0, 100] Hz");
+        }
+        if let Some(d) = self.duration_s {
+            if !(d > 0.0 && d <= 36_000.0) {
+                return bad("duration_s", "must be in (0, 36000] s");
+            }
+        }
+        if let Some(d) = self.target_depth_m {
+            if !(d > 0.0) {
+                return bad("target_depth_m", "must be > 0 m");
+            }
+        }
+        let c = &self.sensors.down_camera;
+        if c.width_px < 16 || c.height_px < 16 || c.width_px > 4096 || c.height_px > 4096 {
+            return bad("sensors.down_camera", "image size must be 16..4096 px per side");
+        }
+        if !(c.hfov_rad > 0.1 && c.hfov_rad < 3.0) {
+            return bad("sensors.down_camera.hfov_rad", "must be in (0.1, 3.0) rad");
+        }
+        self.vehicle.validate()?;
+        Ok(())
+    }
+}
+
+/// One ground-truth log sample.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Sample {
+    /// Time, s.
+    pub t_s: f64,
+    /// Down camera optical centre north, m.
+    pub cam_n_m: f64,
+    /// Down camera optical centre east, m.
+    pub cam_e_m: f64,
+    /// Vehicle depth (body origin), m.
+    pub depth_m: f64,
+    /// Depth target, m.
+    pub depth_target_m: f64,
+    /// Signed tracking error, cm (+ when the camera is to the right of the line).
+    pub tracking_error_cm: f64,
+    /// Heading, deg.
+    pub yaw_deg: f64,
+    /// Autopilot phase.
+    pub phase: Phase,
+    /// Tracking signal.
+    pub tracking: TrackingSignal,
+    /// Progress along the line so far, m.
+    pub progress_m: f64,
+}
+
+/// `summary.json`'s statistics of the depth error.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DepthStats {
+    /// Mean absolute error, cm.
+    pub mean: f64,
+    /// Standard deviation of the absolute error, cm.
+    pub std: f64,
+    /// Maximum absolute error, cm.
+    pub max: f64,
+    /// Samples.
+    pub n: usize,
+}
+
+/// The result of a mission (`summary.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Summary {
+    /// World name.
+    pub world: String,
+    /// Seed.
+    pub seed: u64,
+    /// Simulated time, s.
+    pub sim_time_s: f64,
+    /// Wall-clock time of the run, s (filled in by the caller; 0 from the runner).
+    pub wall_time_s: f64,
+    /// Ground-truth tracking error over the follow phase, cm (statistics of |error|).
+    pub tracking_error_cm: Stats,
+    /// Depth error over the follow phase, cm (statistics of |depth - target|).
+    pub depth_error_cm: DepthStats,
+    /// Times the tracking signal became lost during the follow phase.
+    pub line_lost_events: u32,
+    /// Time spent lost during the follow phase, s.
+    pub line_lost_time_s: f64,
+    /// Distance along the line covered in the direction of travel, m.
+    pub progress_m: f64,
+    /// Completed laps of a closed line.
+    pub laps: u32,
+    /// Duration of each completed lap, s (the first from the start of the follow phase).
+    pub lap_time_s: Vec<f64>,
+    /// Contacts with the floor or a wall (rising edges).
+    pub collisions: u32,
+    /// Line length, m.
+    pub line_length_m: f64,
+    /// Whether the line is a loop.
+    pub line_closed: bool,
+    /// Open line: the camera reached its end. Closed line: at least one lap.
+    pub completed: bool,
+    /// When the follow phase started, s (None if it never did).
+    pub follow_start_s: Option<f64>,
+    /// Planner used.
+    pub planner: String,
+    /// Down-camera frames rendered and processed.
+    pub perception_frames: u64,
+    /// The effective configuration of the run.
+    pub config: serde_json::Value,
+}
+
+/// A finished mission: summary and the logs behind it.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// The summary.
+    pub summary: Summary,
+    /// Ground truth at `log_rate_hz`.
+    pub samples: Vec<Sample>,
+    /// Where the line was lost (camera n, e), m.
+    pub lost_at: Vec<(f64, f64)>,
+    /// Intervals (start, end) s during which the tracking signal was lost.
+    pub lost_intervals: Vec<(f64, f64)>,
+}
+
+/// Runs a mission. `progress` is called now and then with the simulated time, s.
+pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f64)) -> Result<Outcome, ConfigError> {
+    cfg.validate()?;
+    let vehicle = Vehicle::new(cfg.vehicle.clone())?;
+    let tp = &cfg.vehicle.thrusters;
+    let dt = cfg.physics_dt_s;
+    let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
+    let target = cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m);
+    let stop_after_laps = cfg.stop_after_laps.unwrap_or(world.spec.mission.stop_after_laps);
+    let mut ap_cfg = cfg.autopilot.clone();
+    ap_cfg.depth_target_m = target;
+    let mut autopilot = Autopilot::new(ap_cfg);
+    let mut planner = Planner::new(cfg.planner.clone());
+    let mut fc = FlightController::new(cfg.fc.clone());
+    let mut thrusters = ThrusterBank::default();
+    let start = world.spec.vehicle.start_m;
+    let mut st = RigidBodyState {
+        eta: [start[0], start[1], start[2], 0.0, 0.0, world.spec.vehicle.start_yaw_deg.to_radians()],
+        nu: [0.0; 6],
+    };
+    let current = world.spec.water.current_mps;
+    let mut rng_imu = Rng::new(seed, 1);
+    let mut rng_press = Rng::new(seed, 2);
+    let mut rng_sonar = Rng::new(seed, 3);
+    let mut rng_cam = Rng::new(seed, 4);
+    let cam = cfg.sensors.down_camera.pinhole();
+    let cam_pos_body = Vec3::from(cfg.sensors.down_camera.pos_body_m);
+    let shading = Shading { noise_sd: cfg.sensors.down_camera.noise_sd, ..Shading::default() };
+
+    let n_steps = (duration / dt).round() as u64;
+    let control_every = ((cfg.control_period_s / dt).round() as u64).max(1);
+    let log_every = ((1.0 / cfg.log_rate_hz / dt).round() as u64).max(1);
+    let sonar_every = ((1.0 / cfg.sensors.sonar_rate_hz.max(1e-3) / dt).round() as u64).max(1);
+    let frame_period = 1.0 / cfg.perception_rate_hz;
+    let mut next_frame_t = 0.0;
+    let mut pending: VecDeque<LineObservation> = VecDeque::new();
+    let mut sonar: Option<SonarReading> = None;
+    let mut armed_by_diver = false;
+
+    let line = &world.caveline;
+    let line_len = line.length_m();
+    let mut samples = Vec::new();
+    let mut lost_at = Vec::new();
+    let mut lost_intervals = Vec::new();
+    let mut lost_since: Option<f64> = None;
+    let (mut track_abs, mut depth_abs) = (Vec::new(), Vec::new());
+    let (mut lost_events, mut lost_time) = (0u32, 0.0);
+    let mut follow_start: Option<f64> = None;
+    let mut last_s: Option<f64> = None;
+    let mut progress_m = 0.0f64;
+    let mut lap_marks = Vec::new();
+    let mut collisions = 0u32;
+    let mut in_contact = false;
+    let mut frames = 0u64;
+    let mut line_end_at: Option<f64> = None;
+    let mut t = 0.0;
+    let mut last_tracking = autopilot.tracking();
+
+    for k in 0..n_steps {
+        t = k as f64 * dt;
+        let att = Euler::new(st.eta[3], st.eta[4], st.eta[5]);
+        let r_nb = att.rot_body_to_ned();
+        let pos = Vec3::new(st.eta[0], st.eta[1], st.eta[2]);
+
+        // perception: capture, process, deliver later
+        if t + 1e-9 >= next_frame_t {
+            next_frame_t += frame_period;
+            let pose = CameraPose {
+                pos_ned_m: pos + r_nb * cam_pos_body,
+                rot_opt_to_ned: r_nb * cavepi_core::frames::rot_down_optical_to_body(),
+            };
+            let frame = render(world, &cam, &pose, &shading, Some(&mut rng_cam));
+            let mut mask = cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope);
+            cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
+            let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);
+            let regions = cavepi_perception::pipeline::summarise_regions(&mask, &cfg.perception.contours);
+            pending.push_back(LineObservation {
+                t_capture_s: t,
+                t_s: t + cfg.perception_latency_s,
+                width_px: cam.width_px,
+                height_px: cam.height_px,
+                contours,
+                regions,
+            });
+            frames += 1;
+        }
+        if k % sonar_every == 0 {
+            sonar = Some(sensors::sonar(t, world, &pos, &r_nb, &cfg.sensors, &mut rng_sonar));
+        }
+
+        // control tick
+        if k % control_every == 0 {
+            let mut guidance: Option<Guidance> = None;
+            while pending.front().is_some_and(|o| o.t_s <= t + 1e-9) {
+                let obs = pending.pop_front().unwrap();
+                guidance = Some(planner.step(&obs));
+            }
+            let rates = [st.nu[3], st.nu[4], st.nu[5]];
+            let frame = SensorFrame {
+                t_s: t,
+                imu: sensors::imu(t, att, rates, &cfg.sensors, &mut rng_imu),
+                pressure: sensors::pressure(t, st.eta[2], &cfg.sensors, &mut rng_press),
+                sonar,
+            };
+            let diver = if !armed_by_diver && t + 1e-9 >= cfg.arm_at_s {
+                armed_by_diver = true;
+                DiverCommand::Arm
+            } else {
+                DiverCommand::Keep
+            };
+            let cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
+            fc.handle(t, &cmd);
+
+            // bookkeeping of the follow phase
+            let tracking = autopilot.tracking();
+            if autopilot.phase() == Phase::Follow {
+                if follow_start.is_none() {
+                    follow_start = Some(t);
+                }
+                if tracking == TrackingSignal::Lost {
+                    lost_time += cfg.control_period_s;
+                    if last_tracking != TrackingSignal::Lost {
+                        lost_events += 1;
+                        let c = pos + r_nb * cam_pos_body;
+                        lost_at.push((c.x, c.y));
+                        lost_since = Some(t);
+                    }
+                } else if let Some(s0) = lost_since.take() {
+                    lost_intervals.push((s0, t));
+                }
+            }
+            last_tracking = tracking;
+        }
+
+        // ground truth
+        if k % log_every == 0 {
+            let c = pos + r_nb * cam_pos_body;
+            let (dist, s, side) = line.nearest_horizontal(c.x, c.y);
+            let following = autopilot.phase() == Phase::Follow;
+            if following {
+                if let Some(prev) = last_s {
+                    let mut ds = s - prev;
+                    if line.closed {
+                        ds = (ds + 0.5 * line_len).rem_euclid(line_len) - 0.5 * line_len;
+                    }
+                    // a jump to another part of the line is not progress
+                    if ds.abs() < 0.5 {
+                        let before = progress_m.abs();
+                        progress_m += ds;
+                        if line.closed && progress_m.abs() >= (lap_marks.len() + 1) as f64 * line_len && before < progress_m.abs() {
+                            lap_marks.push(t);
+                        }
+                    }
+                }
+                last_s = Some(s);
+                track_abs.push(dist * 100.0);
+                depth_abs.push((st.eta[2] - target).abs() * 100.0);
+                if !line.closed && line_end_at.is_none() {
+                    let at_end = s >= line_len - 0.05 || s <= 0.05 && progress_m < -1.0;
+                    if at_end && progress_m.abs() > 0.5 * line_len {
+                        line_end_at = Some(t);
+                    }
+                }
+            }
+            samples.push(Sample {
+                t_s: t,
+                cam_n_m: c.x,
+                cam_e_m: c.y,
+                depth_m: st.eta[2],
+                depth_target_m: target,
+                tracking_error_cm: side * dist * 100.0,
+                yaw_deg: st.eta[5].to_degrees(),
+                phase: autopilot.phase(),
+                tracking: autopilot.tracking(),
+                progress_m: progress_m.abs(),
+            });
+            if k % (log_every * 50) == 0 {
+                progress(t);
+            }
+        }
+        if stop_after_laps > 0 && lap_marks.len() as u32 >= stop_after_laps {
+            break;
+        }
+        if line_end_at.is_some_and(|te| t >= te + cfg.end_after_line_end_s) {
+            break;
+        }
+
+        // physics
+        let depth_true = st.eta[2];
+        let pwm = fc.step(t, att, [st.nu[3], st.nu[4], st.nu[5]], depth_true, dt);
+        thrusters.step(tp, pwm, dt);
+        let tau = thrusters.tau_body(tp);
+        st = vehicle.step_rk4(&st, &tau, current, cfg.contact.buoyancy_scale(st.eta[2]), dt);
+        let contact = cfg.contact.resolve(world, &mut st.eta, &mut st.nu);
+        let touching = contact.floor || contact.wall;
+        if touching && !in_contact {
+            collisions += 1;
+        }
+        in_contact = touching;
+    }
+    if let Some(s0) = lost_since {
+        lost_intervals.push((s0, t));
+    }
+    progress(t);
+    let sim_time_s = t;
+    let mut lap_time_s = Vec::new();
+    let mut prev = follow_start.unwrap_or(0.0);
+    for &m in &lap_marks {
+        lap_time_s.push(m - prev);
+        prev = m;
+    }
+    let d = Stats::of(&depth_abs);
+    let laps = lap_marks.len() as u32;
+    let completed = if line.closed { laps >= 1 } else { line_end_at.is_some() };
+    let mut effective = cfg.clone();
+    effective.duration_s = Some(duration);
+    effective.target_depth_m = Some(target);
+    effective.stop_after_laps = Some(stop_after_laps);
+    effective.autopilot.depth_target_m = target;
+    let summary = Summary {
+        world: world.spec.name.clone(),
+        seed,
+        sim_time_s,
+        wall_time_s: 0.0,
+        tracking_error_cm: Stats::of(&track_abs),
+        depth_error_cm: DepthStats { mean: d.mean, std: d.std, max: d.max, n: d.n },
+        line_lost_events: lost_events,
+        line_lost_time_s: lost_time,
+        progress_m: progress_m.abs(),
+        laps,
+        lap_time_s,
+        collisions,
+        line_length_m: line_len,
+        line_closed: line.closed,
+        completed,
+        follow_start_s: follow_start,
+        planner: cfg.planner.kind.as_str().to_string(),
+        perception_frames: frames,
+        config: serde_json::to_value(&effective).expect("config serialises"),
+    };
+    Ok(Outcome { summary, samples, lost_at, lost_intervals })
+}
+
+/// A `--set key=value` that could not be applied.
+#[derive(Debug, thiserror::Error)]
+#[error("--set {arg}: {why}")]
+pub struct OverrideError {
+    /// The argument as given.
+    pub arg: String,
+    /// What is wrong.
+    pub why: String,
+}
+
+impl RunConfig {
+    /// Applies `key=value` overrides (dotted keys into this struct, values in TOML syntax;
+    /// a bare word is taken as a string). Unknown keys and wrong types are errors.
+    pub fn with_overrides(&self, sets: &[String]) -> Result<RunConfig, OverrideError> {
+        let mut root = toml::Value::try_from(self).map_err(|e| OverrideError { arg: String::new(), why: e.to_string() })?;
+        for arg in sets {
+            let err = |why: String| OverrideError { arg: arg.clone(), why };
+            let (key, raw) = arg.split_once('=').ok_or_else(|| err("expected key=value".into()))?;
+            let (key, raw) = (key.trim(), raw.trim());
+            let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+                Ok(mut t) => t.remove("v").unwrap(),
+                Err(_) => toml::Value::String(raw.to_string()),
+            };
+            let parts: Vec<&str> = key.split('.').collect();
+            let mut node = &mut root;
+            for (i, part) in parts.iter().enumerate() {
+                let table = node.as_table_mut().ok_or_else(|| err(format!("`{}` is not a table", parts[..i].join("."))))?;
+                if i + 1 == parts.len() {
+                    table.insert(part.to_string(), value.clone());
+                    break;
+                }
+                if !table.contains_key(*part) {
+                    let known: Vec<&String> = table.keys().collect();
+                    return Err(err(format!("unknown key `{}`; known here: {known:?}", parts[..=i].join("."))));
+                }
+                node = table.get_mut(*part).unwrap();
+            }
+            // check each override as it comes, so the error names the culprit
+            let _: RunConfig = root.clone().try_into().map_err(|e: toml::de::Error| err(e.message().to_string()))?;
+        }
+        root.try_into().map_err(|e: toml::de::Error| OverrideError { arg: sets.join(" "), why: e.message().to_string() })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides() {
+        let c = RunConfig::default();
+        let c2 = c
+            .with_overrides(&["perception_rate_hz=5".into(), "planner.kind=deployed".into(), "autopilot.straight_x=150".into(), "duration_s=12.5".into()])
+            .unwrap();
+        assert_eq!(c2.perception_rate_hz, 5.0);
+        assert_eq!(c2.planner.kind, cavepi_control::planner::PlannerKind::Deployed);
+        assert_eq!(c2.autopilot.straight_x, 150);
+        assert_eq!(c2.duration_s, Some(12.5));
+        let e = c.with_overrides(&["autopilot.strait_x=1".into()]).unwrap_err().to_string();
+        assert!(e.contains("strait_x"), "{e}");
+        let e = c.with_overrides(&["nope.x=1".into()]).unwrap_err().to_string();
+        assert!(e.contains("unknown key `nope`"), "{e}");
+        let e = c.with_overrides(&["physics_dt_s=fast".into()]).unwrap_err().to_string();
+        assert!(e.contains("physics_dt_s"), "{e}");
+    }
+
+    #[test]
+    fn bad_timing_is_refused() {
+        let c = RunConfig { physics_dt_s: 0.01, ..RunConfig::default() };
+        assert!(c.validate().unwrap_err().to_string().contains("physics_dt_s"));
+    }
+}

@@ -1,0 +1,95 @@
+//! Closed-loop missions: the CavePI autonomy flying the twin.
+//!
+//! The short ones run in every `cargo test`; the long ones (a whole world) are ignored by
+//! default and run by the test script with `--release -- --include-ignored`.
+
+use cavepi_sim::runner::{run, Outcome, RunConfig};
+use cavepi_sim::world::World;
+
+fn fly(world: &str, cfg: &RunConfig, seed: u64) -> Outcome {
+    let w = World::load(world).unwrap();
+    run(&w, cfg, seed, &mut |_| {}).unwrap()
+}
+
+fn report(o: &Outcome) -> String {
+    let s = &o.summary;
+    format!(
+        "{}: laps {} {:?}, progress {:.2}/{:.2} m, tracking mean {:.1} cm max {:.1}, depth mean {:.1} cm, lost {} ({:.1} s), collisions {}, completed {}",
+        s.world, s.laps, s.lap_time_s, s.progress_m, s.line_length_m, s.tracking_error_cm.mean, s.tracking_error_cm.max,
+        s.depth_error_cm.mean, s.line_lost_events, s.line_lost_time_s, s.collisions, s.completed
+    )
+}
+
+/// The main job: one lap of the paper's tank with the paper's gains, in about the
+/// paper's two minutes, without touching the floor or the walls.
+#[test]
+fn tank_rectangle_lap() {
+    let cfg = RunConfig { stop_after_laps: Some(1), ..RunConfig::default() };
+    let o = fly("tank-rectangle", &cfg, 1);
+    let s = &o.summary;
+    eprintln!("{}", report(&o));
+    assert_eq!(s.laps, 1, "{}", report(&o));
+    assert_eq!(s.collisions, 0, "{}", report(&o));
+    assert!(s.completed);
+    assert!((80.0..170.0).contains(&s.lap_time_s[0]), "lap {:?}", s.lap_time_s);
+    assert!(s.tracking_error_cm.mean < 15.0 && s.tracking_error_cm.max < 40.0, "{}", report(&o));
+    assert!(s.depth_error_cm.mean < 3.0, "{}", report(&o));
+    assert_eq!(s.line_lost_events, 0);
+}
+
+/// Same world, seed and config: the same summary, bit for bit (the runner leaves
+/// wall_time_s at 0; the caller fills it in).
+#[test]
+fn deterministic_for_a_seed() {
+    let cfg = RunConfig { duration_s: Some(30.0), ..RunConfig::default() };
+    let a = serde_json::to_string(&fly("tank-rectangle", &cfg, 7).summary).unwrap();
+    let b = serde_json::to_string(&fly("tank-rectangle", &cfg, 7).summary).unwrap();
+    assert_eq!(a, b);
+    // and the seed matters: the noise differs
+    let c = serde_json::to_string(&fly("tank-rectangle", &cfg, 8).summary).unwrap();
+    assert_ne!(a, c);
+}
+
+/// The compute latency is what makes corners overshoot: more latency, more error.
+#[test]
+fn latency_worsens_tracking() {
+    let base = RunConfig { duration_s: Some(120.0), ..RunConfig::default() };
+    let slow = RunConfig { perception_latency_s: 1.5, ..base.clone() };
+    let a = fly("tank-rectangle", &base, 2).summary;
+    let b = fly("tank-rectangle", &slow, 2).summary;
+    eprintln!("latency 0.275 s: {:.1} cm, 1.5 s: {:.1} cm", a.tracking_error_cm.mean, b.tracking_error_cm.mean);
+    assert!(b.tracking_error_cm.mean > a.tracking_error_cm.mean, "{} vs {}", b.tracking_error_cm.mean, a.tracking_error_cm.mean);
+}
+
+fn follows(world: &str) {
+    let o = fly(world, &RunConfig::default(), 1);
+    eprintln!("{}", report(&o));
+    let s = &o.summary;
+    assert!(s.completed, "{}", report(&o));
+    assert_eq!(s.collisions, 0, "{}", report(&o));
+    assert!(s.tracking_error_cm.mean < 20.0, "{}", report(&o));
+}
+
+#[test]
+#[ignore = "long: a whole mission; the test script runs it with --release -- --include-ignored"]
+fn tank_slopes_lap() {
+    follows("tank-slopes");
+}
+
+#[test]
+#[ignore = "long: a whole mission; the test script runs it with --release -- --include-ignored"]
+fn hexagon_lap() {
+    follows("hexagon");
+}
+
+#[test]
+#[ignore = "long: a whole mission; the test script runs it with --release -- --include-ignored"]
+fn lawnmower_to_the_end() {
+    follows("lawnmower");
+}
+
+#[test]
+#[ignore = "long: a whole mission; the test script runs it with --release -- --include-ignored"]
+fn spiral_to_the_end() {
+    follows("spiral");
+}
