@@ -30,4 +30,4 @@ cargo fmt --all --check
 cargo clippy --workspace --all-targets --release -- -D warnings
 
 echo "== tier 2: tests (release)"
-cargo test --workspace --release
+cargo test --workspace --release -- --include-ignored

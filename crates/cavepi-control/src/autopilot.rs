@@ -56,9 +56,7 @@
 //! * No abort on battery, leak or link loss; those belong to the caller.
 
 use crate::pid::Pid;
-use cavepi_core::messages::{
-    ActuatorCommand, DiverCommand, Guidance, ManualControl, SensorFrame, TrackingSignal,
-};
+use cavepi_core::messages::{ActuatorCommand, DiverCommand, Guidance, ManualControl, SensorFrame, TrackingSignal};
 use cavepi_core::units::{depth_from_press_abs_hpa, FlightMode};
 use serde::{Deserialize, Serialize};
 
@@ -228,13 +226,7 @@ impl Autopilot {
         diver: DiverCommand,
     ) -> ActuatorCommand {
         self.read_sensors(sensors);
-        let mut cmd = ActuatorCommand {
-            t_s,
-            manual: ManualControl::NEUTRAL,
-            arm: None,
-            mode: None,
-            lights_on: None,
-        };
+        let mut cmd = ActuatorCommand { t_s, manual: ManualControl::NEUTRAL, arm: None, mode: None, lights_on: None };
 
         if diver == DiverCommand::Disarm {
             self.disarm();
@@ -365,12 +357,7 @@ impl Autopilot {
 
     /// A guidance that saw the line, in Follow: the tracking rules and the heading PIDs.
     /// Returns a lights request when re-acquiring with the lights off.
-    fn follow_on_seen(
-        &mut self,
-        t_s: f64,
-        direction: TrackingSignal,
-        psi_deg: f64,
-    ) -> Option<bool> {
+    fn follow_on_seen(&mut self, t_s: f64, direction: TrackingSignal, psi_deg: f64) -> Option<bool> {
         let was_lost = self.tracking == TrackingSignal::Lost;
         match direction {
             TrackingSignal::Turn => {
@@ -400,8 +387,7 @@ impl Autopilot {
             }
         }
         let dt = self.heading_last_s.map_or(0.0, |s| t_s - s);
-        self.yaw_pid_out =
-            (self.heading.update(psi_deg, dt), self.heading_turn.update(psi_deg, dt));
+        self.yaw_pid_out = (self.heading.update(psi_deg, dt), self.heading_turn.update(psi_deg, dt));
         self.heading_last_s = Some(t_s);
         lights
     }
@@ -410,7 +396,7 @@ impl Autopilot {
         if self.tracking == TrackingSignal::Lost {
             return;
         }
-        let expired = self.last_seen_s.map_or(true, |s| t_s - s > self.cfg.lost_grace_s);
+        let expired = self.last_seen_s.is_none_or(|s| t_s - s > self.cfg.lost_grace_s);
         if expired {
             self.tracking = TrackingSignal::Lost;
             self.straight_count = 0;

@@ -195,8 +195,7 @@ impl Pid {
         // Conditional integration: while the output is already saturated (with the integral
         // as it stands) the integral is held if this sample would push it further in.
         let unclamped = p + c.ki * current + d;
-        let winding = (unclamped > c.out_max && c.ki * sample > 0.0)
-            || (unclamped < c.out_min && c.ki * sample < 0.0);
+        let winding = (unclamped > c.out_max && c.ki * sample > 0.0) || (unclamped < c.out_min && c.ki * sample < 0.0);
 
         if dt_ok {
             match c.integral_window {
@@ -346,8 +345,7 @@ mod tests {
     #[test]
     fn window_holds_its_sum_in_saturation() {
         // e = 0.6, dt = 1, window 2, output limit 1: 0.6, then 1.2 (out 1.0), then held.
-        let cfg =
-            PidConfig::new(0.0, 1.0, 0.0).with_output_limit(1.0).with_integral_window(Some(2));
+        let cfg = PidConfig::new(0.0, 1.0, 0.0).with_output_limit(1.0).with_integral_window(Some(2));
         let mut pid = Pid::new(cfg);
         assert!(close(pid.update(0.6, 1.0), 0.6));
         for _ in 0..5 {

@@ -170,13 +170,7 @@ impl Planner {
     }
 
     fn seen(&self, t_s: f64, waypoint: [f64; 2], psi_deg: f64) -> Guidance {
-        Guidance {
-            t_s,
-            line_seen: true,
-            direction: self.cfg.classify(psi_deg),
-            waypoint_px: Some(waypoint),
-            psi_deg,
-        }
+        Guidance { t_s, line_seen: true, direction: self.cfg.classify(psi_deg), waypoint_px: Some(waypoint), psi_deg }
     }
 
     fn step_paper(&mut self, obs: &LineObservation) -> Guidance {
@@ -189,7 +183,7 @@ impl Planner {
                 continue;
             }
             let d2 = (u - cx).powi(2) + (v - cy).powi(2);
-            if best.map_or(true, |(_, b)| d2 > b) {
+            if best.is_none_or(|(_, b)| d2 > b) {
                 best = Some((c.centroid_px, d2));
             }
         }
@@ -246,12 +240,7 @@ mod tests {
     const H: u32 = 480;
 
     fn contour(u: f64, v: f64, segment: Option<Segment>) -> ContourSummary {
-        ContourSummary {
-            centroid_px: [u, v],
-            bbox_px: [u as i32 - 5, v as i32 - 5, 10, 10],
-            n_points: 8,
-            segment,
-        }
+        ContourSummary { centroid_px: [u, v], bbox_px: [u as i32 - 5, v as i32 - 5, 10, 10], n_points: 8, segment }
     }
 
     fn obs(contours: Vec<ContourSummary>) -> LineObservation {
@@ -382,8 +371,7 @@ mod tests {
             (-160.0, TrackingSignal::Straight),
         ] {
             let a = deg.to_radians();
-            let g =
-                p.step(&obs(vec![contour(320.0 + 200.0 * a.cos(), 240.0 - 200.0 * a.sin(), None)]));
+            let g = p.step(&obs(vec![contour(320.0 + 200.0 * a.cos(), 240.0 - 200.0 * a.sin(), None)]));
             assert!((g.psi_deg - deg).abs() < 1e-9, "{} vs {deg}", g.psi_deg);
             assert_eq!(g.direction, want, "psi {deg}");
         }

@@ -6,8 +6,8 @@
 use cavepi_control::{Autopilot, AutopilotConfig, Phase, PlannerConfig};
 use cavepi_core::frames::Euler;
 use cavepi_core::messages::{
-    ActuatorCommand, DiverCommand, Guidance, ImuReading, ManualControl, PressureReading,
-    SensorFrame, SonarReading, TrackingSignal,
+    ActuatorCommand, DiverCommand, Guidance, ImuReading, ManualControl, PressureReading, SensorFrame, SonarReading,
+    TrackingSignal,
 };
 use cavepi_core::units::{press_abs_hpa_from_depth, FlightMode};
 
@@ -42,15 +42,8 @@ impl H {
         let frame = SensorFrame {
             t_s: t,
             imu: ImuReading { t_s: t, attitude: Euler::default(), rates_body_rps: [0.0; 3] },
-            pressure: PressureReading {
-                t_s: t,
-                press_abs_hpa: press_abs_hpa_from_depth(self.depth_m),
-            },
-            sonar: self.sonar.map(|(distance_mm, confidence_pct)| SonarReading {
-                t_s: t,
-                distance_mm,
-                confidence_pct,
-            }),
+            pressure: PressureReading { t_s: t, press_abs_hpa: press_abs_hpa_from_depth(self.depth_m) },
+            sonar: self.sonar.map(|(distance_mm, confidence_pct)| SonarReading { t_s: t, distance_mm, confidence_pct }),
         };
         let guidance = match g {
             G::None => None,
@@ -205,8 +198,7 @@ fn follow_start_after_first_sighting(cfg: AutopilotConfig) -> f64 {
 fn follow_starts_at_the_configured_time() {
     assert!((follow_start_after_first_sighting(AutopilotConfig::paper()) - 15.0).abs() < 1e-6);
     assert!((follow_start_after_first_sighting(AutopilotConfig::deployed()) - 10.0).abs() < 1e-6);
-    let custom =
-        AutopilotConfig { heading_enable_after_depth_hold_s: 2.0, ..AutopilotConfig::paper() };
+    let custom = AutopilotConfig { heading_enable_after_depth_hold_s: 2.0, ..AutopilotConfig::paper() };
     assert!((follow_start_after_first_sighting(custom) - 7.0).abs() < 1e-6);
 }
 
@@ -335,7 +327,8 @@ fn reacquire_after_lost() {
 
 #[test]
 fn disarm_from_every_phase() {
-    let reach: [(Phase, fn(&mut H)); 5] = [
+    type Reach = (Phase, fn(&mut H));
+    let reach: [Reach; 5] = [
         (Phase::Disarmed, |_| {}),
         (Phase::Arming, |h| {
             h.tick_with(G::None, DiverCommand::Arm);

@@ -125,14 +125,7 @@ impl Pinhole {
     /// horizontal field of view (the twin's camera: 1.396 rad).
     pub fn from_hfov(width_px: u32, height_px: u32, hfov_rad: f64) -> Self {
         let f = 0.5 * width_px as f64 / (0.5 * hfov_rad).tan();
-        Self {
-            width_px,
-            height_px,
-            fx_px: f,
-            fy_px: f,
-            cx_px: 0.5 * width_px as f64,
-            cy_px: 0.5 * height_px as f64,
-        }
+        Self { width_px, height_px, fx_px: f, fy_px: f, cx_px: 0.5 * width_px as f64, cy_px: 0.5 * height_px as f64 }
     }
 
     /// Vertical field of view, rad.
@@ -145,10 +138,7 @@ impl Pinhole {
         if p_opt.z <= 1e-9 {
             return None;
         }
-        Some((
-            self.cx_px + self.fx_px * p_opt.x / p_opt.z,
-            self.cy_px + self.fy_px * p_opt.y / p_opt.z,
-        ))
+        Some((self.cx_px + self.fx_px * p_opt.x / p_opt.z, self.cy_px + self.fy_px * p_opt.y / p_opt.z))
     }
 
     /// The optical-frame ray (z = 1) through pixel coordinates (u, v).

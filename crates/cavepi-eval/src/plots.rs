@@ -77,7 +77,13 @@ pub fn time_series(
         .y_label_area_size(60)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(perr(file))?;
-    chart.configure_mesh().x_desc(x_label).y_desc(y_label).label_style(("sans-serif", 14)).draw().map_err(perr(file))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(perr(file))?;
     for &(a, b) in shade {
         chart
             .draw_series(std::iter::once(Rectangle::new([(a, y0), (b, y1)], RGBColor(255, 215, 215).filled())))
@@ -102,6 +108,9 @@ pub fn time_series(
     Ok(())
 }
 
+/// A wall segment in the top view: ((north, east), (north, east)), m.
+pub type WallSegment = ((f64, f64), (f64, f64));
+
 /// What the top-view plot shows, in (north, east) metres.
 pub struct TopView<'a> {
     /// Title.
@@ -109,7 +118,7 @@ pub struct TopView<'a> {
     /// The caveline (closed lines should repeat their first point at the end).
     pub line: &'a [(f64, f64)],
     /// Wall segments.
-    pub walls: &'a [((f64, f64), (f64, f64))],
+    pub walls: &'a [WallSegment],
     /// The vehicle's path (the down camera's optical centre).
     pub path: &'a [(f64, f64)],
     /// Where the mission started.
@@ -139,10 +148,19 @@ pub fn top_view(file: &Path, v: &TopView) -> Result<(), PlotError> {
         .y_label_area_size(50)
         .build_cartesian_2d(e0..e1, n0..n1)
         .map_err(perr(file))?;
-    chart.configure_mesh().x_desc("east [m]").y_desc("north [m]").label_style(("sans-serif", 14)).draw().map_err(perr(file))?;
+    chart
+        .configure_mesh()
+        .x_desc("east [m]")
+        .y_desc("north [m]")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(perr(file))?;
     for w in v.walls {
         chart
-            .draw_series(std::iter::once(PathElement::new(vec![(w.0 .1, w.0 .0), (w.1 .1, w.1 .0)], BLACK.stroke_width(3))))
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(w.0 .1, w.0 .0), (w.1 .1, w.1 .0)],
+                BLACK.stroke_width(3),
+            )))
             .map_err(perr(file))?;
     }
     let red = RGBColor(210, 30, 30);
@@ -190,11 +208,23 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let pts: Vec<(f64, f64)> = (0..100).map(|i| (i as f64 * 0.1, (i as f64 * 0.1).sin())).collect();
         let f = dir.join("ts.png");
-        time_series(&f, "t", "t [s]", "y", &[Series { label: "sin", points: &pts, color: (0, 0, 200) }], &[(1.0, 2.0)]).unwrap();
+        time_series(&f, "t", "t [s]", "y", &[Series { label: "sin", points: &pts, color: (0, 0, 200) }], &[(1.0, 2.0)])
+            .unwrap();
         assert!(std::fs::metadata(&f).unwrap().len() > 1000);
         let f2 = dir.join("top.png");
         let line = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 0.0)];
-        top_view(&f2, &TopView { title: "x", line: &line, walls: &[((0.0, 0.0), (2.0, 0.0))], path: &pts, start: (0.0, 0.0), lost: &[(0.5, 0.5)] }).unwrap();
+        top_view(
+            &f2,
+            &TopView {
+                title: "x",
+                line: &line,
+                walls: &[((0.0, 0.0), (2.0, 0.0))],
+                path: &pts,
+                start: (0.0, 0.0),
+                lost: &[(0.5, 0.5)],
+            },
+        )
+        .unwrap();
         let bytes = std::fs::read(&f2).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
         std::fs::remove_dir_all(&dir).ok();

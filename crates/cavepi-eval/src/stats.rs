@@ -45,7 +45,7 @@ mod tests {
         assert_eq!(s.mean, 50.5);
         assert_eq!(s.p95, 95.0);
         assert_eq!(s.max, 100.0);
-        assert!((s.std - 28.866070047722118).abs() < 1e-12);
+        assert!((s.std - (9999.0f64 / 12.0).sqrt()).abs() < 1e-12); // sd of 1..=100: sqrt((n^2 - 1) / 12)
         assert_eq!(Stats::of(&[]).n, 0);
         assert_eq!(Stats::of(&[3.0]).std, 0.0);
     }

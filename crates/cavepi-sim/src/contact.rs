@@ -86,7 +86,7 @@ impl ContactParams {
         }
         if pen_floor > 0.0 {
             let nrm = Vec3::from(normal); // points up, out of the floor
-            // move out along the normal far enough to clear the vertical penetration
+                                          // move out along the normal far enough to clear the vertical penetration
             pos += nrm * (pen_floor * (-nrm.z).max(0.2));
             let vn = v_ned.dot(&nrm);
             if vn < 0.0 {

@@ -383,23 +383,23 @@ mod tests {
         // With the centre of buoyancy at the hull origin the 0.8 mm aft centre of mass trims
         // the nose up by atan(0.8 / 4.55) = 10 deg; the default ballasting trims level.
         for (rb_x, trim_deg) in [(0.0, 10.0f64), (-0.0008, 0.0)] {
-        let mut p = neutral(VehicleParams::default());
-        p.r_b_frd_m[0] = rb_x;
-        let v = Vehicle::new(p).unwrap();
-        let s0 = RigidBodyState { eta: [0.0, 0.0, 3.0, 20f64.to_radians(), 0.0, 0.0], ..Default::default() };
-        let mut s = s0;
-        let mut max_after_first_swing: f64 = 0.0;
-        for k in 0..(20.0 / DT) as usize {
-            s = v.step_rk4(&s, &[0.0; 6], [0.0; 3], 1.0, DT);
-            if k as f64 * DT > 2.0 {
-                max_after_first_swing = max_after_first_swing.max(s.eta[3].abs());
+            let mut p = neutral(VehicleParams::default());
+            p.r_b_frd_m[0] = rb_x;
+            let v = Vehicle::new(p).unwrap();
+            let s0 = RigidBodyState { eta: [0.0, 0.0, 3.0, 20f64.to_radians(), 0.0, 0.0], ..Default::default() };
+            let mut s = s0;
+            let mut max_after_first_swing: f64 = 0.0;
+            for k in 0..(20.0 / DT) as usize {
+                s = v.step_rk4(&s, &[0.0; 6], [0.0; 3], 1.0, DT);
+                if k as f64 * DT > 2.0 {
+                    max_after_first_swing = max_after_first_swing.max(s.eta[3].abs());
+                }
             }
-        }
-        assert!(max_after_first_swing < 10f64.to_radians(), "{max_after_first_swing}");
-        assert!(s.eta[3].abs() < 1f64.to_radians(), "roll {}", s.eta[3].to_degrees());
-        let trim = (rb_x + 0.0008f64).atan2(0.00455); // (x_b - x_g) / BG
-        assert!((trim.to_degrees() - trim_deg).abs() < 0.1);
-        assert!((s.eta[4] - trim).abs() < 1f64.to_radians(), "pitch {}", s.eta[4].to_degrees());
+            assert!(max_after_first_swing < 10f64.to_radians(), "{max_after_first_swing}");
+            assert!(s.eta[3].abs() < 1f64.to_radians(), "roll {}", s.eta[3].to_degrees());
+            let trim = (rb_x + 0.0008f64).atan2(0.00455); // (x_b - x_g) / BG
+            assert!((trim.to_degrees() - trim_deg).abs() < 0.1);
+            assert!((s.eta[4] - trim).abs() < 1f64.to_radians(), "pitch {}", s.eta[4].to_degrees());
         }
     }
 

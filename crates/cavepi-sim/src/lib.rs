@@ -5,6 +5,8 @@
 //! controller ([`flight_controller`]), hull contact ([`contact`]), sensors ([`sensors`]),
 //! the ray-casting renderer ([`render`]) and the lockstep mission runner ([`runner`]).
 #![deny(missing_docs)]
+// `!(x > 0.0)` is how the validators reject NaN along with out-of-range values: on purpose.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod contact;
 pub mod dynamics;

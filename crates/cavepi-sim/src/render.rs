@@ -109,6 +109,15 @@ fn ray_floor(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
         let t = (depth - o.z) / d.z;
         return (t > 0.0 && t < MAX_RANGE_M).then_some(t);
     }
+    if let crate::world::Floor::Slopes { axis, profile } = &world.floor {
+        return ray_slopes(*axis, profile, o, d);
+    }
+    ray_march(world, o, d)
+}
+
+/// The general floor intersection: march in 2 cm steps, then bisect. The reference for
+/// the analytic paths, and the path for height maps.
+fn ray_march(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
     let below = |t: f64| {
         let p = o + d * t;
         p.z - world.floor.depth_m(p.x, p.y)
@@ -142,6 +151,38 @@ fn ray_floor(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
     None
 }
 
+/// Exact intersection with a piecewise-planar floor (a depth profile along one axis):
+/// each linear piece, and the two flat extensions past the ends, is a plane.
+fn ray_slopes(axis: crate::world::Axis, profile: &[[f64; 2]], o: &Vec3, d: &Vec3) -> Option<f64> {
+    let (oc, dc) = match axis {
+        crate::world::Axis::North => (o.x, d.x),
+        crate::world::Axis::East => (o.y, d.y),
+    };
+    let n = profile.len();
+    let mut best: Option<f64> = None;
+    // piece k spans [lo, hi] with depth f0 + s (c - c0); pieces 0 and n are the flat ends
+    for k in 0..=n {
+        let (lo, hi, c0, f0, s) = if k == 0 {
+            (f64::NEG_INFINITY, profile[0][0], profile[0][0], profile[0][1], 0.0)
+        } else if k == n {
+            (profile[n - 1][0], f64::INFINITY, profile[n - 1][0], profile[n - 1][1], 0.0)
+        } else {
+            let (a, b) = (profile[k - 1], profile[k]);
+            (a[0], b[0], a[0], a[1], (b[1] - a[1]) / (b[0] - a[0]))
+        };
+        let denom = d.z - s * dc;
+        if denom.abs() < 1e-12 {
+            continue;
+        }
+        let t = (f0 + s * (oc - c0) - o.z) / denom;
+        let c = oc + dc * t;
+        if t > 0.0 && t < MAX_RANGE_M && c >= lo - 1e-9 && c <= hi + 1e-9 && best.is_none_or(|b| t < b) {
+            best = Some(t);
+        }
+    }
+    best
+}
+
 fn ray_walls(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, usize)> {
     let mut best: Option<(f64, usize)> = None;
     for (i, w) in world.walls.planes.iter().enumerate() {
@@ -154,7 +195,7 @@ fn ray_walls(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, usize)> {
         let (rx, ry) = (w.a[0] - o.x, w.a[1] - o.y);
         let t = (rx * (-we) - ry * (-wn)) / det;
         let s = (d.x * ry - d.y * rx) / det;
-        if t > 1e-9 && (0.0..=1.0).contains(&s) && best.map_or(true, |(bt, _)| t < bt) {
+        if t > 1e-9 && (0.0..=1.0).contains(&s) && best.is_none_or(|(bt, _)| t < bt) {
             best = Some((t, i));
         }
     }
@@ -347,7 +388,10 @@ mod tests {
 
     fn down_pose(n: f64, e: f64, d: f64, yaw: f64) -> CameraPose {
         let r = cavepi_core::frames::Euler::new(0.0, 0.0, yaw).rot_body_to_ned();
-        CameraPose { pos_ned_m: Vec3::new(n, e, d), rot_opt_to_ned: r * cavepi_core::frames::rot_down_optical_to_body() }
+        CameraPose {
+            pos_ned_m: Vec3::new(n, e, d),
+            rot_opt_to_ned: r * cavepi_core::frames::rot_down_optical_to_body(),
+        }
     }
 
     /// The rope's centre line lands where the pinhole model predicts.
@@ -378,7 +422,8 @@ mod tests {
         let world = world_with_line("[[-3.0, 0.0], [3.0, 0.0]]", "");
         let cam = Pinhole::from_hfov(320, 240, 1.396);
         // yaw 90 deg: the rope (along north) now runs along image v
-        let out = render(&world, &cam, &down_pose(0.0, 0.0, 1.0, std::f64::consts::FRAC_PI_2), &Shading::default(), None);
+        let out =
+            render(&world, &cam, &down_pose(0.0, 0.0, 1.0, std::f64::consts::FRAC_PI_2), &Shading::default(), None);
         let row: Vec<u32> = (0..320).filter(|&u| out.rope_mask.get(u, 120) > 0).collect();
         assert!(!row.is_empty());
         let centre = 0.5 * (row[0] as f64 + *row.last().unwrap() as f64 + 1.0);
@@ -406,5 +451,19 @@ mod tests {
         let o = Vec3::new(0.0, 0.0, 0.5);
         let t = ray_floor(&world, &o, &Vec3::new(0.0, 0.0, 1.0)).unwrap();
         assert!((t - 1.25).abs() < 1e-6, "{t}");
+        // the analytic piecewise-planar intersection agrees with marching + bisection
+        let mut rng = Rng::new(5, 0);
+        let mut compared = 0;
+        for _ in 0..500 {
+            let o = Vec3::new(4.0 * rng.uniform() - 2.0, rng.uniform() - 0.5, 0.2 + rng.uniform());
+            let d = Vec3::new(rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.1).normalize();
+            let (a, m) = (ray_floor(&world, &o, &d), ray_march(&world, &o, &d));
+            assert_eq!(a.is_some(), m.is_some(), "{o:?} {d:?}");
+            if let (Some(a), Some(m)) = (a, m) {
+                assert!((a - m).abs() < 1e-5, "analytic {a} vs marched {m}");
+                compared += 1;
+            }
+        }
+        assert!(compared > 300);
     }
 }

@@ -42,8 +42,8 @@ pub struct PerceptionConfig {
     pub rope: RopeMaskConfig,
     /// Edges, contours and line fits.
     pub contours: ContourConfig,
-    /// Fraction of the down image, from its forward edge, searched for the line (0.4: the forward
-    /// half ahead of the camera; 1.0: the whole image, the paper's literal Algorithm 1).
+    /// Fraction of the down image, from its forward edge, searched for the line (0.4: the
+    /// forward 40 %, all ahead of the camera; 1.0: the whole image, the literal Algorithm 1).
     /// See `cavepi_perception::pipeline::forward_roi`.
     pub forward_roi_frac: f64,
 }
@@ -278,10 +278,10 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
     let target = cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m);
     let stop_after_laps = cfg.stop_after_laps.unwrap_or(world.spec.mission.stop_after_laps);
-    let mut ap_cfg = cfg.autopilot.clone();
+    let mut ap_cfg = cfg.autopilot;
     ap_cfg.depth_target_m = target;
     let mut autopilot = Autopilot::new(ap_cfg);
-    let mut planner = Planner::new(cfg.planner.clone());
+    let mut planner = Planner::new(cfg.planner);
     let mut fc = FlightController::new(cfg.fc.clone());
     let mut thrusters = ThrusterBank::default();
     let start = world.spec.vehicle.start_m;
@@ -418,7 +418,10 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                     if ds.abs() < 0.5 {
                         let before = progress_m.abs();
                         progress_m += ds;
-                        if line.closed && progress_m.abs() >= (lap_marks.len() + 1) as f64 * line_len && before < progress_m.abs() {
+                        if line.closed
+                            && progress_m.abs() >= (lap_marks.len() + 1) as f64 * line_len
+                            && before < progress_m.abs()
+                        {
                             lap_marks.push(t);
                         }
                     }
@@ -526,7 +529,8 @@ impl RunConfig {
     /// Applies `key=value` overrides (dotted keys into this struct, values in TOML syntax;
     /// a bare word is taken as a string). Unknown keys and wrong types are errors.
     pub fn with_overrides(&self, sets: &[String]) -> Result<RunConfig, OverrideError> {
-        let mut root = toml::Value::try_from(self).map_err(|e| OverrideError { arg: String::new(), why: e.to_string() })?;
+        let mut root =
+            toml::Value::try_from(self).map_err(|e| OverrideError { arg: String::new(), why: e.to_string() })?;
         for arg in sets {
             let err = |why: String| OverrideError { arg: arg.clone(), why };
             let (key, raw) = arg.split_once('=').ok_or_else(|| err("expected key=value".into()))?;
@@ -538,7 +542,8 @@ impl RunConfig {
             let parts: Vec<&str> = key.split('.').collect();
             let mut node = &mut root;
             for (i, part) in parts.iter().enumerate() {
-                let table = node.as_table_mut().ok_or_else(|| err(format!("`{}` is not a table", parts[..i].join("."))))?;
+                let table =
+                    node.as_table_mut().ok_or_else(|| err(format!("`{}` is not a table", parts[..i].join("."))))?;
                 if i + 1 == parts.len() {
                     table.insert(part.to_string(), value.clone());
                     break;
@@ -552,7 +557,8 @@ impl RunConfig {
             // check each override as it comes, so the error names the culprit
             let _: RunConfig = root.clone().try_into().map_err(|e: toml::de::Error| err(e.message().to_string()))?;
         }
-        root.try_into().map_err(|e: toml::de::Error| OverrideError { arg: sets.join(" "), why: e.message().to_string() })
+        root.try_into()
+            .map_err(|e: toml::de::Error| OverrideError { arg: sets.join(" "), why: e.message().to_string() })
     }
 }
 
@@ -564,7 +570,12 @@ mod tests {
     fn overrides() {
         let c = RunConfig::default();
         let c2 = c
-            .with_overrides(&["perception_rate_hz=5".into(), "planner.kind=deployed".into(), "autopilot.straight_x=150".into(), "duration_s=12.5".into()])
+            .with_overrides(&[
+                "perception_rate_hz=5".into(),
+                "planner.kind=deployed".into(),
+                "autopilot.straight_x=150".into(),
+                "duration_s=12.5".into(),
+            ])
             .unwrap();
         assert_eq!(c2.perception_rate_hz, 5.0);
         assert_eq!(c2.planner.kind, cavepi_control::planner::PlannerKind::Deployed);

@@ -160,7 +160,7 @@ mod tests {
         let r = sonar(0.0, &world, &pos, &Mat3::identity(), &p, &mut rng);
         assert_eq!(r.confidence_pct, 100);
         assert_eq!(r.distance_mm, 1070); // 1.5 - 0.35 - 0.08
-        // too close: no confidence
+                                         // too close: no confidence
         let r = sonar(0.0, &world, &Vec3::new(1.5, 1.0, 1.3), &Mat3::identity(), &p, &mut rng);
         assert_eq!(r.confidence_pct, 0);
     }

@@ -258,8 +258,8 @@ pub fn builtin_toml(name: &str) -> Option<&'static str> {
 impl WorldSpec {
     /// Parses and validates TOML text; `file` names the source in errors.
     pub fn from_toml(text: &str, file: &str) -> Result<Self, WorldError> {
-        let spec: WorldSpec = toml::from_str(text)
-            .map_err(|e| WorldError::Parse { file: file.to_string(), message: e.to_string() })?;
+        let spec: WorldSpec =
+            toml::from_str(text).map_err(|e| WorldError::Parse { file: file.to_string(), message: e.to_string() })?;
         spec.validate(file)?;
         Ok(spec)
     }
@@ -280,9 +280,8 @@ impl WorldSpec {
 
     /// Physical checks that serde cannot express.
     pub fn validate(&self, file: &str) -> Result<(), WorldError> {
-        let bad = |key: &str, why: String| {
-            Err(WorldError::Invalid { file: file.to_string(), key: key.to_string(), why })
-        };
+        let bad =
+            |key: &str, why: String| Err(WorldError::Invalid { file: file.to_string(), key: key.to_string(), why });
         let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
         if self.name.trim().is_empty() {
             return bad("name", "must not be empty".into());
@@ -331,7 +330,10 @@ impl WorldSpec {
                 let cols = depths_m[0].len();
                 for (i, row) in depths_m.iter().enumerate() {
                     if row.len() != cols {
-                        return bad(&format!("floor.depths_m[{i}]"), format!("has {} values, row 0 has {cols}", row.len()));
+                        return bad(
+                            &format!("floor.depths_m[{i}]"),
+                            format!("has {} values, row 0 has {cols}", row.len()),
+                        );
                     }
                     if !finite(row) || row.iter().any(|d| *d <= 0.0) {
                         return bad(&format!("floor.depths_m[{i}]"), "depths must be > 0 and finite".into());
@@ -396,7 +398,10 @@ impl WorldSpec {
         }
         let fd = floor.depth_m(s[0], s[1]);
         if !(m.target_depth_m > 0.0 && m.target_depth_m < fd) {
-            return bad("mission.target_depth_m", format!("must be between the surface and the floor ({fd:.2} m at the start), got {}", m.target_depth_m));
+            return bad(
+                "mission.target_depth_m",
+                format!("must be between the surface and the floor ({fd:.2} m at the start), got {}", m.target_depth_m),
+            );
         }
         Ok(())
     }
@@ -523,15 +528,45 @@ impl Walls {
                 WallSpec::Box { min_m, max_m, color_rgb } => {
                     let (n0, e0, n1, e1) = (min_m[0], min_m[1], max_m[0], max_m[1]);
                     let c = *color_rgb;
-                    planes.push(WallPlane { a: [n0, e0], b: [n1, e0], normal: [0.0, 1.0], one_sided: true, color_rgb: c });
-                    planes.push(WallPlane { a: [n0, e1], b: [n1, e1], normal: [0.0, -1.0], one_sided: true, color_rgb: c });
-                    planes.push(WallPlane { a: [n0, e0], b: [n0, e1], normal: [1.0, 0.0], one_sided: true, color_rgb: c });
-                    planes.push(WallPlane { a: [n1, e0], b: [n1, e1], normal: [-1.0, 0.0], one_sided: true, color_rgb: c });
+                    planes.push(WallPlane {
+                        a: [n0, e0],
+                        b: [n1, e0],
+                        normal: [0.0, 1.0],
+                        one_sided: true,
+                        color_rgb: c,
+                    });
+                    planes.push(WallPlane {
+                        a: [n0, e1],
+                        b: [n1, e1],
+                        normal: [0.0, -1.0],
+                        one_sided: true,
+                        color_rgb: c,
+                    });
+                    planes.push(WallPlane {
+                        a: [n0, e0],
+                        b: [n0, e1],
+                        normal: [1.0, 0.0],
+                        one_sided: true,
+                        color_rgb: c,
+                    });
+                    planes.push(WallPlane {
+                        a: [n1, e0],
+                        b: [n1, e1],
+                        normal: [-1.0, 0.0],
+                        one_sided: true,
+                        color_rgb: c,
+                    });
                 }
                 WallSpec::Segment { from_m, to_m, color_rgb } => {
                     let (dn, de) = (to_m[0] - from_m[0], to_m[1] - from_m[1]);
                     let l = dn.hypot(de);
-                    planes.push(WallPlane { a: *from_m, b: *to_m, normal: [-de / l, dn / l], one_sided: false, color_rgb: *color_rgb });
+                    planes.push(WallPlane {
+                        a: *from_m,
+                        b: *to_m,
+                        normal: [-de / l, dn / l],
+                        one_sided: false,
+                        color_rgb: *color_rgb,
+                    });
                 }
             }
         }
@@ -565,7 +600,7 @@ impl Walls {
                     let s = if signed >= 0.0 { 1.0 } else { -1.0 };
                     [w.normal[0] * s, w.normal[1] * s]
                 };
-                if best.map_or(true, |(_, p)| pen > p) {
+                if best.is_none_or(|(_, p)| pen > p) {
                     best = Some((dir, pen));
                 }
             }

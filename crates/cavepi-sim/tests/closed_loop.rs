@@ -58,7 +58,12 @@ fn latency_worsens_tracking() {
     let a = fly("tank-rectangle", &base, 2).summary;
     let b = fly("tank-rectangle", &slow, 2).summary;
     eprintln!("latency 0.275 s: {:.1} cm, 1.5 s: {:.1} cm", a.tracking_error_cm.mean, b.tracking_error_cm.mean);
-    assert!(b.tracking_error_cm.mean > a.tracking_error_cm.mean, "{} vs {}", b.tracking_error_cm.mean, a.tracking_error_cm.mean);
+    assert!(
+        b.tracking_error_cm.mean > a.tracking_error_cm.mean,
+        "{} vs {}",
+        b.tracking_error_cm.mean,
+        a.tracking_error_cm.mean
+    );
 }
 
 fn follows(world: &str) {

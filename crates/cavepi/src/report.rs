@@ -56,7 +56,16 @@ fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool) -> Result<
         writeln!(
             csv,
             "{:.3},{:.4},{:.4},{:.4},{:.4},{:.2},{:.2},{:?},{:?},{:.3}",
-            x.t_s, x.cam_n_m, x.cam_e_m, x.depth_m, x.depth_target_m, x.tracking_error_cm, x.yaw_deg, x.phase, x.tracking, x.progress_m
+            x.t_s,
+            x.cam_n_m,
+            x.cam_e_m,
+            x.depth_m,
+            x.depth_target_m,
+            x.tracking_error_cm,
+            x.yaw_deg,
+            x.phase,
+            x.tracking,
+            x.progress_m
         )?;
     }
     csv.flush()?;
@@ -95,7 +104,14 @@ fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool) -> Result<
     let start = path.first().copied().unwrap_or((0.0, 0.0));
     top_view(
         &out.join("trajectory.png"),
-        &TopView { title: &format!("{}: top view", s.world), line: &line, walls: &walls, path: &path, start, lost: &o.lost_at },
+        &TopView {
+            title: &format!("{}: top view", s.world),
+            line: &line,
+            walls: &walls,
+            path: &path,
+            start,
+            lost: &o.lost_at,
+        },
     )?;
     Ok(())
 }
@@ -112,11 +128,26 @@ fn print_table(s: &Summary) {
     println!("  {:<28} {}", "world", s.world);
     println!("  {:<28} {}", "planner", s.planner);
     println!("  {:<28} {}", "seed", s.seed);
-    println!("  {:<28} {:.1} s sim, {:.1} s wall ({:.1}x real time)", "time", s.sim_time_s, s.wall_time_s, s.sim_time_s / s.wall_time_s.max(1e-9));
+    println!(
+        "  {:<28} {:.1} s sim, {:.1} s wall ({:.1}x real time)",
+        "time",
+        s.sim_time_s,
+        s.wall_time_s,
+        s.sim_time_s / s.wall_time_s.max(1e-9)
+    );
     println!("  {:<28} {}", "follow phase from", s.follow_start_s.map_or("never".into(), |x| format!("{x:.1} s")));
-    println!("  {:<28} mean {:.1}  sd {:.1}  p95 {:.1}  max {:.1}  (n {})", "tracking error [cm]", t.mean, t.std, t.p95, t.max, t.n);
+    println!(
+        "  {:<28} mean {:.1}  sd {:.1}  p95 {:.1}  max {:.1}  (n {})",
+        "tracking error [cm]", t.mean, t.std, t.p95, t.max, t.n
+    );
     println!("  {:<28} mean {:.1}  sd {:.1}  max {:.1}", "depth error [cm]", d.mean, d.std, d.max);
-    println!("  {:<28} {:.2} of {:.2} m ({})", "progress along line", s.progress_m, s.line_length_m, if s.line_closed { "loop" } else { "open line" });
+    println!(
+        "  {:<28} {:.2} of {:.2} m ({})",
+        "progress along line",
+        s.progress_m,
+        s.line_length_m,
+        if s.line_closed { "loop" } else { "open line" }
+    );
     println!("  {:<28} {}  [{laps}] s", "laps", s.laps);
     println!("  {:<28} {} events, {:.1} s", "line lost", s.line_lost_events, s.line_lost_time_s);
     println!("  {:<28} {}", "collisions", s.collisions);

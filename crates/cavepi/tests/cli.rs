@@ -45,12 +45,22 @@ duration_s = 12.0
     )
     .unwrap();
     let out = dir.join("run");
-    let st = cavepi().args(["sim", "--quiet", "--no-plots", "--world"]).arg(&world).arg("--out").arg(&out).output().unwrap();
+    let st =
+        cavepi().args(["sim", "--quiet", "--no-plots", "--world"]).arg(&world).arg("--out").arg(&out).output().unwrap();
     assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["world"], "someones-pool");
     assert!(summary["sim_time_s"].as_f64().unwrap() > 11.9);
-    for key in ["tracking_error_cm", "depth_error_cm", "line_lost_events", "progress_m", "laps", "lap_time_s", "collisions", "config"] {
+    for key in [
+        "tracking_error_cm",
+        "depth_error_cm",
+        "line_lost_events",
+        "progress_m",
+        "laps",
+        "lap_time_s",
+        "collisions",
+        "config",
+    ] {
         assert!(summary.get(key).is_some(), "summary.json lacks {key}");
     }
     std::fs::remove_dir_all(&dir).ok();
