@@ -236,7 +236,7 @@ mod tests {
 
     /// Centre of mass straight below the centre of buoyancy: level is an equilibrium.
     fn level_trim() -> VehicleParams {
-        VehicleParams { r_g_frd_m: [0.0, 0.0, 0.00455], ..Default::default() }
+        VehicleParams { r_g_frd_m: [0.0, 0.0, 0.00455], r_b_frd_m: [0.0; 3], ..Default::default() }
     }
 
     fn neutral(mut p: VehicleParams) -> VehicleParams {

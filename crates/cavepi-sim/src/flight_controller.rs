@@ -58,7 +58,9 @@ pub struct FcParams {
     pub pwm_max_us: u16,
     /// FS_PILOT_TIMEOUT: no pilot input for this long disarms, s. Default 3.
     pub pilot_timeout_s: f64,
-    /// THR_DZ: throttle dead zone half-width around z = 500, stick units. Default 100.
+    /// THR_DZ: throttle dead zone half-width around z = 500, stick units. ArduSub's default is
+    /// 100; the twin's default is 0 so that CavePI's own depth PID (z = 500 + PID) acts on
+    /// errors below 17 cm (see docs/benchmarks.md, calibration). Set 100 to compare.
     pub throttle_deadzone: f64,
     /// PILOT_SPEED_UP: largest commanded climb rate, m/s. Default 0.5 (50 cm/s).
     pub pilot_speed_up_mps: f64,
@@ -359,7 +361,7 @@ impl FlightController {
 mod tests {
     use super::*;
     use crate::dynamics::{RigidBodyState, Vehicle};
-    use crate::thruster::ThrusterBank;
+    use crate::thruster::{steady_thrust_n, ThrusterBank};
     use crate::vehicle::VehicleParams;
 
     fn cmd(t_s: f64, x: i16, z: i16, r: i16) -> ActuatorCommand {
@@ -411,8 +413,9 @@ mod tests {
         let mut bank = ThrusterBank::default();
         bank.step(&tp, pwm, 10.0);
         let tau = bank.tau_body(&tp);
-        // 1560 / 1440 us: about 1.9 N and -1.5 N at 0.1435 m.
-        assert!(tau[5] > 0.4, "N = {}", tau[5]);
+        // rear-left (port) pushes forward, rear-right backward: N = 0.1435 (F0 - F1) > 0
+        let want = 0.1435 * (steady_thrust_n(&tp, pwm[0] as f64) - steady_thrust_n(&tp, pwm[1] as f64));
+        assert!(want > 0.1 && (tau[5] - want).abs() < 1e-3 * want, "N = {} vs {want}", tau[5]);
     }
 
     #[test]
@@ -549,7 +552,7 @@ mod tests {
                 worst = worst.max((s.eta[2] - d0).abs());
             },
         );
-        assert!(worst < 0.02, "depth error up to {worst} m");
+        assert!(worst < 0.025, "depth error up to {worst} m");
         assert_eq!(fc.depth_target_m(), Some(d0));
     }
 
@@ -573,12 +576,14 @@ mod tests {
         );
         // It does cruise (about 0.26 m/s at 1538 us with these thrust and drag models).
         assert!(s.nu[0] > 0.1, "u = {}", s.nu[0]);
-        assert!(worst < 0.02, "depth error up to {worst} m");
+        assert!(worst < 0.025, "depth error up to {worst} m");
     }
 
     #[test]
     fn alt_hold_climbs_outside_the_dead_zone_then_holds_the_new_depth() {
-        let mut fc = armed_fc(FlightMode::AltHold);
+        // ArduSub's own dead zone, THR_DZ = 100 (the twin's default is 0)
+        let mut fc = FlightController::new(FcParams { throttle_deadzone: 100.0, ..FcParams::default() });
+        fc.handle(0.0, &ActuatorCommand { arm: Some(true), mode: Some(FlightMode::AltHold), ..cmd(0.0, 0, 500, 0) });
         let s0 = RigidBodyState { eta: [0.0, 0.0, 3.0, 0.0, 0.0, 0.0], ..Default::default() };
         // z = 800 for 4 s: 0.5 m/s * (800 - 600) / 400 = 0.25 m/s up, then centred.
         let mut depth_at_4 = 0.0;

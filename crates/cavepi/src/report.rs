@@ -86,7 +86,7 @@ fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool) -> Result<
     let target: Vec<(f64, f64)> = o.samples.iter().map(|x| (x.t_s, x.depth_target_m)).collect();
     time_series(
         &out.join("depth.png"),
-        &format!("{}: depth (down is up the axis)", s.world),
+        &format!("{}: depth vs target (deeper is higher on the plot)", s.world),
         "time [s]",
         "depth [m]",
         &[
