@@ -229,16 +229,40 @@ pub fn first_hit(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
     best
 }
 
-/// Renders one frame of `cam` at `pose`. `rng` adds pixel noise when given.
-pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, rng: Option<&mut Rng>) -> Render {
+/// A rope capsule's image-space bounding box and its end points (NED).
+struct RopeBox {
+    a: Vec3,
+    b: Vec3,
+    u0: usize,
+    u1: usize,
+    v0: usize,
+    v1: usize,
+}
+
+/// A table of standard normal samples: pixel noise draws an index per sample from the
+/// frame's seeded generator instead of running Box-Muller (a log and a square root) 900,000
+/// times a frame. 65,536 entries are far more than the eye or a detector can tell apart.
+fn normal_table() -> &'static [f64] {
+    static TABLE: std::sync::OnceLock<Vec<f64>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut g = Rng::new(0x6e6f_6973_65, 0);
+        (0..1 << 16).map(|_| g.normal()).collect()
+    })
+}
+
+/// Renders one frame of `cam` at `pose`. With `noise_seed` the image gets Gaussian pixel
+/// noise (sd `sh.noise_sd`) from a generator seeded per row by `(noise_seed, row)`, so the
+/// frame is the same whatever the number of threads rendering it.
+pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noise_seed: Option<u64>) -> Render {
+    use rayon::prelude::*;
     let (w, h) = (cam.width_px as usize, cam.height_px as usize);
     let o = pose.pos_ned_m;
     let r = pose.rot_opt_to_ned;
     let ned_to_opt = r.transpose();
-    // 1. the rope: per-pixel nearest capsule hit inside each capsule's image bounding box
-    let mut rope_t = vec![f64::INFINITY; w * h];
+    // 1. each rope capsule's bounding box in the image (its part in front of the lens)
     let line = &world.caveline;
     let rad = line.radius_m;
+    let mut boxes = Vec::new();
     for i in 0..line.n_segments() {
         let (a, b) = line.segment(i);
         let (a, b) = (Vec3::new(a[0], a[1], a[2]), Vec3::new(b[0], b[1], b[2]));
@@ -262,24 +286,29 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, rng
         let v0 = (va.min(vb) - margin).floor().max(0.0) as usize;
         let u1 = ((ua.max(ub) + margin).ceil().max(0.0) as usize).min(w);
         let v1 = ((va.max(vb) + margin).ceil().max(0.0) as usize).min(h);
-        for v in v0..v1 {
-            for u in u0..u1 {
+        if u0 < u1 && v0 < v1 {
+            boxes.push(RopeBox { a, b, u0, u1, v0, v1 });
+        }
+    }
+    // 2. every row: nearest of rope, floor, walls and surface, then shading and noise
+    let mut image = RgbImage::new(cam.width_px, cam.height_px);
+    let mut mask = GrayImage::new(cam.width_px, cam.height_px);
+    let (floor_rgb, tile_m) = world.floor_look();
+    let table = normal_table();
+    let noise_sd = sh.noise_sd * 255.0;
+    image.data.par_chunks_mut(3 * w).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(|(v, (img_row, mask_row))| {
+        let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
+        let mut rope_t = vec![f64::INFINITY; w];
+        for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
+            for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
                 let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-                if let Some(t) = ray_capsule(&o, &d, &a, &b, rad) {
-                    let k = v * w + u;
-                    if t < rope_t[k] {
-                        rope_t[k] = t;
+                if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
+                    if t < *slot {
+                        *slot = t;
                     }
                 }
             }
         }
-    }
-    // 2. everything else, and shading
-    let mut image = RgbImage::new(cam.width_px, cam.height_px);
-    let mut mask = GrayImage::new(cam.width_px, cam.height_px);
-    let (floor_rgb, tile_m) = world.floor_look();
-    let mut rng = rng;
-    for v in 0..h {
         for u in 0..w {
             let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
             let mut best_t = MAX_RANGE_M;
@@ -303,9 +332,8 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, rng
                     hit = Hit::Surface;
                 }
             }
-            let k = v * w + u;
-            if rope_t[k] <= best_t {
-                best_t = rope_t[k];
+            if rope_t[u] <= best_t {
+                best_t = rope_t[u];
                 let p = o + d * best_t;
                 hit = Hit::Rope([p.x, p.y, p.z]);
             }
@@ -320,8 +348,8 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, rng
                     let lam = -(d.x * n[0] + d.y * n[1] + d.z * n[2]);
                     let mut base = floor_rgb;
                     if tile_m > 0.0 {
-                        let fx = (p.x / tile_m).rem_euclid(1.0);
-                        let fy = (p.y / tile_m).rem_euclid(1.0);
+                        let (qx, qy) = (p.x / tile_m, p.y / tile_m);
+                        let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
                         let grout = 0.006 / tile_m;
                         if fx < grout || fy < grout {
                             base = [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20];
@@ -336,24 +364,22 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, rng
                 }
                 Hit::Surface => shade([200, 220, 230], 1.0, best_t, world, sh),
                 Hit::Rope(q) => {
-                    mask.data[k] = 255;
-                    // the normal of the capsule at the hit point
-                    let qv = Vec3::new(q[0], q[1], q[2]);
-                    let nrm = rope_normal(world, &qv);
-                    let lam = -d.dot(&nrm);
-                    shade(line.color_rgb, lam, best_t, world, sh)
+                    mask_row[u] = 255;
+                    let nrm = rope_normal(world, &Vec3::new(q[0], q[1], q[2]));
+                    shade(line.color_rgb, -d.dot(&nrm), best_t, world, sh)
                 }
             };
-            let px = &mut image.data[3 * k..3 * k + 3];
+            let px = &mut img_row[3 * u..3 * u + 3];
             for c in 0..3 {
-                let noise = match rng.as_deref_mut() {
-                    Some(g) => g.gauss(sh.noise_sd * 255.0),
+                let noise = match rng.as_mut() {
+                    Some(g) => noise_sd * table[(g.next_u64() >> 48) as usize],
                     None => 0.0,
                 };
-                px[c] = (rgb[c] + noise).round().clamp(0.0, 255.0) as u8;
+                // + 0.5 and truncation round the non-negative clamped value
+                px[c] = ((rgb[c] + noise).clamp(0.0, 255.0) + 0.5) as u8;
             }
         }
-    }
+    });
     Render { image, rope_mask: mask }
 }
 

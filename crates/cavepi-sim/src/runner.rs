@@ -340,7 +340,7 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                 pos_ned_m: pos + r_nb * cam_pos_body,
                 rot_opt_to_ned: r_nb * cavepi_core::frames::rot_down_optical_to_body(),
             };
-            let frame = render(world, &cam, &pose, &shading, Some(&mut rng_cam));
+            let frame = render(world, &cam, &pose, &shading, Some(rng_cam.next_u64()));
             let mut mask = cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope);
             cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
             let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);

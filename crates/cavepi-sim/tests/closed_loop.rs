@@ -50,6 +50,17 @@ fn deterministic_for_a_seed() {
     assert_ne!(a, c);
 }
 
+/// The renderer splits frames over threads; the result must not depend on how many.
+#[test]
+fn deterministic_across_thread_counts() {
+    let cfg = RunConfig { duration_s: Some(20.0), ..RunConfig::default() };
+    let on = |n: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
+        pool.install(|| serde_json::to_string(&fly("tank-rectangle", &cfg, 3).summary).unwrap())
+    };
+    assert_eq!(on(1), on(3));
+}
+
 /// The compute latency is what makes corners overshoot: more latency, more error.
 #[test]
 fn latency_worsens_tracking() {
