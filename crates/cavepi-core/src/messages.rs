@@ -167,6 +167,31 @@ pub struct LineObservation {
     /// same order, with area centroids: Algorithm 1's "contours of the segmentation map".
     #[serde(default)]
     pub regions: Vec<ContourSummary>,
+    /// Pixel centres (u, v) of the segmentation mask's line pixels on a grid of every
+    /// [`MASK_SAMPLE_STEP_PX`]-th column and row, over the whole image (no region of
+    /// interest): a light point cloud of the line for ground-plane geometry.
+    #[serde(default)]
+    pub mask_samples_px: Vec<[f32; 2]>,
+}
+
+/// Grid step of [`LineObservation::mask_samples_px`], px.
+pub const MASK_SAMPLE_STEP_PX: u32 = 4;
+
+impl GrayImage {
+    /// Centres of the nonzero pixels on a grid of every `step`-th column and row.
+    pub fn samples(&self, step: u32) -> Vec<[f32; 2]> {
+        let step = step.max(1) as usize;
+        let w = self.width as usize;
+        let mut out = Vec::new();
+        for v in (0..self.height as usize).step_by(step) {
+            for u in (0..w).step_by(step) {
+                if self.data[v * w + u] != 0 {
+                    out.push([u as f32 + 0.5, v as f32 + 0.5]);
+                }
+            }
+        }
+        out
+    }
 }
 
 /// The planner's tracking label (the deployed autopilot's `tracking` signal).

@@ -342,6 +342,7 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
             };
             let frame = render(world, &cam, &pose, &shading, Some(rng_cam.next_u64()));
             let mut mask = cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope);
+            let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
             cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
             let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);
             let regions = cavepi_perception::pipeline::summarise_regions(&mask, &cfg.perception.contours);
@@ -352,6 +353,7 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                 height_px: cam.height_px,
                 contours,
                 regions,
+                mask_samples_px,
             });
             frames += 1;
         }
