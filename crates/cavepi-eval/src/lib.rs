@@ -6,6 +6,7 @@
 //!   plotters and an embedded DejaVu Sans font, so they render the same on any machine.
 #![deny(missing_docs)]
 
+pub mod estimator;
 pub mod images;
 pub mod plots;
 pub mod stats;

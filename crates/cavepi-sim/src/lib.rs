@@ -15,5 +15,6 @@ pub mod render;
 pub mod runner;
 pub mod sensors;
 pub mod thruster;
+pub mod tune;
 pub mod vehicle;
 pub mod world;

@@ -1,6 +1,7 @@
 //! `cavepi`: the command-line program. Thin glue over the library crates.
 
 mod report;
+mod tune;
 
 use anyhow::{bail, Context, Result};
 use cavepi_sim::runner::RunConfig;
@@ -32,8 +33,32 @@ enum Cmd {
     },
     /// Print the default run configuration (every key `--set` accepts) as TOML.
     Config,
+    /// Grid-search controller gains in the twin (default: the paper's ten heading and ten
+    /// depth pairs on tank-rectangle, 3 seeds each) and print tables like the paper's.
+    ///
+    /// Writes tune.json (every mission's result, mergeable) and tune.md into --out.
+    #[command(args_conflicts_with_subcommands = true)]
+    Tune {
+        #[command(subcommand)]
+        cmd: Option<TuneCmd>,
+        #[command(flatten)]
+        args: tune::TuneArgs,
+    },
     /// Render one down- or front-camera frame of a world and its true rope mask as PNG.
     Snapshot(SnapshotArgs),
+}
+
+#[derive(Subcommand)]
+enum TuneCmd {
+    /// Merge the tune.json files of a sharded sweep (`--shard i/n`) into one report.
+    Merge {
+        /// The shards' tune.json files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Output folder for the merged tune.json and tune.md.
+        #[arg(long, default_value = "runs/tune-merged")]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -133,10 +158,12 @@ fn real_main() -> Result<()> {
             Ok(())
         }
         Cmd::Snapshot(a) => snapshot(a),
+        Cmd::Tune { cmd: Some(TuneCmd::Merge { files, out }), .. } => tune::merge(&files, &out),
+        Cmd::Tune { cmd: None, args } => tune::tune(args),
     }
 }
 
-fn load_config(path: Option<&PathBuf>, sets: &[String]) -> Result<RunConfig> {
+pub(crate) fn load_config(path: Option<&PathBuf>, sets: &[String]) -> Result<RunConfig> {
     let base = match path {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
