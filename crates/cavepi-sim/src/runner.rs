@@ -213,6 +213,21 @@ pub struct DepthStats {
     pub n: usize,
 }
 
+/// |estimate - truth| statistics of the paper's estimator, cm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EstimatorAgreement {
+    /// {N} at the start of following (the paper's definition): mean |difference|.
+    pub paper_mean: f64,
+    /// {N} at the start of following: max |difference|.
+    pub paper_max: f64,
+    /// {N} aligned with the current heading: mean |difference|.
+    pub heading_frame_mean: f64,
+    /// {N} aligned with the current heading: max |difference|.
+    pub heading_frame_max: f64,
+    /// Frames compared.
+    pub n: usize,
+}
+
 /// The result of a mission (`summary.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
@@ -226,6 +241,15 @@ pub struct Summary {
     pub wall_time_s: f64,
     /// Ground-truth tracking error over the follow phase, cm (statistics of |error|).
     pub tracking_error_cm: Stats,
+    /// The paper's on-board estimate of the tracking error (facts section 7) at every
+    /// perception frame of the follow phase, cm (statistics of |delta|), with {N} the
+    /// camera frame when following started, as the paper defines it.
+    pub tracking_error_estimated_cm: Stats,
+    /// The same estimator with {N} re-aligned with the current heading (level, yaw now):
+    /// what it measures once the robot has turned a corner.
+    pub tracking_error_estimated_heading_frame_cm: Stats,
+    /// How far the estimates are from the ground truth at the same frames, cm.
+    pub estimator_agreement_cm: EstimatorAgreement,
     /// Depth error over the follow phase, cm (statistics of |depth - target|).
     pub depth_error_cm: DepthStats,
     /// Times the tracking signal became lost during the follow phase.
@@ -294,6 +318,9 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     let mut rng_press = Rng::new(seed, 2);
     let mut rng_sonar = Rng::new(seed, 3);
     let mut rng_cam = Rng::new(seed, 4);
+    let mut rng_est = Rng::new(seed, 5);
+    let mut att_follow_start: Option<Euler> = None;
+    let (mut est_paper, mut est_heading, mut diff_paper, mut diff_heading) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let cam = cfg.sensors.down_camera.pinhole();
     let cam_pos_body = Vec3::from(cfg.sensors.down_camera.pos_body_m);
     let shading = Shading { noise_sd: cfg.sensors.down_camera.noise_sd, ..Shading::default() };
@@ -343,6 +370,39 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
             let frame = render(world, &cam, &pose, &shading, Some(rng_cam.next_u64()));
             let mut mask = cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope);
             let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
+            if autopilot.phase() == Phase::Follow {
+                // the paper's estimator, as the robot would compute it on board
+                let imu_now = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_est).attitude;
+                let n0 = *att_follow_start.get_or_insert(imu_now);
+                let good_sonar = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
+                let points: Vec<[f64; 2]> = cavepi_perception::contours::find_external_contours(&mask)
+                    .iter()
+                    .flat_map(|c| c.points.iter().map(|p| [p[0] as f64 + 0.5, p[1] as f64 + 0.5]))
+                    .collect();
+                if let (Some(px), Some(sn)) = (cavepi_eval::estimator::closest_point_to_centre(&points, &cam), good_sonar) {
+                    let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
+                    let inp = |initial: Euler| cavepi_eval::estimator::EstimatorInput {
+                        pixel_px: px,
+                        camera: cam,
+                        attitude_initial: initial,
+                        attitude_now: imu_now,
+                        sonar_range_m: sn.distance_mm as f64 / 1000.0,
+                        t_cs_m: [t_cs.x, t_cs.y, t_cs.z],
+                    };
+                    let c = pos + r_nb * cam_pos_body;
+                    let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
+                    let level_now = Euler::new(0.0, 0.0, imu_now.yaw_rad);
+                    if let (Some(a), Some(b)) = (
+                        cavepi_eval::estimator::paper_tracking_error_m(&inp(n0)),
+                        cavepi_eval::estimator::paper_tracking_error_m(&inp(level_now)),
+                    ) {
+                        est_paper.push(a.abs() * 100.0);
+                        est_heading.push(b.abs() * 100.0);
+                        diff_paper.push((a.abs() * 100.0 - truth_cm).abs());
+                        diff_heading.push((b.abs() * 100.0 - truth_cm).abs());
+                    }
+                }
+            }
             cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
             let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);
             let regions = cavepi_perception::pipeline::summarise_regions(&mask, &cfg.perception.contours);
@@ -499,6 +559,12 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
         sim_time_s,
         wall_time_s: 0.0,
         tracking_error_cm: Stats::of(&track_abs),
+        tracking_error_estimated_cm: Stats::of(&est_paper),
+        tracking_error_estimated_heading_frame_cm: Stats::of(&est_heading),
+        estimator_agreement_cm: {
+            let (p, h) = (Stats::of(&diff_paper), Stats::of(&diff_heading));
+            EstimatorAgreement { paper_mean: p.mean, paper_max: p.max, heading_frame_mean: h.mean, heading_frame_max: h.max, n: p.n }
+        },
         depth_error_cm: DepthStats { mean: d.mean, std: d.std, max: d.max, n: d.n },
         line_lost_events: lost_events,
         line_lost_time_s: lost_time,

@@ -35,6 +35,11 @@ fn tank_rectangle_lap() {
     assert!(s.tracking_error_cm.mean < 15.0 && s.tracking_error_cm.max < 40.0, "{}", report(&o));
     assert!(s.depth_error_cm.mean < 3.0, "{}", report(&o));
     assert_eq!(s.line_lost_events, 0);
+    // the paper's on-board estimator, re-aligned with the heading, agrees with the truth
+    let a = &s.estimator_agreement_cm;
+    assert!(a.n > 300 && a.heading_frame_mean < 2.5, "{a:?}");
+    // with {N} fixed at the start it cannot be right after the corners
+    assert!(a.paper_mean > a.heading_frame_mean, "{a:?}");
 }
 
 /// Same world, seed and config: the same summary, bit for bit (the runner leaves
