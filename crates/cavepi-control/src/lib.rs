@@ -17,6 +17,7 @@
 #![deny(missing_docs)]
 
 pub mod autopilot;
+pub mod follower;
 pub mod pid;
 pub mod planner;
 

@@ -244,7 +244,15 @@ mod tests {
     }
 
     fn obs(contours: Vec<ContourSummary>) -> LineObservation {
-        LineObservation { t_capture_s: 1.0, t_s: 1.2, width_px: W, height_px: H, regions: contours.clone(), contours, mask_samples_px: Vec::new() }
+        LineObservation {
+            t_capture_s: 1.0,
+            t_s: 1.2,
+            width_px: W,
+            height_px: H,
+            regions: contours.clone(),
+            contours,
+            mask_samples_px: Vec::new(),
+        }
     }
 
     fn seg(x1: f64, y1: f64, x2: f64, y2: f64) -> Segment {

@@ -143,7 +143,7 @@ fn parts(inp: &EstimatorInput) -> Option<Parts> {
 
 fn delta_from(abc: &Vec3, lambda: f64) -> Option<f64> {
     // lambda is the point's depth in {C}; a non-positive one puts the point behind the lens.
-    if !(lambda > 0.0) {
+    if lambda.is_nan() || lambda <= 0.0 {
         return None;
     }
     let n_p = abc * lambda;
@@ -190,7 +190,7 @@ pub fn closest_point_to_centre(points_px: &[[f64; 2]], camera: &Pinhole) -> Opti
         if !d2.is_finite() {
             continue;
         }
-        if best.map_or(true, |(_, b)| d2 < b) {
+        if best.is_none_or(|(_, b)| d2 < b) {
             best = Some((*p, d2));
         }
     }

@@ -245,7 +245,7 @@ struct RopeBox {
 fn normal_table() -> &'static [f64] {
     static TABLE: std::sync::OnceLock<Vec<f64>> = std::sync::OnceLock::new();
     TABLE.get_or_init(|| {
-        let mut g = Rng::new(0x6e6f_6973_65, 0);
+        let mut g = Rng::new(0x006e_6f69_7365, 0);
         (0..1 << 16).map(|_| g.normal()).collect()
     })
 }
@@ -296,90 +296,92 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
     let (floor_rgb, tile_m) = world.floor_look();
     let table = normal_table();
     let noise_sd = sh.noise_sd * 255.0;
-    image.data.par_chunks_mut(3 * w).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(|(v, (img_row, mask_row))| {
-        let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
-        let mut rope_t = vec![f64::INFINITY; w];
-        for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
-            for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
-                let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-                if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
-                    if t < *slot {
-                        *slot = t;
-                    }
-                }
-            }
-        }
-        for u in 0..w {
-            let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-            let mut best_t = MAX_RANGE_M;
-            let mut hit = Hit::None;
-            if let Some(t) = ray_floor(world, &o, &d) {
-                if t < best_t {
-                    best_t = t;
-                    hit = Hit::Floor;
-                }
-            }
-            if let Some((t, i)) = ray_walls(world, &o, &d) {
-                if t < best_t {
-                    best_t = t;
-                    hit = Hit::Wall(i);
-                }
-            }
-            if d.z < -1e-12 {
-                let t = -o.z / d.z;
-                if t > 0.0 && t < best_t {
-                    best_t = t;
-                    hit = Hit::Surface;
-                }
-            }
-            if rope_t[u] <= best_t {
-                best_t = rope_t[u];
-                let p = o + d * best_t;
-                hit = Hit::Rope([p.x, p.y, p.z]);
-            }
-            let p = o + d * best_t;
-            let rgb = match hit {
-                Hit::None => {
-                    let c = world.spec.water.color_rgb;
-                    [c[0] as f64, c[1] as f64, c[2] as f64]
-                }
-                Hit::Floor => {
-                    let n = world.floor.normal_ned(p.x, p.y);
-                    let lam = -(d.x * n[0] + d.y * n[1] + d.z * n[2]);
-                    let mut base = floor_rgb;
-                    if tile_m > 0.0 {
-                        let (qx, qy) = (p.x / tile_m, p.y / tile_m);
-                        let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
-                        let grout = 0.006 / tile_m;
-                        if fx < grout || fy < grout {
-                            base = [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20];
+    image.data.par_chunks_mut(3 * w).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(
+        |(v, (img_row, mask_row))| {
+            let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
+            let mut rope_t = vec![f64::INFINITY; w];
+            for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
+                for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
+                    let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
+                    if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
+                        if t < *slot {
+                            *slot = t;
                         }
                     }
-                    shade(base, lam, best_t, world, sh)
                 }
-                Hit::Wall(i) => {
-                    let wp = &world.walls.planes[i];
-                    let lam = (d.x * wp.normal[0] + d.y * wp.normal[1]).abs();
-                    shade(wp.color_rgb, lam, best_t, world, sh)
-                }
-                Hit::Surface => shade([200, 220, 230], 1.0, best_t, world, sh),
-                Hit::Rope(q) => {
-                    mask_row[u] = 255;
-                    let nrm = rope_normal(world, &Vec3::new(q[0], q[1], q[2]));
-                    shade(line.color_rgb, -d.dot(&nrm), best_t, world, sh)
-                }
-            };
-            let px = &mut img_row[3 * u..3 * u + 3];
-            for c in 0..3 {
-                let noise = match rng.as_mut() {
-                    Some(g) => noise_sd * table[(g.next_u64() >> 48) as usize],
-                    None => 0.0,
-                };
-                // + 0.5 and truncation round the non-negative clamped value
-                px[c] = ((rgb[c] + noise).clamp(0.0, 255.0) + 0.5) as u8;
             }
-        }
-    });
+            for u in 0..w {
+                let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
+                let mut best_t = MAX_RANGE_M;
+                let mut hit = Hit::None;
+                if let Some(t) = ray_floor(world, &o, &d) {
+                    if t < best_t {
+                        best_t = t;
+                        hit = Hit::Floor;
+                    }
+                }
+                if let Some((t, i)) = ray_walls(world, &o, &d) {
+                    if t < best_t {
+                        best_t = t;
+                        hit = Hit::Wall(i);
+                    }
+                }
+                if d.z < -1e-12 {
+                    let t = -o.z / d.z;
+                    if t > 0.0 && t < best_t {
+                        best_t = t;
+                        hit = Hit::Surface;
+                    }
+                }
+                if rope_t[u] <= best_t {
+                    best_t = rope_t[u];
+                    let p = o + d * best_t;
+                    hit = Hit::Rope([p.x, p.y, p.z]);
+                }
+                let p = o + d * best_t;
+                let rgb = match hit {
+                    Hit::None => {
+                        let c = world.spec.water.color_rgb;
+                        [c[0] as f64, c[1] as f64, c[2] as f64]
+                    }
+                    Hit::Floor => {
+                        let n = world.floor.normal_ned(p.x, p.y);
+                        let lam = -(d.x * n[0] + d.y * n[1] + d.z * n[2]);
+                        let mut base = floor_rgb;
+                        if tile_m > 0.0 {
+                            let (qx, qy) = (p.x / tile_m, p.y / tile_m);
+                            let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
+                            let grout = 0.006 / tile_m;
+                            if fx < grout || fy < grout {
+                                base = [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20];
+                            }
+                        }
+                        shade(base, lam, best_t, world, sh)
+                    }
+                    Hit::Wall(i) => {
+                        let wp = &world.walls.planes[i];
+                        let lam = (d.x * wp.normal[0] + d.y * wp.normal[1]).abs();
+                        shade(wp.color_rgb, lam, best_t, world, sh)
+                    }
+                    Hit::Surface => shade([200, 220, 230], 1.0, best_t, world, sh),
+                    Hit::Rope(q) => {
+                        mask_row[u] = 255;
+                        let nrm = rope_normal(world, &Vec3::new(q[0], q[1], q[2]));
+                        shade(line.color_rgb, -d.dot(&nrm), best_t, world, sh)
+                    }
+                };
+                let px = &mut img_row[3 * u..3 * u + 3];
+                for c in 0..3 {
+                    let noise = match rng.as_mut() {
+                        Some(g) => noise_sd * table[(g.next_u64() >> 48) as usize],
+                        None => 0.0,
+                    };
+                    // + 0.5 and truncation round the non-negative clamped value
+                    px[c] = ((rgb[c] + noise).clamp(0.0, 255.0) + 0.5) as u8;
+                }
+            }
+        },
+    );
     Render { image, rope_mask: mask }
 }
 

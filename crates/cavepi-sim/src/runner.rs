@@ -320,7 +320,8 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     let mut rng_cam = Rng::new(seed, 4);
     let mut rng_est = Rng::new(seed, 5);
     let mut att_follow_start: Option<Euler> = None;
-    let (mut est_paper, mut est_heading, mut diff_paper, mut diff_heading) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut est_paper, mut est_heading, mut diff_paper, mut diff_heading) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let cam = cfg.sensors.down_camera.pinhole();
     let cam_pos_body = Vec3::from(cfg.sensors.down_camera.pos_body_m);
     let shading = Shading { noise_sd: cfg.sensors.down_camera.noise_sd, ..Shading::default() };
@@ -371,7 +372,8 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
             let mut mask = cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope);
             let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
             if autopilot.phase() == Phase::Follow {
-                // the paper's estimator, as the robot would compute it on board
+                // the paper's estimator, as the robot would compute it on board, with the
+                // IMU's attitude at capture
                 let imu_now = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_est).attitude;
                 let n0 = *att_follow_start.get_or_insert(imu_now);
                 let good_sonar = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
@@ -379,7 +381,9 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                     .iter()
                     .flat_map(|c| c.points.iter().map(|p| [p[0] as f64 + 0.5, p[1] as f64 + 0.5]))
                     .collect();
-                if let (Some(px), Some(sn)) = (cavepi_eval::estimator::closest_point_to_centre(&points, &cam), good_sonar) {
+                if let (Some(px), Some(sn)) =
+                    (cavepi_eval::estimator::closest_point_to_centre(&points, &cam), good_sonar)
+                {
                     let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
                     let inp = |initial: Euler| cavepi_eval::estimator::EstimatorInput {
                         pixel_px: px,
@@ -563,7 +567,13 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
         tracking_error_estimated_heading_frame_cm: Stats::of(&est_heading),
         estimator_agreement_cm: {
             let (p, h) = (Stats::of(&diff_paper), Stats::of(&diff_heading));
-            EstimatorAgreement { paper_mean: p.mean, paper_max: p.max, heading_frame_mean: h.mean, heading_frame_max: h.max, n: p.n }
+            EstimatorAgreement {
+                paper_mean: p.mean,
+                paper_max: p.max,
+                heading_frame_mean: h.mean,
+                heading_frame_max: h.max,
+                n: p.n,
+            }
         },
         depth_error_cm: DepthStats { mean: d.mean, std: d.std, max: d.max, n: d.n },
         line_lost_events: lost_events,

@@ -235,7 +235,11 @@ fn metric_of(s: &Summary, path: &str) -> f64 {
 
 /// Runs the sweep's jobs (all, or one shard's), in parallel on rayon's pool; `done` is
 /// called after each mission.
-pub fn run_sweep(spec: &TuneSpec, shard: Option<(usize, usize)>, done: &(dyn Fn() + Sync)) -> Result<TuneReport, TuneError> {
+pub fn run_sweep(
+    spec: &TuneSpec,
+    shard: Option<(usize, usize)>,
+    done: &(dyn Fn() + Sync),
+) -> Result<TuneReport, TuneError> {
     use rayon::prelude::*;
     let world = World::load(&spec.world)?;
     spec.base.validate()?;
@@ -275,14 +279,21 @@ pub fn merge(parts: &[TuneReport]) -> Result<TuneReport, TuneError> {
             match jobs.get_mut(j.job) {
                 Some(slot @ None) => *slot = Some(j.clone()),
                 Some(Some(prev)) if prev == j => {}
-                Some(Some(_)) => return Err(TuneError::Merge(format!("job {} appears twice with different results", j.job))),
+                Some(Some(_)) => {
+                    return Err(TuneError::Merge(format!("job {} appears twice with different results", j.job)))
+                }
                 None => return Err(TuneError::Merge(format!("job {} is outside the sweep", j.job))),
             }
         }
     }
     let missing: Vec<usize> = jobs.iter().enumerate().filter(|(_, j)| j.is_none()).map(|(i, _)| i).collect();
     if !missing.is_empty() {
-        return Err(TuneError::Merge(format!("{} of {} jobs missing (first: {:?})", missing.len(), jobs.len(), &missing[..missing.len().min(5)])));
+        return Err(TuneError::Merge(format!(
+            "{} of {} jobs missing (first: {:?})",
+            missing.len(),
+            jobs.len(),
+            &missing[..missing.len().min(5)]
+        )));
     }
     Ok(TuneReport { spec: first.spec.clone(), shard: None, jobs: jobs.into_iter().map(Option::unwrap).collect() })
 }
@@ -377,22 +388,34 @@ pub fn markdown(report: &TuneReport) -> String {
         report.spec.base.duration_s.map_or("world's".to_string(), |d| format!("{d}")),
         report.spec.metric
     );
-    for (kind, title, err) in [(Loop::Heading, "Heading gains", "tracking error"), (Loop::Depth, "Depth gains", "depth error")] {
+    for (kind, title, err) in
+        [(Loop::Heading, "Heading gains", "tracking error"), (Loop::Depth, "Depth gains", "depth error")]
+    {
         let rs: Vec<&Row> = rows.iter().filter(|r| r.pair.loop_kind == kind).collect();
         if rs.is_empty() {
             continue;
         }
         out += &format!("\n## {title} ({err})\n\n| Kp | Kd | twin mean | twin sd | seed spread | {} | paper mean | paper sd |\n|---|---|---|---|---|---|---|---|\n", report.spec.metric);
         for r in &rs {
-            let (pm, ps) = r.pair.paper_cm.map_or(("-".into(), "-".into()), |p| (format!("{:.2}", p[0]), format!("{:.2}", p[1])));
-            out += &format!("| {} | {} | {:.2} | {:.2} | {:.2} | {:.3} | {pm} | {ps} |\n", r.pair.kp, r.pair.kd, r.mean_cm, r.sd_cm, r.seed_sd_cm, r.metric);
+            let (pm, ps) =
+                r.pair.paper_cm.map_or(("-".into(), "-".into()), |p| (format!("{:.2}", p[0]), format!("{:.2}", p[1])));
+            out += &format!(
+                "| {} | {} | {:.2} | {:.2} | {:.2} | {:.3} | {pm} | {ps} |\n",
+                r.pair.kp, r.pair.kd, r.mean_cm, r.sd_cm, r.seed_sd_cm, r.metric
+            );
         }
         let with_paper: Vec<&&Row> = rs.iter().filter(|r| r.pair.paper_cm.is_some()).collect();
         let twin: Vec<f64> = with_paper.iter().map(|r| r.mean_cm).collect();
         let paper: Vec<f64> = with_paper.iter().map(|r| r.pair.paper_cm.unwrap()[0]).collect();
         match spearman(&twin, &paper) {
-            Some(rho) => out += &format!("\nSpearman rank correlation of the twin's mean with the paper's, over {} pairs: **{rho:.2}**\n", twin.len()),
-            None => out += "\nRank correlation with the paper: not defined (fewer than 3 of the paper's pairs, or no spread).\n",
+            Some(rho) => {
+                out += &format!(
+                    "\nSpearman rank correlation of the twin's mean with the paper's, over {} pairs: **{rho:.2}**\n",
+                    twin.len()
+                )
+            }
+            None => out +=
+                "\nRank correlation with the paper: not defined (fewer than 3 of the paper's pairs, or no spread).\n",
         }
     }
     out

@@ -215,7 +215,13 @@ fn snapshot(a: SnapshotArgs) -> Result<()> {
         rot_opt_to_ned: r_nb * rot,
     };
     let shading = cavepi_sim::render::Shading { noise_sd: cam.noise_sd, ..Default::default() };
-    let frame = cavepi_sim::render::render(&world, &cam.pinhole(), &pose, &shading, Some(cavepi_core::rng::Rng::new(a.seed, 4).next_u64()));
+    let frame = cavepi_sim::render::render(
+        &world,
+        &cam.pinhole(),
+        &pose,
+        &shading,
+        Some(cavepi_core::rng::Rng::new(a.seed, 4).next_u64()),
+    );
     cavepi_eval::images::save_rgb(&a.out, &frame.image)?;
     let stem = a.out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "snapshot".into());
     let mask_path = a.out.with_file_name(format!("{stem}-mask.png"));

@@ -140,6 +140,12 @@ fn print_table(s: &Summary) {
         "  {:<28} mean {:.1}  sd {:.1}  p95 {:.1}  max {:.1}  (n {})",
         "tracking error [cm]", t.mean, t.std, t.p95, t.max, t.n
     );
+    let e = &s.tracking_error_estimated_heading_frame_cm;
+    let a = &s.estimator_agreement_cm;
+    println!(
+        "  {:<28} mean {:.1}  (|est - truth| mean {:.1}, max {:.1}; n {})",
+        "paper estimator [cm]", e.mean, a.heading_frame_mean, a.heading_frame_max, a.n
+    );
     println!("  {:<28} mean {:.1}  sd {:.1}  max {:.1}", "depth error [cm]", d.mean, d.std, d.max);
     println!(
         "  {:<28} {:.2} of {:.2} m ({})",

@@ -1,7 +1,9 @@
 //! `cavepi tune`: gain sweeps with a progress bar, and merging sharded sweeps.
 
 use anyhow::{bail, Context, Result};
-use cavepi_sim::tune::{markdown, merge as merge_reports, parse_grid, parse_shard, run_sweep, Loop, TuneReport, TuneSpec};
+use cavepi_sim::tune::{
+    markdown, merge as merge_reports, parse_grid, parse_shard, run_sweep, Loop, TuneReport, TuneSpec,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
@@ -81,7 +83,7 @@ pub fn tune(a: TuneArgs) -> Result<()> {
     if seeds.is_empty() {
         bail!("--seeds must be at least 1");
     }
-    if !(a.duration > 0.0) {
+    if a.duration.is_nan() || a.duration <= 0.0 {
         bail!("--duration must be > 0 s");
     }
     let mut sets = a.sets.clone();
@@ -103,7 +105,10 @@ pub fn tune(a: TuneArgs) -> Result<()> {
         shard.map_or(String::new(), |(i, n)| format!(" (shard {i}/{n})"))
     );
     let pb = ProgressBar::new(n_jobs as u64);
-    pb.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} missions (eta {eta})").expect("template"));
+    pb.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} missions (eta {eta})")
+            .expect("template"),
+    );
     let pool = rayon::ThreadPoolBuilder::new().num_threads(a.jobs.unwrap_or(0)).build()?;
     let report = pool.install(|| run_sweep(&spec, shard, &|| pb.inc(1)))?;
     pb.finish_and_clear();
