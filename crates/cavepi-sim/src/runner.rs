@@ -293,6 +293,68 @@ pub struct Outcome {
     pub lost_intervals: Vec<(f64, f64)>,
 }
 
+/// The paper's tracking-error estimator at every perception frame of the follow phase,
+/// beside the ground truth.
+#[derive(Default)]
+struct EstimatorLog {
+    /// The IMU attitude when following started: the paper's {N}.
+    n0: Option<Euler>,
+    paper_cm: Vec<f64>,
+    heading_cm: Vec<f64>,
+    paper_diff_cm: Vec<f64>,
+    heading_diff_cm: Vec<f64>,
+}
+
+impl EstimatorLog {
+    /// One frame: the full (un-cropped) mask, the IMU attitude at capture, the latest good
+    /// sonar reading, the camera-to-sonar offset (camera frame, m) and the true error (cm).
+    fn record(
+        &mut self,
+        mask: &cavepi_core::messages::GrayImage,
+        cam: &cavepi_core::frames::Pinhole,
+        imu_now: Euler,
+        sonar: Option<SonarReading>,
+        t_cs: Vec3,
+        truth_cm: f64,
+    ) {
+        use cavepi_eval::estimator::{closest_point_to_centre, paper_tracking_error_m, EstimatorInput};
+        let n0 = *self.n0.get_or_insert(imu_now);
+        let points: Vec<[f64; 2]> = cavepi_perception::contours::find_external_contours(mask)
+            .iter()
+            .flat_map(|c| c.points.iter().map(|p| [p[0] as f64 + 0.5, p[1] as f64 + 0.5]))
+            .collect();
+        let (Some(px), Some(sn)) = (closest_point_to_centre(&points, cam), sonar) else {
+            return;
+        };
+        let inp = |initial: Euler| EstimatorInput {
+            pixel_px: px,
+            camera: *cam,
+            attitude_initial: initial,
+            attitude_now: imu_now,
+            sonar_range_m: sn.distance_mm as f64 / 1000.0,
+            t_cs_m: [t_cs.x, t_cs.y, t_cs.z],
+        };
+        let level_now = Euler::new(0.0, 0.0, imu_now.yaw_rad);
+        if let (Some(a), Some(b)) = (paper_tracking_error_m(&inp(n0)), paper_tracking_error_m(&inp(level_now))) {
+            self.paper_cm.push(a.abs() * 100.0);
+            self.heading_cm.push(b.abs() * 100.0);
+            self.paper_diff_cm.push((a.abs() * 100.0 - truth_cm).abs());
+            self.heading_diff_cm.push((b.abs() * 100.0 - truth_cm).abs());
+        }
+    }
+
+    fn agreement(&self) -> EstimatorAgreement {
+        let (p, h) = (Stats::of(&self.paper_diff_cm), Stats::of(&self.heading_diff_cm));
+        EstimatorAgreement {
+            paper_mean: p.mean,
+            paper_max: p.max,
+            heading_frame_mean: h.mean,
+            heading_frame_max: h.max,
+            n: p.n,
+        }
+    }
+}
+
 /// Runs a mission. `progress` is called now and then with the simulated time, s.
 pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f64)) -> Result<Outcome, ConfigError> {
     cfg.validate()?;
@@ -319,9 +381,7 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     let mut rng_sonar = Rng::new(seed, 3);
     let mut rng_cam = Rng::new(seed, 4);
     let mut rng_est = Rng::new(seed, 5);
-    let mut att_follow_start: Option<Euler> = None;
-    let (mut est_paper, mut est_heading, mut diff_paper, mut diff_heading) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut estimator = EstimatorLog::default();
     let cam = cfg.sensors.down_camera.pinhole();
     let cam_pos_body = Vec3::from(cfg.sensors.down_camera.pos_body_m);
     let shading = Shading { noise_sd: cfg.sensors.down_camera.noise_sd, ..Shading::default() };
@@ -375,37 +435,11 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                 // the paper's estimator, as the robot would compute it on board, with the
                 // IMU's attitude at capture
                 let imu_now = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_est).attitude;
-                let n0 = *att_follow_start.get_or_insert(imu_now);
                 let good_sonar = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
-                let points: Vec<[f64; 2]> = cavepi_perception::contours::find_external_contours(&mask)
-                    .iter()
-                    .flat_map(|c| c.points.iter().map(|p| [p[0] as f64 + 0.5, p[1] as f64 + 0.5]))
-                    .collect();
-                if let (Some(px), Some(sn)) =
-                    (cavepi_eval::estimator::closest_point_to_centre(&points, &cam), good_sonar)
-                {
-                    let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
-                    let inp = |initial: Euler| cavepi_eval::estimator::EstimatorInput {
-                        pixel_px: px,
-                        camera: cam,
-                        attitude_initial: initial,
-                        attitude_now: imu_now,
-                        sonar_range_m: sn.distance_mm as f64 / 1000.0,
-                        t_cs_m: [t_cs.x, t_cs.y, t_cs.z],
-                    };
-                    let c = pos + r_nb * cam_pos_body;
-                    let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
-                    let level_now = Euler::new(0.0, 0.0, imu_now.yaw_rad);
-                    if let (Some(a), Some(b)) = (
-                        cavepi_eval::estimator::paper_tracking_error_m(&inp(n0)),
-                        cavepi_eval::estimator::paper_tracking_error_m(&inp(level_now)),
-                    ) {
-                        est_paper.push(a.abs() * 100.0);
-                        est_heading.push(b.abs() * 100.0);
-                        diff_paper.push((a.abs() * 100.0 - truth_cm).abs());
-                        diff_heading.push((b.abs() * 100.0 - truth_cm).abs());
-                    }
-                }
+                let c = pos + r_nb * cam_pos_body;
+                let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
+                let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
+                estimator.record(&mask, &cam, imu_now, good_sonar, t_cs, truth_cm);
             }
             cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
             let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);
@@ -563,18 +597,9 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
         sim_time_s,
         wall_time_s: 0.0,
         tracking_error_cm: Stats::of(&track_abs),
-        tracking_error_estimated_cm: Stats::of(&est_paper),
-        tracking_error_estimated_heading_frame_cm: Stats::of(&est_heading),
-        estimator_agreement_cm: {
-            let (p, h) = (Stats::of(&diff_paper), Stats::of(&diff_heading));
-            EstimatorAgreement {
-                paper_mean: p.mean,
-                paper_max: p.max,
-                heading_frame_mean: h.mean,
-                heading_frame_max: h.max,
-                n: p.n,
-            }
-        },
+        tracking_error_estimated_cm: Stats::of(&estimator.paper_cm),
+        tracking_error_estimated_heading_frame_cm: Stats::of(&estimator.heading_cm),
+        estimator_agreement_cm: estimator.agreement(),
         depth_error_cm: DepthStats { mean: d.mean, std: d.std, max: d.max, n: d.n },
         line_lost_events: lost_events,
         line_lost_time_s: lost_time,
