@@ -25,8 +25,15 @@ const REWRITE_MAX_ABS: f32 = 1e-5;
 /// Fraction of pixels whose argmax must agree with PyTorch's.
 const MIN_ARGMAX_AGREEMENT: f64 = 0.9999;
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures")
+/// The tiny model ships with the crate (tests/fixtures, copied from ../shared/fixtures);
+/// the 44 MB full model is read from ../shared/fixtures beside the checkout.
+fn fixtures_for(stem: &str) -> PathBuf {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if stem.contains("tiny") {
+        here.join("tests/fixtures")
+    } else {
+        here.join("../../../shared/fixtures")
+    }
 }
 
 fn read_f32(path: &Path) -> Vec<f32> {
@@ -69,7 +76,13 @@ fn config(rewrite: bool) -> SegmenterConfig {
 
 /// Load `stem` without and with the rewrite (each once), compare with PyTorch and each other.
 fn check_fixture(stem: &str) {
-    let dir = fixtures();
+    let dir = fixtures_for(stem);
+    if !dir.join(format!("{stem}.onnx")).exists() {
+        // the rule for the full model: skip with a printed reason where ../shared is absent
+        eprintln!("SKIPPED {stem}: {} is absent (the full model lives in ../shared, not in the repo)", dir.display());
+        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate and must be present");
+        return;
+    }
     let model = dir.join(format!("{stem}.onnx"));
     let input = read_f32(&dir.join(format!("{stem}_input.f32")));
     let torch = read_f32(&dir.join(format!("{stem}_output_torch.f32")));
@@ -123,7 +136,7 @@ fn full_model_agrees_with_pytorch_and_rewrite_is_exact() {
 
 #[test]
 fn segment_gives_a_frame_sized_mask_and_rejects_bad_frames() {
-    let seg = OnnxSegmenter::load(fixtures().join("deeplabv3_mnv3l_w025_tiny.onnx")).expect("load");
+    let seg = OnnxSegmenter::load(fixtures_for("tiny").join("deeplabv3_mnv3l_w025_tiny.onnx")).expect("load");
     let mut frame = RgbImage::new(640, 480);
     for (i, px) in frame.data.chunks_exact_mut(3).enumerate() {
         let (x, y) = (i % 640, i / 640);

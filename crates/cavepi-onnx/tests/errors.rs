@@ -97,7 +97,7 @@ fn corrupt_and_truncated_files_are_errors_not_panics() {
     let e = load(&p).unwrap_err();
     assert!(matches!(e, Error::Decode { .. }), "{e:?}");
     println!("{e}");
-    let real = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/deeplabv3_mnv3l_w025_tiny.onnx");
+    let real = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/deeplabv3_mnv3l_w025_tiny.onnx");
     let bytes = std::fs::read(&real).expect("fixture");
     for cut in [10, 1000, bytes.len() / 2, bytes.len() - 3] {
         let p = write(&format!("cut{cut}.onnx"), &bytes[..cut]);
