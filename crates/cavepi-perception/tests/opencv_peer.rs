@@ -300,22 +300,8 @@ fn read_pgm(path: &Path) -> GrayImage {
     GrayImage { width: w, height: h, data }
 }
 
-/// The interpreter to use, or `None` when there is none at all.
-fn find_python() -> Option<PathBuf> {
-    if let Ok(p) = std::env::var("CAVEPI_PYTHON") {
-        return Some(PathBuf::from(p));
-    }
-    let venv = workspace_root().join(".venv/bin/python");
-    if venv.exists() {
-        return Some(venv);
-    }
-    let ok = Command::new("python3").arg("--version").output().map(|o| o.status.success());
-    ok.unwrap_or(false).then(|| PathBuf::from("python3"))
-}
-
 fn workspace_root() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    root.canonicalize().unwrap_or(root)
+    cavepi_testkit::workspace_root(env!("CARGO_MANIFEST_DIR"))
 }
 
 fn f(v: &Value) -> f64 {
@@ -328,30 +314,11 @@ fn pt_list(v: &Value) -> Vec<[i32; 2]> {
 
 #[test]
 fn matches_opencv_postprocess() {
-    let Some(python) = find_python() else {
-        eprintln!("\n*** SKIPPED: no python (set CAVEPI_PYTHON or create <workspace>/.venv) ***\n");
+    let Some(python) =
+        cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless")
+    else {
         return;
     };
-    let probe = Command::new(&python).args(["-c", "import cv2, numpy"]).output();
-    match probe {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => panic!(
-            "{} cannot import cv2/numpy ({}). Install them with:\n  cd {} && python3 -m venv \
-             .venv && .venv/bin/pip install numpy opencv-python-headless\n(or point \
-             CAVEPI_PYTHON at an interpreter that has them)",
-            python.display(),
-            String::from_utf8_lossy(&o.stderr).trim().lines().last().unwrap_or(""),
-            workspace_root().display()
-        ),
-        // An interpreter named explicitly must run; a missing fallback is "no python".
-        Err(e) if std::env::var_os("CAVEPI_PYTHON").is_some() => {
-            panic!("CAVEPI_PYTHON={} cannot be run: {e}", python.display())
-        }
-        Err(e) => {
-            eprintln!("\n*** SKIPPED: no python ({}: {e}) ***\n", python.display());
-            return;
-        }
-    }
 
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
     let dir = std::env::temp_dir().join(format!("cavepi-perception-peer-{}-{nanos}", std::process::id()));

@@ -18,7 +18,7 @@
 
 use cavepi_ping::{EmulatorConfig, SequenceSource, UdpEmulator};
 use serde_json::Value;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -29,21 +29,7 @@ const COUNT: usize = 5;
 const LIMIT: Duration = Duration::from_secs(60);
 
 fn workspace_root() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    root.canonicalize().unwrap_or(root)
-}
-
-/// The interpreter to use, or `None` when there is none at all.
-fn find_python() -> Option<PathBuf> {
-    if let Ok(p) = std::env::var("CAVEPI_PYTHON") {
-        return Some(PathBuf::from(p));
-    }
-    let venv = workspace_root().join(".venv/bin/python");
-    if venv.exists() {
-        return Some(venv);
-    }
-    let ok = Command::new("python3").arg("--version").output().map(|o| o.status.success());
-    ok.unwrap_or(false).then(|| PathBuf::from("python3"))
+    cavepi_testkit::workspace_root(env!("CARGO_MANIFEST_DIR"))
 }
 
 fn u64_of(v: &Value, key: &str) -> u64 {
@@ -52,28 +38,10 @@ fn u64_of(v: &Value, key: &str) -> u64 {
 
 #[test]
 fn brping_reads_exactly_what_the_emulator_serves() {
-    let Some(python) = find_python() else {
-        eprintln!("\n*** SKIPPED: no python (set CAVEPI_PYTHON or create <workspace>/.venv) ***\n");
+    let Some(python) = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "brping", "bluerobotics-ping==0.2.5")
+    else {
         return;
     };
-    match Command::new(&python).args(["-c", "import brping"]).output() {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => panic!(
-            "{} cannot import brping ({}). Install it with:\n  cd {} && .venv/bin/pip install \
-             bluerobotics-ping==0.2.5\n(or .venv/bin/pip install -r tests/peers/requirements.txt, or \
-             point CAVEPI_PYTHON at an interpreter that has it)",
-            python.display(),
-            String::from_utf8_lossy(&o.stderr).trim().lines().last().unwrap_or(""),
-            workspace_root().display()
-        ),
-        Err(e) if std::env::var_os("CAVEPI_PYTHON").is_some() => {
-            panic!("CAVEPI_PYTHON={} cannot be run: {e}", python.display())
-        }
-        Err(e) => {
-            eprintln!("\n*** SKIPPED: no python ({}: {e}) ***\n", python.display());
-            return;
-        }
-    }
 
     let cfg = EmulatorConfig::default();
     let server = UdpEmulator::bind("127.0.0.1:0", cfg.clone()).unwrap();

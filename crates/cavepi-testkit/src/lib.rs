@@ -1,0 +1,54 @@
+//! Test support shared by the peer tests: which Python runs the peers, under one policy.
+//!
+//! The interpreter is `$CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python` (the test
+//! script creates it), else `python3`. When there is no Python at all the test prints a
+//! loud SKIPPED line and returns; when there is one but a peer module is missing the test
+//! FAILS with the install command. A peer test never passes quietly.
+#![deny(missing_docs)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// The workspace root (two levels above a crate's manifest directory).
+pub fn workspace_root(manifest_dir: &str) -> PathBuf {
+    let root = Path::new(manifest_dir).join("../..");
+    root.canonicalize().unwrap_or(root)
+}
+
+/// The interpreter that has `modules` (Python import names, comma separated, e.g.
+/// `"cv2, numpy"`), or `None` after printing SKIPPED when no Python exists at all.
+///
+/// Panics, naming `pip_packages` in the install command, when Python exists but the
+/// modules do not import, or when `$CAVEPI_PYTHON` names something that cannot run.
+pub fn peer_python(manifest_dir: &str, modules: &str, pip_packages: &str) -> Option<PathBuf> {
+    let root = workspace_root(manifest_dir);
+    let explicit = std::env::var_os("CAVEPI_PYTHON").map(PathBuf::from);
+    let venv = root.join(".venv/bin/python");
+    let python = match explicit.clone() {
+        Some(p) => p,
+        None if venv.exists() => venv,
+        None => PathBuf::from("python3"),
+    };
+    match Command::new(&python).args(["-c", &format!("import {modules}")]).output() {
+        Ok(o) if o.status.success() => Some(python),
+        Ok(o) => panic!(
+            "{} cannot import {modules} ({}). Install with:\n  cd {} && python3 -m venv .venv && .venv/bin/pip install {pip_packages}\n(or run `bash scripts/test.sh`, or point CAVEPI_PYTHON at an interpreter that has them)",
+            python.display(),
+            String::from_utf8_lossy(&o.stderr).trim().lines().last().unwrap_or(""),
+            root.display()
+        ),
+        Err(e) if explicit.is_some() => panic!("CAVEPI_PYTHON={} cannot be run: {e}", python.display()),
+        Err(e) => {
+            eprintln!("\n*** SKIPPED: no python ({}: {e}); set CAVEPI_PYTHON or run scripts/test.sh ***\n", python.display());
+            None
+        }
+    }
+}
+
+/// A fresh, unique temporary directory for one test.
+pub fn temp_dir(tag: &str) -> PathBuf {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let d = std::env::temp_dir().join(format!("cavepi-{tag}-{}-{nanos}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("create temp dir");
+    d
+}
