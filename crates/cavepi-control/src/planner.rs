@@ -169,7 +169,10 @@ impl Planner {
         }
     }
 
-    fn seen(&self, t_s: f64, waypoint: [f64; 2], psi_deg: f64) -> Guidance {
+    /// A frame with the line: remembered (the deployed variant reuses it when nothing is seen).
+    fn seen(&mut self, t_s: f64, waypoint: [f64; 2], psi_deg: f64) -> Guidance {
+        self.prev_waypoint_px = Some(waypoint);
+        self.prev_psi_deg = psi_deg;
         Guidance { t_s, line_seen: true, direction: self.cfg.classify(psi_deg), waypoint_px: Some(waypoint), psi_deg }
     }
 
@@ -190,8 +193,6 @@ impl Planner {
         match best {
             Some((wp, _)) => {
                 let psi = psi_from_centre_deg(wp[0], wp[1], obs.width_px, obs.height_px);
-                self.prev_waypoint_px = Some(wp);
-                self.prev_psi_deg = psi;
                 self.seen(obs.t_s, wp, psi)
             }
             None => Guidance {
@@ -215,11 +216,7 @@ impl Planner {
             }
         };
         match found {
-            Some((wp, psi)) => {
-                self.prev_waypoint_px = Some(wp);
-                self.prev_psi_deg = psi;
-                self.seen(obs.t_s, wp, psi)
-            }
+            Some((wp, psi)) => self.seen(obs.t_s, wp, psi),
             None => Guidance {
                 t_s: obs.t_s,
                 line_seen: false,

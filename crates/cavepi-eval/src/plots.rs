@@ -28,6 +28,25 @@ fn perr<E: std::fmt::Display>(file: &Path) -> impl Fn(E) -> PlotError + '_ {
     move |e| PlotError { file: file.display().to_string(), message: e.to_string() }
 }
 
+/// Draws the legend and writes the file: the common end of every plot.
+fn finish<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    mut chart: ChartContext<'a, DB, CT>,
+    root: DrawingArea<DB, plotters::coord::Shift>,
+    file: &Path,
+) -> Result<(), PlotError>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()
+        .map_err(perr(file))?;
+    root.present().map_err(perr(file))
+}
+
 /// One named series of (x, y) points.
 pub struct Series<'a> {
     /// Legend label.
@@ -97,15 +116,7 @@ pub fn time_series(
             .label(s.label)
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(perr(file))?;
-    root.present().map_err(perr(file))?;
-    Ok(())
+    finish(chart, root, file)
 }
 
 /// A wall segment in the top view: ((north, east), (north, east)), m.
@@ -187,15 +198,7 @@ pub fn top_view(file: &Path, v: &TopView) -> Result<(), PlotError> {
         .map_err(perr(file))?
         .label("line lost")
         .legend(move |(x, y)| Cross::new((x + 10, y), 5, orange.stroke_width(2)));
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font(("sans-serif", 14))
-        .draw()
-        .map_err(perr(file))?;
-    root.present().map_err(perr(file))?;
-    Ok(())
+    finish(chart, root, file)
 }
 
 #[cfg(test)]

@@ -88,6 +88,19 @@ struct SimArgs {
     /// Output folder (default: runs/<world>-<seed>/).
     #[arg(long)]
     out: Option<PathBuf>,
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// Skip the PNG plots.
+    #[arg(long)]
+    no_plots: bool,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+/// The run configuration flags `sim` and `tune` share.
+#[derive(clap::Args)]
+pub(crate) struct ConfigArgs {
     /// A run configuration TOML file (as printed by `cavepi config`); --set applies on top.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -95,12 +108,21 @@ struct SimArgs {
     /// or `--set perception_latency_s=0.5` (repeatable; see `cavepi config`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
-    /// Skip the PNG plots.
-    #[arg(long)]
-    no_plots: bool,
-    /// No progress bar.
-    #[arg(long, short)]
-    quiet: bool,
+}
+
+impl ConfigArgs {
+    /// The file (or the defaults), then `first` (what other flags imply), then the --set overrides.
+    pub(crate) fn load(&self, first: &[String]) -> Result<RunConfig> {
+        let base = match &self.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+                toml::from_str::<RunConfig>(&text).with_context(|| format!("{}", p.display()))?
+            }
+            None => RunConfig::default(),
+        };
+        let sets: Vec<String> = first.iter().chain(&self.sets).cloned().collect();
+        Ok(base.with_overrides(&sets)?)
+    }
 }
 
 #[derive(clap::Args)]
@@ -163,30 +185,19 @@ fn real_main() -> Result<()> {
     }
 }
 
-pub(crate) fn load_config(path: Option<&PathBuf>, sets: &[String]) -> Result<RunConfig> {
-    let base = match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-            toml::from_str::<RunConfig>(&text).with_context(|| format!("{}", p.display()))?
-        }
-        None => RunConfig::default(),
-    };
-    Ok(base.with_overrides(sets)?)
-}
-
 fn sim(a: SimArgs) -> Result<()> {
     let world = World::load(&a.world)?;
-    let mut sets = a.sets.clone();
+    let mut first = Vec::new();
+    if let Some(d) = a.duration {
+        first.push(format!("duration_s={d}"));
+    }
     if let Some(p) = &a.planner {
         if p.parse::<cavepi_control::planner::PlannerKind>().is_err() {
             bail!("--planner {p}: expected `paper` or `deployed`");
         }
-        sets.insert(0, format!("planner.kind=\"{p}\""));
+        first.push(format!("planner.kind=\"{p}\""));
     }
-    if let Some(d) = a.duration {
-        sets.insert(0, format!("duration_s={d}"));
-    }
-    let cfg = load_config(a.config.as_ref(), &sets)?;
+    let cfg = a.config.load(&first)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", world.spec.name, a.seed)));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet)

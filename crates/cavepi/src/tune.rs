@@ -43,12 +43,9 @@ pub struct TuneArgs {
     /// Output folder (default: runs/tune-<world>/, or runs/tune-<world>-shard-i-of-n/).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// A run configuration TOML file every job starts from.
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// Override a configuration key for every job (repeatable; see `cavepi config`).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    sets: Vec<String>,
+    /// The configuration every job starts from.
+    #[command(flatten)]
+    config: crate::ConfigArgs,
 }
 
 fn grid(kind: Loop, g: Option<&str>, default_paper: bool) -> Result<Vec<cavepi_sim::tune::GainPair>> {
@@ -86,9 +83,7 @@ pub fn tune(a: TuneArgs) -> Result<()> {
     if a.duration.is_nan() || a.duration <= 0.0 {
         bail!("--duration must be > 0 s");
     }
-    let mut sets = a.sets.clone();
-    sets.insert(0, format!("duration_s={}", a.duration));
-    let base = crate::load_config(a.config.as_ref(), &sets)?;
+    let base = a.config.load(&[format!("duration_s={}", a.duration)])?;
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
     let spec = TuneSpec { world: a.world.clone(), seeds, pairs, base, metric: a.metric.clone() };
     let n_jobs = match shard {
