@@ -218,6 +218,16 @@ impl TrackingSignal {
             TrackingSignal::Wait => 3,
         }
     }
+
+    /// `lost`, `straight`, `turn` or `wait` (as serde writes it).
+    pub fn name(self) -> &'static str {
+        match self {
+            TrackingSignal::Lost => "lost",
+            TrackingSignal::Straight => "straight",
+            TrackingSignal::Turn => "turn",
+            TrackingSignal::Wait => "wait",
+        }
+    }
 }
 
 /// The planner's output for one observation.

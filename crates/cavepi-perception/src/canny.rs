@@ -46,27 +46,110 @@ fn floor_thresh(t: f64) -> i64 {
     }
 }
 
-/// 3x3 Sobel derivatives with `BORDER_REPLICATE`, as `cv2.Sobel(img, CV_16S, 1, 0, 3)`
-/// and `(0, 1, 3)` give them. Returned row-major, `i32` (the values fit `i16`).
-fn sobel3(img: &GrayImage) -> (Vec<i32>, Vec<i32>) {
+/// Column bitsets, one `Vec<u64>` of `words` per row.
+struct Bits {
+    words: usize,
+    data: Vec<u64>,
+}
+
+impl Bits {
+    fn new(words: usize, rows: usize) -> Self {
+        Self { words, data: vec![0; words * rows] }
+    }
+
+    fn row(&self, y: usize) -> &[u64] {
+        &self.data[y * self.words..(y + 1) * self.words]
+    }
+
+    fn row_mut(&mut self, y: usize) -> &mut [u64] {
+        &mut self.data[y * self.words..(y + 1) * self.words]
+    }
+}
+
+/// Bit `j` set where `a[j] != b[j]` (both 64 long or shorter at the row's end).
+#[inline]
+fn diff_word(a: &[u8], b: &[u8]) -> u64 {
+    if a == b {
+        return 0;
+    }
+    a.iter().zip(b).enumerate().fold(0u64, |acc, (j, (p, q))| acc | (((p != q) as u64) << j))
+}
+
+/// For every row, the columns whose 3x3 Sobel neighbourhood (with `BORDER_REPLICATE`) is not
+/// constant. Everywhere else both derivatives are zero, so the magnitude is zero and no pixel
+/// can pass non-maximum suppression (`0 > neighbour` is false): skipping those pixels changes
+/// no output. A horizontal change between columns `c - 1` and `c` in rows `y - 1..=y + 1`
+/// makes `x = c - 1, c` active; a vertical change at column `c` between row `y` and a
+/// neighbour makes `x = c - 1..=c + 1` active. A segmentation mask is mostly constant, so
+/// this leaves a few percent of the pixels (the OpenCV peer tests check the edges).
+fn active_columns(img: &GrayImage) -> Bits {
     let w = img.width as usize;
     let h = img.height as usize;
-    let mut dx = vec![0i32; w * h];
-    let mut dy = vec![0i32; w * h];
-    let px = |x: usize, y: usize| img.data[y * w + x] as i32;
+    let words = w.div_ceil(64);
+    let rows: Vec<&[u8]> = img.data[..w * h].chunks_exact(w).collect();
+    // hz bit c: row[c] != row[c - 1] (c >= 1); vt bit c: rows y and y + 1 differ at c
+    let mut hz = Bits::new(words, h);
+    let mut vt = Bits::new(words, h.saturating_sub(1).max(1));
+    for (y, r) in rows.iter().enumerate() {
+        if r.iter().all(|&v| v == r[0]) {
+            continue;
+        }
+        let out = hz.row_mut(y);
+        for (k, o) in out.iter_mut().enumerate() {
+            let c0 = (k * 64).max(1);
+            let c1 = ((k + 1) * 64).min(w);
+            if c0 < c1 {
+                *o = diff_word(&r[c0..c1], &r[c0 - 1..c1 - 1]) << (c0 - k * 64);
+            }
+        }
+    }
+    for y in 0..h.saturating_sub(1) {
+        let (a, b) = (rows[y], rows[y + 1]);
+        if a == b {
+            continue;
+        }
+        let out = vt.row_mut(y);
+        for (k, o) in out.iter_mut().enumerate() {
+            let (c0, c1) = (k * 64, ((k + 1) * 64).min(w));
+            *o = diff_word(&a[c0..c1], &b[c0..c1]);
+        }
+    }
+    let mut act = Bits::new(words, h);
+    let zero = vec![0u64; words];
+    let tail_mask = if w.is_multiple_of(64) { u64::MAX } else { (1u64 << (w % 64)) - 1 };
     for y in 0..h {
         let ym = y.saturating_sub(1);
         let yp = (y + 1).min(h - 1);
-        for x in 0..w {
-            let xm = x.saturating_sub(1);
-            let xp = (x + 1).min(w - 1);
-            let gx = (px(xp, ym) - px(xm, ym)) + 2 * (px(xp, y) - px(xm, y)) + (px(xp, yp) - px(xm, yp));
-            let gy = (px(xm, yp) - px(xm, ym)) + 2 * (px(x, yp) - px(x, ym)) + (px(xp, yp) - px(xp, ym));
-            dx[y * w + x] = gx;
-            dy[y * w + x] = gy;
+        let v_up = if y > 0 { vt.row(y - 1) } else { &zero };
+        let v_dn = if y + 1 < h { vt.row(y) } else { &zero };
+        let (h0, h1, h2) = (hz.row(ym), hz.row(y), hz.row(yp));
+        let out = act.row_mut(y);
+        for (k, o) in out.iter_mut().enumerate() {
+            let hw = |k: usize| h0[k] | h1[k] | h2[k];
+            let vw = |k: usize| v_up[k] | v_dn[k];
+            let (hk, vk) = (hw(k), vw(k));
+            // the next word's bit 0 shifted down into bit 63; the previous word's bit 63 up into bit 0
+            let (h_next, v_next) = if k + 1 < words { (hw(k + 1) << 63, vw(k + 1) << 63) } else { (0, 0) };
+            let v_prev = if k > 0 { vw(k - 1) >> 63 } else { 0 };
+            // c -> {c - 1, c} for horizontal, c -> {c - 1, c, c + 1} for vertical changes
+            *o = hk | (hk >> 1) | h_next | vk | (vk >> 1) | v_next | (vk << 1) | v_prev;
+        }
+        out[words - 1] &= tail_mask;
+    }
+    act
+}
+
+/// Calls `f(x)` for every set bit of a row bitset, in increasing `x`.
+#[inline]
+fn for_each_bit(row: &[u64], mut f: impl FnMut(usize)) {
+    for (k, &word) in row.iter().enumerate() {
+        let mut b = word;
+        while b != 0 {
+            let j = b.trailing_zeros() as usize;
+            f(k * 64 + j);
+            b &= b - 1;
         }
     }
-    (dx, dy)
 }
 
 /// Edge map of `img` as `cv2.Canny(img, low_thresh, high_thresh)` computes it (aperture 3,
@@ -88,57 +171,75 @@ pub fn canny(img: &GrayImage, low_thresh: f64, high_thresh: f64) -> GrayImage {
     let low = floor_thresh(lo);
     let high = floor_thresh(hi);
 
-    let (dx, dy) = sobel3(img);
-    // Magnitudes with a one-pixel zero frame, so neighbour look-ups never leave the buffer.
+    let act = active_columns(img);
+    // 3x3 Sobel derivatives with BORDER_REPLICATE (as cv2.Sobel(img, CV_16S, 1, 0, 3) and
+    // (0, 1, 3)) and their L1 magnitude, at the active pixels only, in a ring of three
+    // magnitude rows (with a zero column either side) and two derivative rows, as OpenCV's
+    // own loop: little memory, so no page faults on large frames.
     let mw = w + 2;
-    let mut mag = vec![0i64; mw * (h + 2)];
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            mag[(y + 1) * mw + x + 1] = (dx[i].abs() + dy[i].abs()) as i64;
-        }
-    }
+    let mut mag = [vec![0i64; mw], vec![0i64; mw], vec![0i64; mw]];
+    let mut dxy = [vec![(0i32, 0i32); w], vec![(0i32, 0i32); w]];
+    let px = |x: usize, y: usize| img.data[y * w + x] as i32;
+    let sobel_row = |y: usize, mag_row: &mut [i64], d_row: &mut [(i32, i32)]| {
+        mag_row.fill(0);
+        let ym = y.saturating_sub(1);
+        let yp = (y + 1).min(h - 1);
+        for_each_bit(act.row(y), |x| {
+            let xm = x.saturating_sub(1);
+            let xp = (x + 1).min(w - 1);
+            let gx = (px(xp, ym) - px(xm, ym)) + 2 * (px(xp, y) - px(xm, y)) + (px(xp, yp) - px(xm, yp));
+            let gy = (px(xm, yp) - px(xm, ym)) + 2 * (px(x, yp) - px(x, ym)) + (px(xp, yp) - px(xp, ym));
+            d_row[x] = (gx, gy);
+            mag_row[x + 1] = (gx.abs() + gy.abs()) as i64;
+        });
+    };
+    sobel_row(0, &mut mag[0], &mut dxy[0]);
 
     // Map with a frame of NOT_EDGE, as OpenCV's, so hysteresis never walks off the image.
+    // Inactive pixels have zero magnitude and stay NOT_EDGE.
     let mut map = vec![NOT_EDGE; mw * (h + 2)];
     let mut stack: Vec<usize> = Vec::new();
     for y in 0..h {
-        for x in 0..w {
-            let k = (y + 1) * mw + x + 1;
-            let m = mag[k];
+        if y + 1 < h {
+            let [a, b] = &mut dxy;
+            sobel_row(y + 1, &mut mag[(y + 1) % 3], if y % 2 == 0 { b } else { a });
+        } else {
+            mag[(y + 1) % 3].fill(0);
+        }
+        let (up, mid, down) = (&mag[(y + 2) % 3], &mag[y % 3], &mag[(y + 1) % 3]);
+        let d_row = &dxy[y % 2];
+        for_each_bit(act.row(y), |x| {
+            let c = x + 1; // column in the magnitude rows
+            let m = mid[c];
             let mut keep = false;
             if m > low {
-                let xs = dx[y * w + x] as i64;
-                let ys = dy[y * w + x] as i64;
+                let (xs, ys) = (d_row[x].0 as i64, d_row[x].1 as i64);
                 let ax = xs.abs();
                 let ay = ys.abs() << CANNY_SHIFT;
                 let tg22x = ax * TG22;
                 if ay < tg22x {
-                    keep = m > mag[k - 1] && m >= mag[k + 1];
+                    keep = m > mid[c - 1] && m >= mid[c + 1];
                 } else {
                     let tg67x = tg22x + (ax << (CANNY_SHIFT + 1));
                     if ay > tg67x {
-                        keep = m > mag[k - mw] && m >= mag[k + mw];
+                        keep = m > up[c] && m >= down[c];
                     } else {
                         // Same signs: the (x-1, y-1) / (x+1, y+1) diagonal; else the other.
-                        let s: isize = if (xs ^ ys) < 0 { -1 } else { 1 };
-                        let up = (k as isize - mw as isize - s) as usize;
-                        let down = (k as isize + mw as isize + s) as usize;
-                        keep = m > mag[up] && m > mag[down];
+                        let (cu, cd) = if (xs ^ ys) < 0 { (c + 1, c - 1) } else { (c - 1, c + 1) };
+                        keep = m > up[cu] && m > down[cd];
                     }
                 }
             }
             if keep {
+                let k = (y + 1) * mw + c;
                 if m > high {
                     map[k] = EDGE;
                     stack.push(k);
                 } else {
                     map[k] = MAYBE;
                 }
-            } else {
-                map[k] = NOT_EDGE;
             }
-        }
+        });
     }
 
     // Hysteresis: grow the strong edges through 8-connected candidates.
@@ -155,11 +256,11 @@ pub fn canny(img: &GrayImage, low_thresh: f64, high_thresh: f64) -> GrayImage {
     }
 
     for y in 0..h {
-        for x in 0..w {
+        for_each_bit(act.row(y), |x| {
             if map[(y + 1) * mw + x + 1] == EDGE {
                 out.data[y * w + x] = 255;
             }
-        }
+        });
     }
     out
 }
@@ -280,5 +381,45 @@ mod tests {
     fn short_data_is_treated_as_empty() {
         let bad = GrayImage { width: 4, height: 4, data: vec![255; 3] };
         assert_eq!(canny(&bad, 50.0, 150.0).data, vec![0; 16]);
+    }
+}
+
+#[cfg(test)]
+mod active_tests {
+    use super::*;
+
+    /// The plain definition: a pixel is active when its replicated 3x3 window is not constant.
+    fn active_naive(img: &GrayImage, x: usize, y: usize) -> bool {
+        let (w, h) = (img.width as usize, img.height as usize);
+        let v = |x: usize, y: usize| img.data[y * w + x];
+        let c = v(x, y);
+        let xs = [x.saturating_sub(1), x, (x + 1).min(w - 1)];
+        let ys = [y.saturating_sub(1), y, (y + 1).min(h - 1)];
+        ys.iter().any(|&yy| xs.iter().any(|&xx| v(xx, yy) != c))
+    }
+
+    #[test]
+    fn active_columns_cover_every_non_constant_window() {
+        let mut rng = cavepi_core::rng::Rng::new(5, 0);
+        for (w, h) in [(1u32, 1u32), (64, 3), (65, 7), (130, 40), (200, 1), (1, 50)] {
+            // sparse blobs, as a mask: mostly 0 with a few runs of 255 and 128
+            let mut img = GrayImage::new(w, h);
+            for _ in 0..(w * h / 20).max(1) {
+                let i = (rng.next_u64() % (w as u64 * h as u64)) as usize;
+                let run = 1 + (rng.next_u64() % 5) as usize;
+                for k in i..(i + run).min(img.data.len()) {
+                    img.data[k] = if k % 3 == 0 { 128 } else { 255 };
+                }
+            }
+            let act = active_columns(&img);
+            for y in 0..h as usize {
+                let mut set = vec![false; w as usize];
+                for_each_bit(act.row(y), |x| set[x] = true);
+                for (x, &s) in set.iter().enumerate() {
+                    // exactly the non-constant windows, never a column beyond the image
+                    assert_eq!(s, active_naive(&img, x, y), "{w}x{h} at ({x}, {y})");
+                }
+            }
+        }
     }
 }

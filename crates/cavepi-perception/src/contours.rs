@@ -133,11 +133,13 @@ pub fn find_external_contours_approx(binary: &GrayImage, approx: ChainApprox) ->
     let pw = w + 2;
     let ph = h + 2;
     let mut img = vec![0i8; pw * ph];
-    for y in 0..h {
-        for x in 0..w {
-            if binary.data[y * w + x] != 0 {
-                img[(y + 1) * pw + x + 1] = 1;
-            }
+    for (y, src) in binary.data[..w * h].chunks_exact(w).enumerate() {
+        if src.iter().all(|&v| v == 0) {
+            continue; // already zero (a mask is mostly empty rows)
+        }
+        let dst = &mut img[(y + 1) * pw + 1..(y + 1) * pw + 1 + w];
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = (v != 0) as i8;
         }
     }
     let st = pw as isize;
@@ -154,29 +156,33 @@ pub fn find_external_contours_approx(binary: &GrayImage, approx: ChainApprox) ->
         let mut x = 1usize;
         while x < pw - 1 {
             let p = img[row + x];
-            if p != prev {
-                let outer = prev == 0 && p == 1;
-                if outer {
-                    if img[row + lnbd_x] > 0 {
-                        // Inside an object already traced (RETR_EXTERNAL skips it).
-                        prev = p;
-                    } else {
-                        let pts = fetch_contour(&mut img, &deltas, row + x, [x as i32 - 1, y as i32 - 1], approx);
-                        found.push(Contour { points: pts });
-                        // The scan resumes after the start pixel, now labelled.
-                        prev = img[row + x];
-                        lnbd_x = x;
-                    }
-                } else {
-                    if p == 0 && prev >= 1 && (prev as u8 & 0xFE) != 0 {
-                        // A hole start (skipped); OpenCV still moves lnbd to the pixel
-                        // before it when that pixel is labelled.
-                        lnbd_x = x - 1;
-                    }
+            if p == prev {
+                // nothing happens until the value changes: jump to the next change
+                let rest = &img[row + x..row + pw - 1];
+                x += rest.iter().position(|&v| v != prev).unwrap_or(rest.len());
+                continue;
+            }
+            let outer = prev == 0 && p == 1;
+            if outer {
+                if img[row + lnbd_x] > 0 {
+                    // Inside an object already traced (RETR_EXTERNAL skips it).
                     prev = p;
-                    if (prev as u8 & 0xFE) != 0 {
-                        lnbd_x = x;
-                    }
+                } else {
+                    let pts = fetch_contour(&mut img, &deltas, row + x, [x as i32 - 1, y as i32 - 1], approx);
+                    found.push(Contour { points: pts });
+                    // The scan resumes after the start pixel, now labelled.
+                    prev = img[row + x];
+                    lnbd_x = x;
+                }
+            } else {
+                if p == 0 && prev >= 1 && (prev as u8 & 0xFE) != 0 {
+                    // A hole start (skipped); OpenCV still moves lnbd to the pixel
+                    // before it when that pixel is labelled.
+                    lnbd_x = x - 1;
+                }
+                prev = p;
+                if (prev as u8 & 0xFE) != 0 {
+                    lnbd_x = x;
                 }
             }
             x += 1;

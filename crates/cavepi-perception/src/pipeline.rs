@@ -14,7 +14,7 @@
 use crate::canny::canny;
 use crate::contours::{bounding_rect, find_external_contours, moments, Contour};
 use crate::linefit::fit_segment;
-use cavepi_core::messages::{ContourSummary, GrayImage};
+use cavepi_core::messages::{ContourSummary, GrayImage, LineObservation};
 use serde::{Deserialize, Serialize};
 
 /// Tunables of the mask post-processing; the defaults are the deployed values.
@@ -196,5 +196,61 @@ mod roi_tests {
         assert_eq!(m.data, vec![255; 4]);
         forward_roi(&mut m, 0.0);
         assert_eq!(m.data, vec![0; 4]);
+    }
+}
+
+/// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin's runner builds it:
+/// the 4-px mask samples of the whole mask, then, on the forward region of interest
+/// ([`forward_roi`], `forward_frac = 1` for the whole image), the deployed chain's edge
+/// contours ([`summarise_mask`]) and the paper's mask regions ([`summarise_regions`]).
+pub fn observe(
+    mask: &GrayImage,
+    cfg: &ContourConfig,
+    forward_frac: f64,
+    t_capture_s: f64,
+    t_s: f64,
+) -> LineObservation {
+    let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
+    let roi;
+    let m = if forward_frac < 1.0 {
+        let mut c = mask.clone();
+        forward_roi(&mut c, forward_frac);
+        roi = c;
+        &roi
+    } else {
+        mask
+    };
+    LineObservation {
+        t_capture_s,
+        t_s,
+        width_px: mask.width,
+        height_px: mask.height,
+        contours: summarise_mask(m, cfg),
+        regions: summarise_regions(m, cfg),
+        mask_samples_px,
+    }
+}
+
+#[cfg(test)]
+mod observe_tests {
+    use super::*;
+
+    #[test]
+    fn observe_matches_the_parts() {
+        let mut m = GrayImage { width: 64, height: 48, data: vec![0; 64 * 48] };
+        for y in 20..26 {
+            for x in 5..60 {
+                m.data[y * 64 + x] = 255;
+            }
+        }
+        let cfg = ContourConfig::default();
+        let o = observe(&m, &cfg, 1.0, 1.0, 1.25);
+        assert_eq!(o.contours, summarise_mask(&m, &cfg));
+        assert_eq!(o.regions, summarise_regions(&m, &cfg));
+        assert_eq!((o.width_px, o.height_px, o.t_capture_s, o.t_s), (64, 48, 1.0, 1.25));
+        assert_eq!(o.mask_samples_px, m.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX));
+        let half = observe(&m, &cfg, 0.5, 0.0, 0.0);
+        assert!(half.regions[0].bbox_px[0] >= 32);
+        assert_eq!(half.mask_samples_px, o.mask_samples_px, "samples come from the whole mask");
     }
 }
