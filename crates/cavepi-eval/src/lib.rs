@@ -4,9 +4,12 @@
 //!   with the conventions `summary.json` states.
 //! * [`plots`]: PNG plots (time series and a top view of the line and the path) drawn with
 //!   plotters and an embedded DejaVu Sans font, so they render the same on any machine.
+//! * [`overlay`]: the detector's annotated frame (mask, fitted lines, centre, waypoint arrow).
+//! * [`images`]: PNG/JPEG in and PNG out for frames and masks.
 #![deny(missing_docs)]
 
 pub mod estimator;
 pub mod images;
+pub mod overlay;
 pub mod plots;
 pub mod stats;

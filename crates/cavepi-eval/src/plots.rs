@@ -7,7 +7,7 @@ use std::sync::Once;
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 static REGISTER: Once = Once::new();
 
-fn register_font() {
+pub(crate) fn register_font() {
     REGISTER.call_once(|| {
         // the font is embedded: a failure here is a build defect, not a user error
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
