@@ -1,5 +1,7 @@
-//! `infer_logits` on both fixtures, with and without the saturated-dilation rewrite, on 1
-//! thread and on all available ones, and the whole `segment` chain on a 640x480 frame.
+//! `infer_logits` on both fixtures as exported, with the saturated-dilation rewrite only, with
+//! the previous default (and the border split, the resizes as matrix products) and with the
+//! default (and the per-tap split, the depthwise padding, eager im2col), on 1 thread and on all
+//! available ones, and the whole `segment` chain on a 640x480 frame.
 //! Small samples (10) so it runs in a couple of minutes:
 //! `cargo bench -p cavepi-onnx --bench segment`.
 
@@ -30,11 +32,23 @@ fn bench(c: &mut Criterion) {
     for (stem, short) in [("deeplabv3_mnv3l_w025_tiny", "tiny"), ("deeplabv3_mnv3l_full_bncal", "full")] {
         let x = input(stem);
         for &t in &threads {
-            for rewrite in [false, true] {
-                let cfg =
-                    SegmenterConfig { rewrite_saturated_dilations: rewrite, threads: Some(t), ..Default::default() };
+            // plain: as exported; rewrite: the saturated-dilation rewrite only (rates 24/36);
+            // previous: and the border split of the rate-12 conv and the resizes as matrix
+            // products (the previous default); default: the per-tap split of the rate-12 conv
+            // instead, the explicit padding of the 5x5 dilated depthwise convs, eager im2col.
+            for (label, level) in [("plain", 0), ("rewrite", 1), ("previous", 2), ("default", 3)] {
+                let cfg = SegmenterConfig {
+                    rewrite_saturated_dilations: level >= 1,
+                    split_dilated_borders: level >= 2,
+                    resize_as_matmuls: level >= 2,
+                    split_dilated_taps: level >= 3,
+                    pad_depthwise_borders: level >= 3,
+                    eager_im2col: level >= 3,
+                    threads: Some(t),
+                    ..Default::default()
+                };
                 let seg = OnnxSegmenter::load_with(fixtures().join(format!("{stem}.onnx")), cfg).expect("load");
-                let name = format!("{short}/{}/{t}thr", if rewrite { "rewrite" } else { "plain" });
+                let name = format!("{short}/{label}/{t}thr");
                 g.bench_function(name, |b| b.iter(|| seg.infer_logits(std::hint::black_box(&x)).expect("infer")));
             }
         }
@@ -49,7 +63,7 @@ fn bench(c: &mut Criterion) {
     for &t in &threads {
         let cfg = SegmenterConfig { threads: Some(t), ..Default::default() };
         let seg = OnnxSegmenter::load_with(fixtures().join("deeplabv3_mnv3l_full_bncal.onnx"), cfg).expect("load");
-        g.bench_function(format!("full/rewrite/{t}thr"), |b| {
+        g.bench_function(format!("full/default/{t}thr"), |b| {
             b.iter(|| seg.segment(std::hint::black_box(&frame)).expect("segment"))
         });
     }

@@ -43,6 +43,23 @@ pub enum Error {
         /// tract's error chain, flattened.
         message: String,
     },
+    /// The onnxruntime shared library could not be found or loaded (the `OrtSegmenter` backend);
+    /// the message says where it was looked for and how to install it.
+    #[error("onnxruntime is not available: {what}")]
+    OnnxRuntimeLibrary {
+        /// Where the library was looked for, what failed, and how to fix it.
+        what: String,
+    },
+    /// onnxruntime refused the model or failed while preparing or running it.
+    #[error("onnxruntime failed to {stage} {path}: {message}")]
+    OnnxRuntime {
+        /// The model file.
+        path: PathBuf,
+        /// What onnxruntime was doing ("load", "run", ...).
+        stage: &'static str,
+        /// onnxruntime's message.
+        message: String,
+    },
     /// `infer_logits` was given a buffer of the wrong length.
     #[error("{path}: input has {got} floats, the model takes {expected} (1x3x{height}x{width})")]
     InputLength {
@@ -77,6 +94,10 @@ impl Error {
     pub(crate) fn tract(path: &std::path::Path, stage: &'static str, e: impl std::fmt::Display) -> Self {
         // `{:#}` on anyhow-style errors prints the whole context chain on one line.
         Error::Tract { path: path.to_path_buf(), stage, message: format!("{e:#}") }
+    }
+
+    pub(crate) fn ort(path: &std::path::Path, stage: &'static str, e: impl std::fmt::Display) -> Self {
+        Error::OnnxRuntime { path: path.to_path_buf(), stage, message: e.to_string() }
     }
 
     pub(crate) fn contract(path: &std::path::Path, what: impl Into<String>) -> Self {

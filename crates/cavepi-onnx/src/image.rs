@@ -11,8 +11,8 @@
 //!   whose length (width x channels) is not a multiple of its vector width; there a value may
 //!   differ by 1. The deployed sizes (256 x 3 and 640 bytes per row) are multiples of 64.
 //!   An exact 2:1 downscale on both axes switches to INTER_AREA, as OpenCV does.
-//!   Bit-exactness against a real cv2 build (which may dispatch to IPP) was not checked
-//!   here (no OpenCV on the build machine).
+//!   `tests/resize_peer.rs` checks bit-exactness against opencv-python-headless 5.1 on the
+//!   deployed sizes, exact 2:1 downscales and odd sizes (all identical so far).
 //! - Channel swap, normalisation and argmax are exact (float32 arithmetic in numpy's order).
 
 /// Fixed-point scale of OpenCV's INTER_LINEAR coefficients (`INTER_RESIZE_COEF_BITS` = 11).
@@ -83,32 +83,49 @@ pub fn resize_u8_linear(src: &[u8], sw: usize, sh: usize, cn: usize, dw: usize, 
     let tx = taps(sw, dw, true);
     let ty = taps(sh, dh, false);
     let row_len = dw * cn;
-    // Horizontally interpolated source rows, computed lazily once each (as OpenCV's ring buffer).
-    let mut hrows: Vec<Option<Vec<i32>>> = vec![None; sh];
-    let hrow = |y: usize, cache: &mut Vec<Option<Vec<i32>>>| {
-        if cache[y].is_none() {
-            let line = &src[y * sw * cn..(y + 1) * sw * cn];
-            let mut out = Vec::with_capacity(row_len);
-            for x in 0..dw {
-                let (a, b) = (tx.i0[x] * cn, tx.i1[x] * cn);
-                for c in 0..cn {
-                    out.push(line[a + c] as i32 * tx.w0[x] + line[b + c] as i32 * tx.w1[x]);
-                }
-            }
-            cache[y] = Some(out);
+    // Per destination sample: the two source byte offsets in a row and their weights.
+    let mut hx: Vec<(usize, usize, i32, i32)> = Vec::with_capacity(row_len);
+    for x in 0..dw {
+        for c in 0..cn {
+            hx.push((tx.i0[x] * cn + c, tx.i1[x] * cn + c, tx.w0[x], tx.w1[x]));
         }
+    }
+    // The horizontal pass of one source row; `None` for a row of zeros (all its outputs are 0).
+    let hrow = |y: usize, out: &mut Vec<i32>| -> bool {
+        let line = &src[y * sw * cn..(y + 1) * sw * cn];
+        if line.iter().all(|&v| v == 0) {
+            return false;
+        }
+        out.clear();
+        out.extend(hx.iter().map(|&(a, b, w0, w1)| line[a] as i32 * w0 + line[b] as i32 * w1));
+        true
     };
-    let mut dst = Vec::with_capacity(row_len * dh);
-    for y in 0..dh {
+    // A two-row ring, as OpenCV's: y0 and y1 never decrease down the image.
+    let mut rows: [(usize, bool, Vec<i32>); 2] =
+        [(usize::MAX, false, Vec::with_capacity(row_len)), (usize::MAX, false, Vec::with_capacity(row_len))];
+    let mut dst = vec![0u8; row_len * dh];
+    for (y, out) in dst.chunks_exact_mut(row_len).enumerate() {
         let (y0, y1) = (ty.i0[y], ty.i1[y]);
-        hrow(y0, &mut hrows);
-        hrow(y1, &mut hrows);
-        let (r0, r1) = match (&hrows[y0], &hrows[y1]) {
-            (Some(a), Some(b)) => (a, b),
-            _ => unreachable!("rows were just computed"),
-        };
+        for want in [y0, y1] {
+            if rows[0].0 != want && rows[1].0 != want {
+                // replace the slot holding the row no longer needed (the smaller index)
+                let slot = if rows[0].0 == y0 || (rows[1].0 != y0 && rows[0].0 > rows[1].0) { 1 } else { 0 };
+                let r = &mut rows[slot];
+                r.1 = hrow(want, &mut r.2);
+                r.0 = want;
+            }
+        }
+        let get = |want: usize| if rows[0].0 == want { &rows[0] } else { &rows[1] };
+        let (r0, r1) = (get(y0), get(y1));
         let (b0, b1) = (ty.w0[y], ty.w1[y]);
-        dst.extend(r0.iter().zip(r1).map(|(&s0, &s1)| vmix(s0, s1, b0, b1)));
+        match (r0.1, r1.1) {
+            (false, false) => {} // both source rows are zero: so is this one
+            (true, true) => {
+                out.iter_mut().zip(r0.2.iter().zip(&r1.2)).for_each(|(o, (&s0, &s1))| *o = vmix(s0, s1, b0, b1))
+            }
+            (true, false) => out.iter_mut().zip(&r0.2).for_each(|(o, &s0)| *o = vmix(s0, 0, b0, b1)),
+            (false, true) => out.iter_mut().zip(&r1.2).for_each(|(o, &s1)| *o = vmix(0, s1, b0, b1)),
+        }
     }
     dst
 }

@@ -47,7 +47,7 @@ pub struct RewrittenConv {
 }
 
 /// The name tract gives the InferenceModel node made from `node`.
-fn tract_name(node: &pb::NodeProto) -> Option<String> {
+pub(crate) fn tract_name(node: &pb::NodeProto) -> Option<String> {
     if !node.name.is_empty() {
         Some(node.name.clone())
     } else {
@@ -55,11 +55,11 @@ fn tract_name(node: &pb::NodeProto) -> Option<String> {
     }
 }
 
-fn ints(node: &pb::NodeProto, name: &str) -> Option<Vec<i64>> {
+pub(crate) fn ints(node: &pb::NodeProto, name: &str) -> Option<Vec<i64>> {
     node.attribute.iter().find(|a| a.name == name).map(|a| a.ints.clone())
 }
 
-fn int(node: &pb::NodeProto, name: &str) -> Option<i64> {
+pub(crate) fn int(node: &pb::NodeProto, name: &str) -> Option<i64> {
     node.attribute.iter().find(|a| a.name == name).map(|a| a.i)
 }
 
@@ -74,7 +74,7 @@ fn set_ints(node: &mut pb::NodeProto, name: &str, v: Vec<i64>) {
 }
 
 /// The float32 values of an initializer held in the file, or None.
-fn f32_values(t: &pb::TensorProto) -> Option<Vec<f32>> {
+pub(crate) fn f32_values(t: &pb::TensorProto) -> Option<Vec<f32>> {
     if t.data_type != DataType::Float as i32 || !t.external_data.is_empty() {
         return None;
     }
@@ -89,7 +89,7 @@ fn f32_values(t: &pb::TensorProto) -> Option<Vec<f32>> {
 
 /// Shapes of every Conv node's data input, from tract's analysis of the model with its input
 /// fixed to `input_shape`. Missing entries mean "unknown" (that node is then left alone).
-fn conv_input_shapes(
+pub(crate) fn conv_input_shapes(
     proto: &pb::ModelProto,
     input_shape: &[usize],
     path: &Path,

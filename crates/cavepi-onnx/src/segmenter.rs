@@ -19,12 +19,22 @@ use cavepi_core::messages::{GrayImage, RgbImage};
 use tract_linalg::multithread::Executor;
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
+use tract_onnx::tract_core::knobs::KnobScope;
 use tract_onnx::tract_core::runtime::RunOptions;
 use tract_onnx::tract_hir::infer::Factoid;
 
 use crate::error::{Error, Result};
-use crate::image::{argmax_mask, resize_u8_linear, rgb_to_chw, ChannelOrder, Normalisation};
+use crate::image::{ChannelOrder, Normalisation};
 use crate::rewrite::{read_model_proto, rewrite_saturated_dilations, RewrittenConv};
+use crate::rewrite_borders::split_dilated_borders;
+use crate::rewrite_pad::pad_depthwise_borders;
+use crate::rewrite_resize::resize_as_matmuls;
+use crate::rewrite_taps::split_dilated_taps;
+
+/// tract's knobs for [`SegmenterConfig::eager_im2col`]: no kernel is large enough, and no
+/// patch matrix too large, for lazy im2col.
+const EAGER_IM2COL_KNOBS: [(&str, &str); 2] =
+    [("TRACT_LAZY_IM2COL_MIN_KERNEL", "1000000"), ("TRACT_LAZY_IM2COL_MAX_EAGER_BYTES", "100000000000")];
 
 /// How to load and drive a model.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -38,6 +48,30 @@ pub struct SegmenterConfig {
     pub threads: Option<usize>,
     /// Apply the exact saturated-dilation rewrite ([`crate::rewrite`]); on by default.
     pub rewrite_saturated_dilations: bool,
+    /// Apply the exact border split of mostly-padding dilated convolutions
+    /// ([`crate::rewrite_borders`], the ASPP's rate-12 branch); on by default.
+    pub split_dilated_borders: bool,
+    /// Split small-map "same" convolutions per kernel tap ([`crate::rewrite_taps`]: one 1x1
+    /// convolution per tap on the input it reads, padded back and summed; each weight read
+    /// once, equal to the original up to float rounding): the ASPP's rate-12 branch and the
+    /// head's 3x3; applied before, and so instead of, [`Self::split_dilated_borders`]; on by
+    /// default.
+    pub split_dilated_taps: bool,
+    /// Run small-input bilinear resizes as two matrix products ([`crate::rewrite_resize`]:
+    /// the final 16x16 -> HxW upsampling and the ASPP pooling branch's broadcast); on by
+    /// default.
+    pub resize_as_matmuls: bool,
+    /// Give depthwise convolutions whose outputs are mostly border pixels an explicit zero
+    /// `Pad` ([`crate::rewrite_pad`]: the backbone's 5x5 dilation-2 convolutions on the 16x16
+    /// map); on by default.
+    pub pad_depthwise_borders: bool,
+    /// Have tract lower every non-depthwise convolution with eager im2col (a packed copy of the
+    /// patches) rather than its lazy, gather-as-you-go im2col: tract's scopable knobs
+    /// `TRACT_LAZY_IM2COL_MIN_KERNEL` and `TRACT_LAZY_IM2COL_MAX_EAGER_BYTES`, set in a
+    /// [`tract_onnx::tract_core::knobs::KnobScope`] around this model's optimisation only (no
+    /// process environment is touched; an explicit environment variable of the same name is
+    /// still overridden by the scope). Same products, same order; on by default.
+    pub eager_im2col: bool,
     /// `[H, W]` for models whose input size is symbolic; must agree with a fixed size.
     pub input_hw: Option<[usize; 2]>,
 }
@@ -49,6 +83,11 @@ impl Default for SegmenterConfig {
             channel_order: ChannelOrder::Bgr,
             threads: None,
             rewrite_saturated_dilations: true,
+            split_dilated_borders: true,
+            split_dilated_taps: true,
+            resize_as_matmuls: true,
+            pad_depthwise_borders: true,
+            eager_im2col: true,
             input_hw: None,
         }
     }
@@ -166,6 +205,18 @@ impl OnnxSegmenter {
         } else {
             vec![]
         };
+        if config.split_dilated_taps {
+            split_dilated_taps(&mut proto, &shape, path)?;
+        }
+        if config.split_dilated_borders {
+            split_dilated_borders(&mut proto, &shape, path)?;
+        }
+        if config.resize_as_matmuls {
+            resize_as_matmuls(&mut proto, &shape, path)?;
+        }
+        if config.pad_depthwise_borders {
+            pad_depthwise_borders(&mut proto, &shape, path)?;
+        }
         let model = parse(&proto)?
             .with_input_fact(0, f32::fact(shape).into())
             .map_err(|e| Error::tract(path, "set the input shape of", e))?;
@@ -188,13 +239,23 @@ impl OnnxSegmenter {
                 ),
             ));
         }
-        let optimised = typed.into_optimized().map_err(|e| Error::tract(path, "optimise", e))?;
         let threads = config
             .threads
             .filter(|&n| n > 0)
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
         let options = RunOptions { executor: Some(executor(threads, path)?), ..Default::default() };
-        let plan = optimised.into_runnable_with_options(&options).map_err(|e| Error::tract(path, "plan", e))?;
+        let build = || -> Result<Arc<TypedSimplePlan>> {
+            let optimised = typed.into_optimized().map_err(|e| Error::tract(path, "optimise", e))?;
+            optimised.into_runnable_with_options(&options).map_err(|e| Error::tract(path, "plan", e))
+        };
+        // tract reads its scopable knobs from the calling thread's scope while it optimises
+        // and plans, so this tunes this one model and nothing else in the process.
+        let plan = if config.eager_im2col {
+            let scope = KnobScope::new(EAGER_IM2COL_KNOBS).map_err(|e| Error::tract(path, "configure tract for", e))?;
+            scope.enter(build)?
+        } else {
+            build()?
+        };
         Ok(Self { path: path.to_path_buf(), plan, hw, config, threads, rewritten })
     }
 
@@ -249,23 +310,8 @@ impl OnnxSegmenter {
     /// resize back to the frame size (bilinear, as `cv2.resize` on the 8-bit mask: edge
     /// pixels take intermediate values, which the next stage's Canny handles).
     pub fn segment(&self, frame: &RgbImage) -> Result<GrayImage> {
-        let (fw, fh) = (frame.width as usize, frame.height as usize);
-        let expected = fw * fh * 3;
-        if fw == 0 || fh == 0 || frame.data.len() != expected {
-            return Err(Error::Image {
-                kind: "RGB",
-                width: frame.width,
-                height: frame.height,
-                expected,
-                got: frame.data.len(),
-            });
-        }
-        let [h, w] = self.hw;
-        let small = resize_u8_linear(&frame.data, fw, fh, 3, w, h);
-        let x = rgb_to_chw(&small, w, h, self.config.channel_order, self.config.normalisation);
+        let x = crate::stages::preprocess(frame, self.hw, &self.config)?;
         let logits = self.infer_logits(&x)?;
-        let mask = argmax_mask(&logits, h * w);
-        let data = resize_u8_linear(&mask, w, h, 1, fw, fh);
-        Ok(GrayImage { width: frame.width, height: frame.height, data })
+        Ok(crate::stages::logits_to_mask(&logits, self.hw, frame.width, frame.height))
     }
 }

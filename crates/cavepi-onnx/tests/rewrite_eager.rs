@@ -1,0 +1,104 @@
+//! Exactness of [`SegmenterConfig::eager_im2col`] (tract's eager rather than lazy im2col, set
+//! through a knob scope around the load): on both fixtures it gives the lazy plan's logits (the
+//! same products in the same order; measured bit-identical) and PyTorch's within the fixture
+//! bounds, with the same argmax, on 1 and 2 threads; and the scope does not outlive the load.
+
+use std::path::{Path, PathBuf};
+
+use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::knobs::KnobScope;
+
+/// Eager vs lazy: the same products; only the summation order may change.
+const EAGER_MAX_ABS: f32 = 1e-5;
+/// The fixture bounds vs PyTorch.
+const TORCH_MAX_ABS: f32 = 1e-4;
+const TORCH_REL_L2: f64 = 2e-5;
+
+fn fixture(stem: &str) -> PathBuf {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if stem.contains("tiny") { here.join("tests/fixtures") } else { here.join("../../../shared/fixtures") }.join(stem)
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (num / den.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+fn argmax(l: &[f32]) -> Vec<bool> {
+    let plane = l.len() / 2;
+    (0..plane).map(|i| l[plane + i] > l[i]).collect()
+}
+
+/// Everything else at its default (the other rewrites on, eager im2col on).
+fn cfg(eager: bool, threads: usize) -> SegmenterConfig {
+    SegmenterConfig { eager_im2col: eager, threads: Some(threads), ..Default::default() }
+}
+
+fn check_fixture(stem: &str) {
+    let model = fixture(&format!("{stem}.onnx"));
+    if !model.exists() {
+        eprintln!("SKIPPED {stem}: {} is absent", model.display());
+        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
+        return;
+    }
+    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
+    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
+    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
+    let lazy = run(cfg(false, 1));
+    for threads in [1, 2] {
+        let fast = run(cfg(true, threads));
+        let (d, dt, l2) = (max_abs(&fast, &lazy), max_abs(&fast, &torch), rel_l2(&fast, &torch));
+        println!("{stem}: eager ({threads} thr) vs lazy: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}");
+        assert!(d <= EAGER_MAX_ABS, "{stem}: eager im2col changed the logits by {d}");
+        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
+        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
+        assert_eq!(argmax(&fast), argmax(&lazy), "{stem}: argmax differs from the lazy plan");
+    }
+    // The knobs do change the plan (tract's own optimisation in the scope has no lazy im2col
+    // left), and the scope ended with the load: tract's optimisation on this thread after an
+    // eager load is the lazy one again.
+    let lazy_ops = || lazy_im2col_ops(&model, None);
+    let before = lazy_ops();
+    assert!(before > 0, "{stem}: tract's default plan has no lazy im2col to replace");
+    let scope = KnobScope::new([
+        ("TRACT_LAZY_IM2COL_MIN_KERNEL", "1000000"),
+        ("TRACT_LAZY_IM2COL_MAX_EAGER_BYTES", "100000000000"),
+    ])
+    .unwrap();
+    assert_eq!(lazy_im2col_ops(&model, Some(&scope)), 0, "{stem}: the knobs left lazy im2col");
+    OnnxSegmenter::load_with(&model, cfg(true, 1)).expect("load");
+    assert_eq!(lazy_ops(), before, "{stem}: the eager scope leaked out of the load");
+}
+
+/// LazyIm2col nodes in tract's optimised plan of `model` (as exported), optimised in `scope`.
+fn lazy_im2col_ops(model: &Path, scope: Option<&KnobScope>) -> usize {
+    let m = tract_onnx::onnx().model_for_path(model).unwrap();
+    let typed = m.with_input_fact(0, f32::fact([1, 3, 256, 256]).into()).unwrap().into_typed().unwrap();
+    let opt = match scope {
+        Some(s) => s.enter(|| typed.into_optimized()).unwrap(),
+        None => typed.into_optimized().unwrap(),
+    };
+    opt.nodes().iter().filter(|n| n.op().name() == "LazyIm2col").count()
+}
+
+#[test]
+fn tiny_model_eager_im2col_is_exact() {
+    check_fixture("deeplabv3_mnv3l_w025_tiny");
+}
+
+#[test]
+fn full_model_eager_im2col_is_exact() {
+    check_fixture("deeplabv3_mnv3l_full_bncal");
+}

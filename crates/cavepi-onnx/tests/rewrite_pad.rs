@@ -1,0 +1,328 @@
+//! Exactness and preconditions of the explicit padding of depthwise convolutions
+//! ([`cavepi_onnx::rewrite_pad`]): on both fixtures the padded model gives the unpadded model's
+//! logits (to float rounding; measured bit-identical) and PyTorch's within the fixture bounds,
+//! with the same argmax, on 1 and 2 threads; on synthetic models it fires where its
+//! preconditions hold (and is exact there, also multi-threaded) and leaves every other
+//! convolution, and then the whole model, byte for byte as it was.
+
+use std::path::{Path, PathBuf};
+
+use cavepi_onnx::rewrite::read_model_proto;
+use cavepi_onnx::rewrite_pad::{pad_depthwise_borders, MAX_INTERIOR_FRACTION};
+use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+
+/// Padded vs unpadded: the same products, plus exact zeros; only the summation order may change.
+const PAD_MAX_ABS: f32 = 1e-5;
+/// The fixture bounds vs PyTorch.
+const TORCH_MAX_ABS: f32 = 1e-4;
+const TORCH_REL_L2: f64 = 2e-5;
+
+fn fixture(stem: &str) -> PathBuf {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if stem.contains("tiny") { here.join("tests/fixtures") } else { here.join("../../../shared/fixtures") }.join(stem)
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (num / den.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+fn argmax(l: &[f32]) -> Vec<bool> {
+    let plane = l.len() / 2;
+    (0..plane).map(|i| l[plane + i] > l[i]).collect()
+}
+
+/// Everything else at its default (the other rewrites on, eager im2col on).
+fn cfg(pad: bool, threads: usize) -> SegmenterConfig {
+    SegmenterConfig { pad_depthwise_borders: pad, threads: Some(threads), ..Default::default() }
+}
+
+fn check_fixture(stem: &str) {
+    let model = fixture(&format!("{stem}.onnx"));
+    if !model.exists() {
+        eprintln!("SKIPPED {stem}: {} is absent", model.display());
+        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
+        return;
+    }
+    // What fires: the backbone's three 5x5 dilation-2 depthwise convolutions at 16x16
+    // (blocks 13, 14, 15), a quarter of whose outputs read no padding.
+    let mut proto = read_model_proto(&model).expect("read");
+    let padded = pad_depthwise_borders(&mut proto, &[1, 3, 256, 256], &model).expect("pad");
+    println!("{stem}: padded {padded:?}");
+    assert_eq!(padded.len(), 3, "{padded:?}");
+    for (p, block) in padded.iter().zip([13, 14, 15]) {
+        assert!(p.node.contains(&format!("backbone.{block}/")), "{p:?}");
+        assert_eq!((p.kernel, p.dilations, p.pads), ([5, 5], [2, 2], [4; 4]), "{p:?}");
+        assert_eq!(&p.input_chw[1..], &[16, 16]);
+        assert!((p.interior_fraction - 0.25).abs() < 1e-12);
+    }
+
+    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
+    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
+    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
+    let plain = run(cfg(false, 1));
+    for threads in [1, 2] {
+        let fast = run(cfg(true, threads));
+        let (d, dt, l2) = (max_abs(&fast, &plain), max_abs(&fast, &torch), rel_l2(&fast, &torch));
+        println!(
+            "{stem}: padded ({threads} thr) vs unpadded: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}"
+        );
+        assert!(d <= PAD_MAX_ABS, "{stem}: the padding changed the logits by {d}");
+        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
+        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
+        assert_eq!(argmax(&fast), argmax(&plain), "{stem}: argmax differs from the unpadded model");
+    }
+}
+
+#[test]
+fn tiny_model_padding_is_exact() {
+    check_fixture("deeplabv3_mnv3l_w025_tiny");
+}
+
+#[test]
+fn full_model_padding_is_exact() {
+    check_fixture("deeplabv3_mnv3l_full_bncal");
+}
+
+// ---- synthetic models: input -> 1x1 conv (3 -> C) -> the convolution under test ----
+
+#[derive(Clone)]
+struct ConvSpec {
+    hw: [usize; 2],
+    channels: usize,
+    kernel: [usize; 2],
+    dilations: Vec<i64>,
+    pads: Vec<i64>,
+    strides: Vec<i64>,
+    group: i64,
+    auto_pad: Option<&'static str>,
+    bias: bool,
+    weight_is_graph_input: bool,
+    opset: i64,
+}
+
+impl ConvSpec {
+    /// A "same" depthwise convolution on 2 channels (the model's 2-class output).
+    fn same(hw: [usize; 2], kernel: [usize; 2], d: [i64; 2]) -> Self {
+        let p = [d[0] * (kernel[0] as i64 - 1) / 2, d[1] * (kernel[1] as i64 - 1) / 2];
+        ConvSpec {
+            hw,
+            channels: 2,
+            kernel,
+            dilations: d.to_vec(),
+            pads: vec![p[0], p[1], p[0], p[1]],
+            strides: vec![1, 1],
+            group: 2,
+            auto_pad: None,
+            bias: true,
+            weight_is_graph_input: false,
+            opset: 17,
+        }
+    }
+}
+
+fn f32_tensor(name: &str, dims: &[usize], seed: u32) -> pb::TensorProto {
+    let n: usize = dims.iter().product();
+    let mut s = seed.wrapping_mul(2654435761).wrapping_add(12345);
+    let raw = (0..n)
+        .flat_map(|_| {
+            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+            ((s >> 8) as f32 / (1 << 24) as f32 - 0.5).to_le_bytes()
+        })
+        .collect();
+    pb::TensorProto {
+        name: name.into(),
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: DataType::Float as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
+}
+
+fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
+    use pb::tensor_shape_proto::{dimension::Value, Dimension};
+    let dim =
+        dims.iter().map(|&d| Dimension { value: Some(Value::DimValue(d as i64)), ..Default::default() }).collect();
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: DataType::Float as i32,
+                shape: Some(pb::TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
+}
+
+/// `input 1x3xHxW -> Conv 1x1 (3 -> C) -> Conv under test (C -> 2) -> output`.
+fn model(spec: &ConvSpec) -> pb::ModelProto {
+    let [h, w] = spec.hw;
+    let c = spec.channels;
+    let cin = c / spec.group as usize;
+    let mut init = vec![f32_tensor("w0", &[c, 3, 1, 1], 1), f32_tensor("b0", &[c], 2)];
+    let wt = f32_tensor("w1", &[2, cin, spec.kernel[0], spec.kernel[1]], 3);
+    let mut inputs = vec![value_info("input", &[1, 3, h, w])];
+    if spec.weight_is_graph_input {
+        inputs.push(value_info("w1", &[2, cin, spec.kernel[0], spec.kernel[1]]));
+    }
+    init.push(wt);
+    let mut conv_inputs = vec!["x0".to_string(), "w1".to_string()];
+    if spec.bias {
+        init.push(f32_tensor("b1", &[2], 4));
+        conv_inputs.push("b1".into());
+    }
+    let mut attribute = vec![
+        attr_ints("kernel_shape", &[spec.kernel[0] as i64, spec.kernel[1] as i64]),
+        attr_ints("dilations", &spec.dilations),
+        attr_ints("pads", &spec.pads),
+        attr_ints("strides", &spec.strides),
+        pb::AttributeProto {
+            name: "group".into(),
+            r#type: AttributeType::Int as i32,
+            i: spec.group,
+            ..Default::default()
+        },
+    ];
+    if let Some(p) = spec.auto_pad {
+        attribute.push(pb::AttributeProto {
+            name: "auto_pad".into(),
+            r#type: AttributeType::String as i32,
+            s: p.as_bytes().to_vec(),
+            ..Default::default()
+        });
+    }
+    let nodes = vec![
+        pb::NodeProto {
+            name: "pre".into(),
+            op_type: "Conv".into(),
+            input: vec!["input".into(), "w0".into(), "b0".into()],
+            output: vec!["x0".into()],
+            attribute: vec![attr_ints("kernel_shape", &[1, 1])],
+            ..Default::default()
+        },
+        pb::NodeProto {
+            name: "dilated".into(),
+            op_type: "Conv".into(),
+            input: conv_inputs,
+            output: vec!["output".into()],
+            attribute,
+            ..Default::default()
+        },
+    ];
+    pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
+        graph: Some(pb::GraphProto {
+            name: "g".into(),
+            node: nodes,
+            initializer: init,
+            input: inputs,
+            output: vec![value_info("output", &[1, 2, h, w])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn input(hw: [usize; 2]) -> Vec<f32> {
+    (0..3 * hw[0] * hw[1]).map(|i| ((i * 7919 % 1009) as f32 / 1009.0 - 0.5) * 2.0).collect()
+}
+
+/// The padding fires on `spec` and gives the unpadded logits, on 1 and 2 threads.
+fn assert_padded_exact(spec: &ConvSpec) {
+    let proto = model(spec);
+    let mut padded = proto.clone();
+    let path = Path::new("synthetic.onnx");
+    let done = pad_depthwise_borders(&mut padded, &[1, 3, spec.hw[0], spec.hw[1]], path).expect("pad");
+    assert_eq!(done.len(), 1, "{done:?}");
+    assert_eq!(done[0].node, "dilated");
+    assert!(done[0].interior_fraction <= MAX_INTERIOR_FRACTION);
+    let graph = padded.graph.as_ref().unwrap();
+    let conv = graph.node.iter().find(|n| n.name == "dilated").unwrap();
+    assert!(conv.attribute.iter().any(|a| a.name == "pads" && a.ints == [0; 4]));
+    assert_eq!(graph.node.iter().filter(|n| n.op_type == "Concat").count(), 2);
+    let x = input(spec.hw);
+    let off = SegmenterConfig { pad_depthwise_borders: false, threads: Some(1), ..Default::default() };
+    let reference = OnnxSegmenter::from_proto(proto, path, off.clone()).unwrap().infer_logits(&x).unwrap();
+    for threads in [1, 2] {
+        // through the segmenter's own path (the config flag) as well as on the padded proto
+        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(true, threads)).unwrap();
+        let off = SegmenterConfig { threads: Some(threads), ..off.clone() };
+        let via_proto = OnnxSegmenter::from_proto(padded.clone(), path, off).unwrap();
+        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
+            let d = max_abs(&got, &reference);
+            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(d <= 1e-5 * scale.max(1.0), "padding changed the logits by {d} (scale {scale})");
+        }
+    }
+}
+
+/// The padding must not fire on `spec`, and must leave the model byte for byte as it was.
+fn assert_not_padded(spec: &ConvSpec) {
+    use prost::Message as _;
+    let proto = model(spec);
+    let mut padded = proto.clone();
+    let done =
+        pad_depthwise_borders(&mut padded, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("pad");
+    assert!(done.is_empty(), "fired: {done:?}");
+    assert_eq!(padded.encode_to_vec(), proto.encode_to_vec(), "a convolution that was not padded was changed");
+}
+
+#[test]
+fn fires_and_is_exact_on_mostly_border_depthwise_convs() {
+    // The backbone's case: 5x5, dilation 2, on 16x16 (interior 1/4).
+    assert_padded_exact(&ConvSpec::same([16, 16], [5, 5], [2, 2]));
+    // No bias; a rectangular map; different dilations per axis.
+    let mut s = ConvSpec::same([16, 12], [3, 5], [4, 2]);
+    s.bias = false;
+    assert_padded_exact(&s);
+    // Asymmetric pads that still keep the size (3 + 5 = 2 * 4).
+    let mut s = ConvSpec::same([16, 16], [5, 5], [2, 2]);
+    s.pads = vec![3, 4, 5, 4];
+    assert_padded_exact(&s);
+    // 3x3, dilation 2, on 8x8 (interior (4/8)^2).
+    assert_padded_exact(&ConvSpec::same([8, 8], [3, 3], [2, 2]));
+}
+
+#[test]
+fn does_not_fire_outside_its_preconditions() {
+    let base = ConvSpec::same([16, 16], [5, 5], [2, 2]);
+    // Mostly interior: 3x3 "same" on 16x16 (interior (14/16)^2 = 0.77).
+    assert_not_padded(&ConvSpec::same([16, 16], [3, 3], [1, 1]));
+    // Not depthwise: group 1.
+    let mut s = base.clone();
+    s.group = 1;
+    assert_not_padded(&s);
+    // No padding at all (a 1x1 output-size-keeping depthwise).
+    assert_not_padded(&ConvSpec::same([16, 16], [1, 1], [1, 1]));
+    // auto_pad set.
+    let mut s = base.clone();
+    s.auto_pad = Some("SAME_UPPER");
+    assert_not_padded(&s);
+    // The weight can be overridden by a graph input.
+    let mut s = base.clone();
+    s.weight_is_graph_input = true;
+    assert_not_padded(&s);
+    // Opset too old.
+    let mut s = base.clone();
+    s.opset = 3;
+    assert_not_padded(&s);
+}

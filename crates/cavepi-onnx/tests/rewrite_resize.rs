@@ -1,0 +1,350 @@
+//! Exactness and preconditions of the bilinear-resize-as-matrix-products rewrite
+//! ([`cavepi_onnx::rewrite_resize`]): on both fixtures the rewritten model gives the original's
+//! logits (to float rounding) and PyTorch's within the fixture bounds, with the same argmax; on
+//! synthetic models it fires where its preconditions hold (and matches tract's own resize
+//! there, also multi-threaded), and leaves every other resize untouched.
+
+use std::path::{Path, PathBuf};
+
+use cavepi_onnx::rewrite::read_model_proto;
+use cavepi_onnx::rewrite_resize::resize_as_matmuls;
+use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+
+/// Rewritten vs tract's resize: two-term sums in another order, weights rounded alike.
+const RESIZE_MAX_ABS: f32 = 1e-5;
+/// The fixture bounds vs PyTorch.
+const TORCH_MAX_ABS: f32 = 1e-4;
+const TORCH_REL_L2: f64 = 2e-5;
+
+fn fixture(stem: &str) -> PathBuf {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if stem.contains("tiny") { here.join("tests/fixtures") } else { here.join("../../../shared/fixtures") }.join(stem)
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (num / den.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+fn argmax(l: &[f32]) -> Vec<bool> {
+    let plane = l.len() / 2;
+    (0..plane).map(|i| l[plane + i] > l[i]).collect()
+}
+
+/// Only the resize rewrite, on or off (the other rewrites off, so it is tested alone).
+fn cfg(resize: bool, threads: usize) -> SegmenterConfig {
+    SegmenterConfig {
+        rewrite_saturated_dilations: false,
+        split_dilated_borders: false,
+        split_dilated_taps: false,
+        pad_depthwise_borders: false,
+        eager_im2col: false,
+        resize_as_matmuls: resize,
+        threads: Some(threads),
+        ..Default::default()
+    }
+}
+
+fn check_fixture(stem: &str) {
+    let model = fixture(&format!("{stem}.onnx"));
+    if !model.exists() {
+        eprintln!("SKIPPED {stem}: {} is absent", model.display());
+        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
+        return;
+    }
+    let mut proto = read_model_proto(&model).expect("read");
+    let done = resize_as_matmuls(&mut proto, &[1, 3, 256, 256], &model).expect("rewrite");
+    println!("{stem}: {done:?}");
+    let mut got: Vec<([usize; 2], [usize; 2])> = done.iter().map(|r| (r.from_hw, r.to_hw)).collect();
+    got.sort();
+    assert_eq!(got, vec![([1, 1], [16, 16]), ([16, 16], [256, 256])]);
+
+    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
+    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
+    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
+    let reference = run(cfg(false, 1));
+    for threads in [1, 2] {
+        let fast = run(cfg(true, threads));
+        let (d, dt, l2) = (max_abs(&fast, &reference), max_abs(&fast, &torch), rel_l2(&fast, &torch));
+        println!("{stem}: resize as matmuls ({threads} thr) vs tract's resize: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}");
+        assert!(d <= RESIZE_MAX_ABS, "{stem}: the rewrite changed the logits by {d}");
+        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
+        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
+        assert_eq!(argmax(&fast), argmax(&reference), "{stem}: argmax differs from the original");
+    }
+}
+
+#[test]
+fn tiny_model_resize_rewrite_is_exact() {
+    check_fixture("deeplabv3_mnv3l_w025_tiny");
+}
+
+#[test]
+fn full_model_resize_rewrite_is_exact() {
+    check_fixture("deeplabv3_mnv3l_full_bncal");
+}
+
+// ---- synthetic models: input -> (Conv kxk stride k | GlobalAveragePool + Conv 1x1) -> Resize ----
+
+#[derive(Clone)]
+struct Spec {
+    hw: [usize; 2],
+    /// Downsampling factor before the resize; 0 = global average pool (a 1x1 map).
+    down: usize,
+    mode: &'static str,
+    coord: Option<&'static str>,
+    exclude_outside: Option<i64>,
+    use_scales: bool,
+    opset: i64,
+}
+
+impl Spec {
+    fn new(hw: [usize; 2], down: usize) -> Self {
+        Spec {
+            hw,
+            down,
+            mode: "linear",
+            coord: Some("half_pixel"),
+            exclude_outside: None,
+            use_scales: false,
+            opset: 17,
+        }
+    }
+}
+
+fn f32_tensor(name: &str, dims: &[usize], seed: u32) -> pb::TensorProto {
+    let n: usize = dims.iter().product();
+    let mut s = seed.wrapping_mul(2654435761).wrapping_add(12345);
+    let raw = (0..n)
+        .flat_map(|_| {
+            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+            ((s >> 8) as f32 / (1 << 24) as f32 - 0.5).to_le_bytes()
+        })
+        .collect();
+    pb::TensorProto {
+        name: name.into(),
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: DataType::Float as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
+}
+
+fn tensor(name: &str, dt: DataType, raw: Vec<u8>, len: usize) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.into(),
+        dims: vec![len as i64],
+        data_type: dt as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
+}
+
+fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
+    use pb::tensor_shape_proto::{dimension::Value, Dimension};
+    let dim =
+        dims.iter().map(|&d| Dimension { value: Some(Value::DimValue(d as i64)), ..Default::default() }).collect();
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: DataType::Float as i32,
+                shape: Some(pb::TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
+}
+
+fn attr_str(name: &str, v: &str) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::String as i32,
+        s: v.as_bytes().to_vec(),
+        ..Default::default()
+    }
+}
+
+fn model(spec: &Spec) -> pb::ModelProto {
+    let [h, w] = spec.hw;
+    let mut init = vec![];
+    let mut nodes = vec![];
+    let (sh, sw) = if spec.down == 0 {
+        nodes.push(pb::NodeProto {
+            name: "pool".into(),
+            op_type: "GlobalAveragePool".into(),
+            input: vec!["input".into()],
+            output: vec!["p".into()],
+            ..Default::default()
+        });
+        init.push(f32_tensor("w", &[2, 3, 1, 1], 1));
+        nodes.push(pb::NodeProto {
+            name: "conv".into(),
+            op_type: "Conv".into(),
+            input: vec!["p".into(), "w".into()],
+            output: vec!["x".into()],
+            attribute: vec![attr_ints("kernel_shape", &[1, 1])],
+            ..Default::default()
+        });
+        (1, 1)
+    } else {
+        let k = spec.down;
+        init.push(f32_tensor("w", &[2, 3, k, k], 1));
+        nodes.push(pb::NodeProto {
+            name: "conv".into(),
+            op_type: "Conv".into(),
+            input: vec!["input".into(), "w".into()],
+            output: vec!["x".into()],
+            attribute: vec![
+                attr_ints("kernel_shape", &[k as i64, k as i64]),
+                attr_ints("strides", &[k as i64, k as i64]),
+            ],
+            ..Default::default()
+        });
+        (h / k, w / k)
+    };
+    let mut attribute = vec![attr_str("mode", spec.mode)];
+    if let Some(c) = spec.coord {
+        attribute.push(attr_str("coordinate_transformation_mode", c));
+    }
+    if let Some(e) = spec.exclude_outside {
+        attribute.push(pb::AttributeProto {
+            name: "exclude_outside".into(),
+            r#type: AttributeType::Int as i32,
+            i: e,
+            ..Default::default()
+        });
+    }
+    let inputs = if spec.use_scales {
+        let scales = [1.0f32, 1.0, h as f32 / sh as f32, w as f32 / sw as f32];
+        init.push(tensor("scales", DataType::Float, scales.iter().flat_map(|v| v.to_le_bytes()).collect(), 4));
+        vec!["x".into(), String::new(), "scales".into()]
+    } else {
+        let sizes = [1i64, 2, h as i64, w as i64];
+        init.push(tensor("sizes", DataType::Int64, sizes.iter().flat_map(|v| v.to_le_bytes()).collect(), 4));
+        vec!["x".into(), String::new(), String::new(), "sizes".into()]
+    };
+    let inputs = if spec.opset < 11 { vec!["x".into(), "scales".into()] } else { inputs };
+    if spec.opset < 11 && !spec.use_scales {
+        let scales = [1.0f32, 1.0, h as f32 / sh as f32, w as f32 / sw as f32];
+        init.push(tensor("scales", DataType::Float, scales.iter().flat_map(|v| v.to_le_bytes()).collect(), 4));
+    }
+    nodes.push(pb::NodeProto {
+        name: "resize".into(),
+        op_type: "Resize".into(),
+        input: inputs,
+        output: vec!["output".into()],
+        attribute,
+        ..Default::default()
+    });
+    pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
+        graph: Some(pb::GraphProto {
+            name: "g".into(),
+            node: nodes,
+            initializer: init,
+            input: vec![value_info("input", &[1, 3, h, w])],
+            output: vec![value_info("output", &[1, 2, h, w])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn input(hw: [usize; 2]) -> Vec<f32> {
+    (0..3 * hw[0] * hw[1]).map(|i| ((i * 7919 % 1009) as f32 / 1009.0 - 0.5) * 2.0).collect()
+}
+
+fn assert_rewrite_exact(spec: &Spec) {
+    let proto = model(spec);
+    let mut rewritten = proto.clone();
+    let path = Path::new("synthetic.onnx");
+    let done = resize_as_matmuls(&mut rewritten, &[1, 3, spec.hw[0], spec.hw[1]], path).expect("rewrite");
+    assert_eq!(done.len(), 1, "{done:?}");
+    assert_eq!(done[0].to_hw, spec.hw);
+    let graph = rewritten.graph.as_ref().unwrap();
+    assert!(graph.node.iter().all(|n| n.op_type != "Resize"));
+    let x = input(spec.hw);
+    let reference = OnnxSegmenter::from_proto(proto, path, cfg(false, 1)).unwrap().infer_logits(&x).unwrap();
+    for threads in [1, 2] {
+        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(true, threads)).unwrap();
+        let via_proto = OnnxSegmenter::from_proto(rewritten.clone(), path, cfg(false, threads)).unwrap();
+        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
+            let d = max_abs(&got, &reference);
+            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(d <= 2e-6 * scale.max(1.0), "{:?}: the rewrite changed the output by {d} (scale {scale})", spec.hw);
+        }
+    }
+}
+
+fn assert_not_rewritten(spec: &Spec) {
+    let proto = model(spec);
+    let mut rewritten = proto.clone();
+    let done = resize_as_matmuls(&mut rewritten, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx"))
+        .expect("rewrite");
+    assert!(done.is_empty(), "fired: {done:?}");
+    assert_eq!(rewritten, proto, "a resize that was not rewritten was changed");
+}
+
+#[test]
+fn fires_and_matches_tracts_resize() {
+    // The DeepLabV3 shapes, scaled down: 16x upsampling, and the 1x1 broadcast.
+    assert_rewrite_exact(&Spec::new([64, 64], 16));
+    assert_rewrite_exact(&Spec::new([32, 48], 0));
+    // Rectangular, non-power-of-two factors, pytorch_half_pixel, scales instead of sizes.
+    assert_rewrite_exact(&Spec::new([24, 40], 4));
+    let mut s = Spec::new([30, 18], 3);
+    s.coord = Some("pytorch_half_pixel");
+    assert_rewrite_exact(&s);
+    let mut s = Spec::new([32, 32], 8);
+    s.use_scales = true;
+    assert_rewrite_exact(&s);
+    // No coordinate_transformation_mode attribute: half_pixel is the default.
+    let mut s = Spec::new([16, 16], 2);
+    s.coord = None;
+    assert_rewrite_exact(&s);
+}
+
+#[test]
+fn does_not_fire_outside_its_preconditions() {
+    let base = Spec::new([64, 64], 16);
+    for mode in ["nearest", "cubic"] {
+        let mut s = base.clone();
+        s.mode = mode;
+        assert_not_rewritten(&s);
+    }
+    for coord in ["align_corners", "asymmetric", "tf_crop_and_resize", "half_pixel_symmetric"] {
+        let mut s = base.clone();
+        s.coord = Some(coord);
+        assert_not_rewritten(&s);
+    }
+    let mut s = base.clone();
+    s.exclude_outside = Some(1);
+    assert_not_rewritten(&s);
+    // Resize-10 (other coordinates) and Resize-18 (axes, antialias).
+    for opset in [10, 18] {
+        let mut s = base.clone();
+        s.opset = opset;
+        assert_not_rewritten(&s);
+    }
+    // An input map above MAX_INPUT_HW (80x80 = 6400 > 4096): 80x80 -> 160x160.
+    assert_not_rewritten(&Spec::new([160, 160], 2));
+}

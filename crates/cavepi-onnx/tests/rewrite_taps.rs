@@ -1,0 +1,371 @@
+//! Exactness and preconditions of the per-tap split of dilated convolutions
+//! ([`cavepi_onnx::rewrite_taps`]): on both fixtures the split model gives the unsplit model's
+//! logits (to float rounding: the summation order changes) and PyTorch's within the fixture
+//! bounds, with the same argmax, on 1 and 2 threads; on synthetic one-convolution models it
+//! fires where its preconditions hold (and is exact to rounding there, also multi-threaded),
+//! and leaves every other convolution, and then the whole model, byte for byte as it was.
+
+use std::path::{Path, PathBuf};
+
+use cavepi_onnx::rewrite::read_model_proto;
+
+use cavepi_onnx::rewrite_taps::{split_dilated_taps, MAX_PIXELS};
+use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+
+/// Split vs unsplit: the same products minus exact zeros, summed in another order.
+const SPLIT_MAX_ABS: f32 = 1e-5;
+/// The fixture bounds vs PyTorch.
+const TORCH_MAX_ABS: f32 = 1e-4;
+const TORCH_REL_L2: f64 = 2e-5;
+
+fn fixture(stem: &str) -> PathBuf {
+    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
+    if stem.contains("tiny") { here.join("tests/fixtures") } else { here.join("../../../shared/fixtures") }.join(stem)
+}
+
+fn read_f32(path: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
+    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+    (num / den.max(f64::MIN_POSITIVE)).sqrt()
+}
+
+fn argmax(l: &[f32]) -> Vec<bool> {
+    let plane = l.len() / 2;
+    (0..plane).map(|i| l[plane + i] > l[i]).collect()
+}
+
+/// The per-tap split on or off; the border split off (so that "off" is the unsplit
+/// convolution), the rest at its default.
+fn cfg(taps: bool, threads: usize) -> SegmenterConfig {
+    SegmenterConfig {
+        split_dilated_taps: taps,
+        split_dilated_borders: false,
+        threads: Some(threads),
+        ..Default::default()
+    }
+}
+
+fn check_fixture(stem: &str) {
+    let model = fixture(&format!("{stem}.onnx"));
+    if !model.exists() {
+        eprintln!("SKIPPED {stem}: {} is absent", model.display());
+        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
+        return;
+    }
+    // What fires: exactly the ASPP's rate-12 3x3 at 16x16 (after the saturated rewrite, which
+    // the segmenter applies first; without it rates 24/36 are one centre block and do not
+    // qualify either), keeping 1/4 of the products, and the head's 3x3 at 16x16 (dilation 1,
+    // keeping (46/48)^2), 9 taps each.
+    for saturated_first in [false, true] {
+        let mut proto = read_model_proto(&model).expect("read");
+        if saturated_first {
+            cavepi_onnx::rewrite::rewrite_saturated_dilations(&mut proto, &[1, 3, 256, 256], &model).expect("rw");
+        }
+        let split = split_dilated_taps(&mut proto, &[1, 3, 256, 256], &model).expect("split");
+        println!("{stem}: split {split:?}");
+        assert_eq!(split.len(), 2, "{split:?}");
+        assert!(split[0].node.ends_with("convs.1/convs.1.0/Conv"), "{split:?}");
+        assert_eq!(split[0].dilations, [12, 12]);
+        assert!((split[0].kept_fraction - 0.25).abs() < 1e-12);
+        assert!(split[1].node.ends_with(".1/Conv"), "{split:?}");
+        assert_eq!(split[1].dilations, [1, 1]);
+        assert!((split[1].kept_fraction - (46.0f64 / 48.0).powi(2)).abs() < 1e-12);
+        for s in &split {
+            assert_eq!((s.feature_hw, s.kernel, s.taps), ([16, 16], [3, 3], 9), "{s:?}");
+        }
+    }
+
+    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
+    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
+    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
+    let plain = run(cfg(false, 1));
+    for threads in [1, 2] {
+        let fast = run(cfg(true, threads));
+        let (d, dt, l2) = (max_abs(&fast, &plain), max_abs(&fast, &torch), rel_l2(&fast, &torch));
+        println!(
+            "{stem}: per-tap ({threads} thr) vs unsplit: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}"
+        );
+        assert!(d <= SPLIT_MAX_ABS, "{stem}: the split changed the logits by {d}");
+        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
+        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
+        assert_eq!(argmax(&fast), argmax(&plain), "{stem}: argmax differs from the unsplit model");
+    }
+}
+
+#[test]
+fn tiny_model_tap_split_is_exact() {
+    check_fixture("deeplabv3_mnv3l_w025_tiny");
+}
+
+#[test]
+fn full_model_tap_split_is_exact() {
+    check_fixture("deeplabv3_mnv3l_full_bncal");
+}
+
+// ---- synthetic one-convolution models ----
+
+/// The test convolution's parameters.
+#[derive(Clone)]
+struct ConvSpec {
+    hw: [usize; 2],
+    channels: usize,
+    kernel: [usize; 2],
+    dilations: Vec<i64>,
+    pads: Vec<i64>,
+    strides: Vec<i64>,
+    group: i64,
+    auto_pad: Option<&'static str>,
+    bias: bool,
+    weight_is_graph_input: bool,
+    opset: i64,
+}
+
+impl ConvSpec {
+    fn same(hw: [usize; 2], kernel: [usize; 2], d: [i64; 2]) -> Self {
+        let p = [d[0] * (kernel[0] as i64 - 1) / 2, d[1] * (kernel[1] as i64 - 1) / 2];
+        ConvSpec {
+            hw,
+            channels: 4,
+            kernel,
+            dilations: d.to_vec(),
+            pads: vec![p[0], p[1], p[0], p[1]],
+            strides: vec![1, 1],
+            group: 1,
+            auto_pad: None,
+            bias: true,
+            weight_is_graph_input: false,
+            opset: 17,
+        }
+    }
+}
+
+fn f32_tensor(name: &str, dims: &[usize], seed: u32) -> pb::TensorProto {
+    let n: usize = dims.iter().product();
+    let mut s = seed.wrapping_mul(2654435761).wrapping_add(12345);
+    let raw = (0..n)
+        .flat_map(|_| {
+            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
+            ((s >> 8) as f32 / (1 << 24) as f32 - 0.5).to_le_bytes()
+        })
+        .collect();
+    pb::TensorProto {
+        name: name.into(),
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: DataType::Float as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
+}
+
+fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
+    use pb::tensor_shape_proto::{dimension::Value, Dimension};
+    let dim =
+        dims.iter().map(|&d| Dimension { value: Some(Value::DimValue(d as i64)), ..Default::default() }).collect();
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: DataType::Float as i32,
+                shape: Some(pb::TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
+}
+
+/// `input 1x3xHxW -> Conv 1x1 (3 -> C) -> Conv under test (C -> 2) -> output`.
+fn model(spec: &ConvSpec) -> pb::ModelProto {
+    let [h, w] = spec.hw;
+    let c = spec.channels;
+    let cin = c / spec.group as usize;
+    let mut init = vec![f32_tensor("w0", &[c, 3, 1, 1], 1), f32_tensor("b0", &[c], 2)];
+    let wt = f32_tensor("w1", &[2, cin, spec.kernel[0], spec.kernel[1]], 3);
+    let mut inputs = vec![value_info("input", &[1, 3, h, w])];
+    if spec.weight_is_graph_input {
+        inputs.push(value_info("w1", &[2, cin, spec.kernel[0], spec.kernel[1]]));
+    }
+    init.push(wt);
+    let mut conv_inputs = vec!["x0".to_string(), "w1".to_string()];
+    if spec.bias {
+        init.push(f32_tensor("b1", &[2], 4));
+        conv_inputs.push("b1".into());
+    }
+    let mut attribute = vec![
+        attr_ints("kernel_shape", &[spec.kernel[0] as i64, spec.kernel[1] as i64]),
+        attr_ints("dilations", &spec.dilations),
+        attr_ints("pads", &spec.pads),
+        attr_ints("strides", &spec.strides),
+        pb::AttributeProto {
+            name: "group".into(),
+            r#type: AttributeType::Int as i32,
+            i: spec.group,
+            ..Default::default()
+        },
+    ];
+    if let Some(p) = spec.auto_pad {
+        attribute.push(pb::AttributeProto {
+            name: "auto_pad".into(),
+            r#type: AttributeType::String as i32,
+            s: p.as_bytes().to_vec(),
+            ..Default::default()
+        });
+    }
+    let nodes = vec![
+        pb::NodeProto {
+            name: "pre".into(),
+            op_type: "Conv".into(),
+            input: vec!["input".into(), "w0".into(), "b0".into()],
+            output: vec!["x0".into()],
+            attribute: vec![attr_ints("kernel_shape", &[1, 1])],
+            ..Default::default()
+        },
+        pb::NodeProto {
+            name: "dilated".into(),
+            op_type: "Conv".into(),
+            input: conv_inputs,
+            output: vec!["output".into()],
+            attribute,
+            ..Default::default()
+        },
+    ];
+    pb::ModelProto {
+        ir_version: 8,
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
+        graph: Some(pb::GraphProto {
+            name: "g".into(),
+            node: nodes,
+            initializer: init,
+            input: inputs,
+            output: vec![value_info("output", &[1, 2, h, w])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn input(hw: [usize; 2]) -> Vec<f32> {
+    (0..3 * hw[0] * hw[1]).map(|i| ((i * 7919 % 1009) as f32 / 1009.0 - 0.5) * 2.0).collect()
+}
+
+/// The per-tap split fires on `spec` in `taps` taps and gives the unsplit logits (to
+/// rounding), on 1 and 2 threads.
+fn assert_split_exact(spec: &ConvSpec, taps: usize) {
+    let proto = model(spec);
+    let mut split = proto.clone();
+    let done =
+        split_dilated_taps(&mut split, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("split");
+    assert_eq!(done.len(), 1, "{done:?}");
+    assert_eq!(done[0].node, "dilated");
+    assert_eq!(done[0].taps, taps, "{done:?}");
+    assert!(spec.hw[0] * spec.hw[1] <= MAX_PIXELS);
+    let graph = split.graph.as_ref().unwrap();
+    assert!(graph.node.iter().all(|n| n.op_type != "Conv" || n.name != "dilated"));
+    assert_eq!(graph.node.iter().filter(|n| n.op_type == "Conv").count(), 1 + taps);
+    assert!(graph.initializer.iter().all(|t| t.name != "w1"), "the replaced kernel is dropped");
+    let x = input(spec.hw);
+    let path = Path::new("synthetic.onnx");
+    let reference = OnnxSegmenter::from_proto(proto, path, cfg(false, 1)).unwrap().infer_logits(&x).unwrap();
+    for threads in [1, 2] {
+        // through the segmenter's own path (the config flag) as well as on the split proto
+        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(true, threads)).unwrap();
+        let via_proto = OnnxSegmenter::from_proto(split.clone(), path, cfg(false, threads)).unwrap();
+        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
+            let d = max_abs(&got, &reference);
+            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(d <= 1e-5 * scale.max(1.0), "split changed the logits by {d} (scale {scale})");
+        }
+    }
+}
+
+/// The per-tap split must not fire on `spec`, and must leave the model byte for byte as it was.
+fn assert_not_split(spec: &ConvSpec) {
+    use prost::Message as _;
+    let proto = model(spec);
+    let mut split = proto.clone();
+    let done =
+        split_dilated_taps(&mut split, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("split");
+    assert!(done.is_empty(), "fired: {done:?}");
+    assert_eq!(split.encode_to_vec(), proto.encode_to_vec(), "a convolution that was not split was changed");
+}
+
+#[test]
+fn fires_and_is_exact_on_aspp_like_convs() {
+    // The ASPP case: 3x3, rate 12, on 16x16.
+    assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [12, 12]), 9);
+    // No bias, and a rectangular map where W saturates (only the centre column of taps).
+    let mut s = ConvSpec::same([16, 10], [3, 3], [12, 12]);
+    s.bias = false;
+    assert_split_exact(&s, 3);
+    // 5x5 at rate 5 on 12x12 (every tap reads some input), and different rates per axis.
+    assert_split_exact(&ConvSpec::same([12, 12], [5, 5], [5, 5]), 25);
+    assert_split_exact(&ConvSpec::same([16, 20], [3, 3], [10, 14]), 9);
+    // A 1-wide kernel axis.
+    assert_split_exact(&ConvSpec::same([16, 16], [3, 1], [12, 1]), 3);
+    // Not dilated ("same" 3x3, as the head's), rate 6, and a map of exactly MAX_PIXELS.
+    assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [1, 1]), 9);
+    assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [6, 6]), 9);
+    assert_split_exact(&ConvSpec::same([32, 32], [3, 3], [1, 1]), 9);
+    // More channels.
+    let mut s = ConvSpec::same([16, 16], [3, 3], [12, 12]);
+    s.channels = 24;
+    assert_split_exact(&s, 9);
+}
+
+#[test]
+fn does_not_fire_outside_its_preconditions() {
+    let base = ConvSpec::same([16, 16], [3, 3], [12, 12]);
+    // A map larger than MAX_PIXELS (33 x 32 > 1024), dilated or not.
+    assert_not_split(&ConvSpec::same([33, 32], [3, 3], [1, 1]));
+    assert_not_split(&ConvSpec::same([33, 32], [3, 3], [12, 12]));
+    // Saturated (rate >= size): the centre tap only, the saturated rewrite's job.
+    assert_not_split(&ConvSpec::same([16, 16], [3, 3], [24, 24]));
+    // A 1x1 kernel: one block.
+    assert_not_split(&ConvSpec::same([16, 16], [1, 1], [1, 1]));
+    // Strided.
+    let mut s = base.clone();
+    s.strides = vec![2, 2];
+    assert_not_split(&s);
+    // Pads that are not "same" (asymmetric, or smaller).
+    let mut s = base.clone();
+    s.pads = vec![12, 12, 11, 12];
+    assert_not_split(&s);
+    let mut s = base.clone();
+    s.pads = vec![6, 6, 6, 6];
+    assert_not_split(&s);
+    // Grouped.
+    let mut s = base.clone();
+    s.group = 2;
+    assert_not_split(&s);
+    // auto_pad set.
+    let mut s = base.clone();
+    s.auto_pad = Some("SAME_UPPER");
+    assert_not_split(&s);
+    // The weight can be overridden by a graph input.
+    let mut s = base.clone();
+    s.weight_is_graph_input = true;
+    assert_not_split(&s);
+    // Even kernel.
+    let mut s = ConvSpec::same([16, 16], [2, 2], [12, 12]);
+    s.pads = vec![6, 6, 6, 6];
+    assert_not_split(&s);
+    // Opset too old for Pad with inputs.
+    let mut s = base.clone();
+    s.opset = 10;
+    assert_not_split(&s);
+}
