@@ -1,54 +1,109 @@
-//! A ground-plane line follower: pure pursuit on the guide line as seen on the floor, an alternative to the paper's PD
-//! on the image angle psi (facts sections 5, 6 and 9).
+//! A ground-plane line follower (`controller = "ours"` in the twin): pure pursuit on the guide line as seen on the
+//! floor, a current observer and model-based thrust allocation, an alternative to the paper's PD on the image angle
+//! psi (facts sections 5, 6 and 9; docs/follower.md has the design, the parameters and the measurements).
 //!
 //! # Design
 //!
-//! 1. **Ground projection** ([`ground_point`]). Every mask sample (u, v) of a [`LineObservation`] becomes the floor
-//!    point where its ray meets the plane. The ray in the optical frame (= body FRD) is `d_c = ((u - cx)/fx, (v -
-//!    cy)/fy, 1)`; levelled with the roll and pitch at capture, `d_g = Ry(pitch) Rx(roll) d_c`; the floor point is `(h
-//!    / d_g.z) d_g`. The ground frame G has its origin on the floor below the camera, x forward along the heading at
-//!    capture, y starboard. The camera height is `h = (sonar_range + camera_above_sonar) cos(roll) cos(pitch)` (the
-//!    sonar and camera lie on the body z axis; a flat floor), or [`FollowerConfig::fallback_camera_height_m`].
+//! 1. **Ground projection** ([`ground_point`]). Every mask sample (u, v) of a [`LineObservation`] (the whole image,
+//!    not the planner's forward part) becomes the floor point where its ray meets the plane. The ray in the optical
+//!    frame (= body FRD) is `d_c = ((u - cx)/fx, (v - cy)/fy, 1)`; levelled with the IMU's roll and pitch at capture,
+//!    `d_g = Ry(pitch) Rx(roll) d_c`; the floor point is `(h / d_g.z) d_g`. The ground frame G has its origin on the
+//!    floor below the camera, x forward along the heading at capture, y starboard. The camera height is `h =
+//!    (sonar_range + camera_above_sonar) cos(roll) cos(pitch)` (the sonar and camera lie on the body z axis; a flat
+//!    floor), or [`FollowerConfig::fallback_camera_height_m`].
 //! 2. **Fit** (points within `fit_radius_m`). A deterministic RANSAC (all pairs of up to 40 evenly spaced points,
 //!    truncated-quadratic score, then two total-least-squares refits on the inliers) gives the dominant line; a second
 //!    RANSAC on the rest gives a second branch. The two form a corner when they cross at >= `min_corner_angle_rad` and
 //!    the crossing C lies within `corner_gap_m` of both inlier sets. The branch whose far end (its inlier farthest from
-//!    C) lies more ahead (larger x) is the branch ahead: the path is "incoming line up to C, then the branch ahead". A
-//!    lone line is directed to agree with the previous estimate (else forward, x > 0).
+//!    C) lies farther along the direction of travel (the previous estimate's line under the vehicle, else the heading)
+//!    is the branch ahead: the path is "incoming line up to C, then the branch ahead". A lone line is directed to agree
+//!    with the previous estimate (else forward, x > 0).
 //! 3. **Smoothing and gating** ([`FollowerConfig::smoothing`]). The previous estimate is propagated to the new capture
 //!    (step 4) and compared with the new incoming line: within `gate_heading_rad` and `gate_offset_m` it is blended
 //!    exponentially (`q <- q + smoothing (q_new - q)` for heading and offset); matching the previous branch ahead, the
 //!    vehicle has passed the corner and the new fit replaces the estimate; else the frame is rejected, up to
 //!    `max_rejected_frames` in a row, after which the new fit is taken (the line really moved). The branch ahead is
 //!    taken from the latest frame.
-//! 4. **Latency compensation**. A line (heading `a`, offset `o`) captured at yaw `psi_c` is seen at yaw `psi` with
-//!    heading `a - dpsi`, `dpsi = wrap(psi - psi_c)`, and offset `o - n . t`, `n = (-sin a, cos a)`, where `t = s (cos
-//!    dpsi/2, sin dpsi/2)` is the displacement, `s = speed_per_x_mps * x_last * (t - t_c)` (currents are not known).
-//! 5. **Pure pursuit** ([`GroundFollower::command`]). The vehicle (origin) is projected on the path; the goal is
-//!    `lookahead_m` further along it (onto the branch ahead when the corner comes first). With the goal `(g_x, g_y)` at
-//!    distance `l`, the arc through it tangent to the heading has curvature `kappa = 2 g_y / l^2` (`2 sign(g_y) / l`
-//!    when the goal is behind). `r = yaw_gain_r_m kappa + cross_track_ki * integral(e dt)`, clipped to `+/- max_r`;
-//!    near a straight line `kappa ~ 2 psi_e / L + 2 e / L^2`, a PD law on the cross-track error `e` with the heading
-//!    error as its rate. The integral lets the vehicle, which has no sway thruster, crab into a steady cross-current
-//!    with `e -> 0`; it is frozen while cornering, beyond `integral_max_heading_error_rad`, or when the command
-//!    saturates in its direction, and reset when the path advances past a corner. Surge: `x = cruise_x - (cruise_x -
-//!    min_x) min(1, max((psi_e/slow_heading)^2, (kappa/slow_curvature)^2))`.
+//! 4. **Latency compensation by dead reckoning**. At every command tick the follower integrates a surge-speed model
+//!    (`m du/dt = F - X_u u - X_uu u |u|`, driven by the force its own last command produces through the T200 curve)
+//!    along the IMU's yaw, plus the estimated current, and keeps the camera nadir's track (the camera sits
+//!    `camera_x_m` from the yaw centre) for the last 3 s. A line (heading `a`, offset `o`) captured at yaw `psi_c`
+//!    is seen now, at yaw `psi`, with heading `a - dpsi`, `dpsi = wrap(psi - psi_c)`, and offset `o - n . t`, `n =
+//!    (-sin a, cos a)`, `t` = the camera's displacement since the capture in the capture frame.
+//! 5. **Current observer** (`observer_gain`). When a frame is blended, the line most nearly along the heading is
+//!    compared with its prediction (the previous estimate moved by the dead reckoning): an offset change the
+//!    prediction missed is a drift across that line, `v = -(o_new - o_pred) / dt`, and the current's component along
+//!    the line's normal moves by `observer_gain v` (a first-order disturbance observer on the drift across the line,
+//!    time constant about `dt / gain` = 0.9 s). Frames after a turn (`observer_max_turn_rad`) and lines beyond
+//!    `observer_max_heading_rad` are not used; of a corner's two branches only the one nearer the heading (unless
+//!    `observer_all_lines_when_holding` and station keeping).
+//! 6. **Guidance** ([`GroundFollower::command`]). The vehicle is projected on the path; the goal is `lookahead_m`
+//!    further along it. Before a corner the lookahead shrinks to the distance to the corner (not below
+//!    `min_lookahead_m`), so the vehicle turns at the corner rather than cutting it. The ground velocity wanted points
+//!    at the goal with speed `cruise_speed_mps`, slowed linearly over `slow_distance_m` before a corner to
+//!    `corner_speed_frac` of it; the velocity through the water is that minus the current, and its direction is the
+//!    heading wanted `beta` (the vehicle cannot sway: it crabs). In the start-up phases ([`GroundFollower::command_with`]
+//!    with `go = false`) the ground velocity is `hold_gain_per_s` times the cross-track error, towards the line:
+//!    station keeping.
+//! 7. **Control and allocation**. Surge speed wanted: `u = max(0, exp(-(beta/turn_in_place_rad)^2) v_x - c_x)` in
+//!    the body frame (turn before going, but keep stemming the current). Surge force: quadratic drag plus the speed
+//!    model's lag, `F = X_u u + X_uu u^2 + m (u - u_hat) / 2 s`. Yaw: a rate loop on the IMU's yaw rate, `w_d =
+//!    clip(yaw_rate_per_rad beta, max_yaw_rate_rps)`, `N = J k (w_d - w) + N_r w_d + N_rr w_d |w_d|`. The two rear
+//!    thrusters take `F / 2 +- N / 2b`; each thrust goes through the inverse T200 curve ([`pwm_offset_us`], which
+//!    jumps the dead band) to a PWM offset, and the offsets back through ArduSub's mixer (`rear-left = x + r`,
+//!    `rear-right = x - r`, `us_per_stick`) to the sticks `x` and `r`.
 //!
 //! Signs: `r > 0` yaws to starboard; `cross_track_m > 0` and `heading_error_rad > 0` when the line lies / heads to
 //! starboard of the vehicle, so positive errors give `r > 0`.
 //!
 //! # Limitations
 //! * Flat, level floor under the whole view; a slope biases distances by its angle.
-//! * The reference point is the camera's nadir, not the body origin or the yaw centre.
+//! * The reference point is the camera's nadir.
 //! * At most one corner in view; a T junction or a distractor crossing the line is taken as the dominant line only, and
 //!   a false branch ahead in one frame is not gated.
-//! * The displacement model ignores currents and sway drift; the yaw gain folds in the unknown yaw rate per r unit and
-//!   the speed, so it needs tuning in the twin.
+//! * The vehicle model (drag, inertia, the T200 curve, the mixer's scale) is the twin's: on the vehicle it must be
+//!   identified. The observer absorbs a constant error of the speed model across the line, not along it.
+//! * The observer learns the current only while the line is in view and nearly along the heading; the start-up at the
+//!   surface, before the depth settles, is where a strong current still carries the vehicle off (docs/follower.md).
 //! * The camera intrinsics must match the image the mask samples come from.
 
 use cavepi_core::frames::{wrap_pi, Euler, Pinhole};
 use cavepi_core::messages::LineObservation;
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// T200 steady thrust against the PWM distance from 1500 us, forward (N per us offset),
+/// sampled from the twin's curve (`cavepi_sim::thruster`, near-dead-band exponent 2).
+pub const T200_FORWARD_N: [[f64; 2]; 12] = [
+    [28.0, 0.0],
+    [32.0, 0.0148],
+    [38.0, 0.0926],
+    [46.0, 0.2999],
+    [56.0, 0.7258],
+    [70.0, 1.6330],
+    [90.0, 3.5586],
+    [124.0, 8.5318],
+    [160.0, 13.1145],
+    [228.0, 21.7708],
+    [300.0, 34.5685],
+    [400.0, 51.4850],
+];
+
+/// The same for reverse thrust (magnitudes), N.
+pub const T200_REVERSE_N: [[f64; 2]; 12] = [
+    [28.0, 0.0],
+    [32.0, 0.0079],
+    [38.0, 0.0496],
+    [46.0, 0.1607],
+    [56.0, 0.3887],
+    [70.0, 0.8747],
+    [90.0, 1.9061],
+    [124.0, 4.5698],
+    [160.0, 8.6398],
+    [228.0, 17.8967],
+    [300.0, 27.0171],
+    [400.0, 40.2070],
+];
 
 /// Follower settings; every field has a default (serde `default`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -56,24 +111,64 @@ use serde::{Deserialize, Serialize};
 pub struct FollowerConfig {
     /// Pure-pursuit lookahead along the line from the vehicle's projection, m. Default 0.35.
     pub lookahead_m: f64,
-    /// Surge on a straight line, stick units (the paper's 190, for comparable laps). Default 190.
-    pub cruise_x: i16,
-    /// Surge in the sharpest turns, stick units. Default 60.
-    pub min_x: i16,
-    /// |Heading error| at which surge is down to `min_x`, rad (quadratic ramp). Default 0.8.
-    pub slow_heading_rad: f64,
-    /// |Curvature| at which surge is down to `min_x`, 1/m (quadratic ramp). Default 4.
-    pub slow_curvature_inv_m: f64,
-    /// Yaw command per unit of pursuit curvature, r units per (1/m) = r m. Default 40.
-    pub yaw_gain_r_m: f64,
-    /// Yaw command clip |r|, stick units (the paper's 200). Default 200.
+    /// Shortest lookahead, m: before a corner the goal stays on the corner until it is this
+    /// close, so that the vehicle turns at the corner instead of cutting it. Default 0.08.
+    pub min_lookahead_m: f64,
+    /// Ground speed along a straight line, m/s (the paper's x = 190 gives 0.054 m/s in the
+    /// twin; 0.08 makes up for the slower corners: about the paper's lap time). Default 0.08.
+    pub cruise_speed_mps: f64,
+    /// Station keeping (start-up phases): speed towards the line per m of cross-track error, 1/s. Default 0.3.
+    pub hold_gain_per_s: f64,
+    /// Slow down over this distance before a corner, m (linearly to 0 at the corner). Default 0.25.
+    pub slow_distance_m: f64,
+    /// Slowest speed at a corner, as a fraction of `cruise_speed_mps`. Default 0.5.
+    pub corner_speed_frac: f64,
+    /// The surge speed is scaled by `exp(-(beta / b0)^2)` for a heading error beta, so that
+    /// the vehicle turns (nearly) in place before it goes: b0, rad. Default 0.2.
+    pub turn_in_place_rad: f64,
+    /// Desired yaw rate per rad of heading error, 1/s. Default 0.8.
+    pub yaw_rate_per_rad: f64,
+    /// Largest desired yaw rate, rad/s. Default 0.45.
+    pub max_yaw_rate_rps: f64,
+    /// Yaw-rate loop gain (on the IMU's rate), 1/s. Default 10.
+    pub yaw_rate_gain_per_s: f64,
+    /// Lateral speed per m of cross-track integral (0: off; the observer does the job), 1/s^2. Default 0.
+    pub cross_track_ki_per_s2: f64,
+    /// Bound on the integral's lateral speed, m/s. Default 0.05.
+    pub integral_limit_mps: f64,
+    /// Current observer: weight of one frame's innovation, 0..1 (0: off). Default 0.3.
+    pub observer_gain: f64,
+    /// Bound on the estimated current, m/s. Default 0.5.
+    pub max_current_mps: f64,
+    /// Station keeping, let the observer use every matching line (both branches of a corner),
+    /// not only the one most nearly along the heading. Default false: it learns a strong current
+    /// faster in the start-up phases but picks up a false one near a corner without current.
+    pub observer_all_lines_when_holding: bool,
+    /// The observer skips frames after a turn of more than this since the previous one, rad. Default 0.05.
+    pub observer_max_turn_rad: f64,
+    /// The observer uses only lines within this angle of the heading, rad (a vehicle crabbing
+    /// into a strong current heads far off the line; 1.6 > pi/2: any). Default 1.6.
+    pub observer_max_heading_rad: f64,
+    /// Surge mass with added mass, kg (twin: 8.6 + 2.1). Default 10.7.
+    pub surge_mass_kg: f64,
+    /// Linear surge damping, N s/m (twin: 1.59). Default 1.59.
+    pub surge_drag_lin_n_s_per_m: f64,
+    /// Quadratic surge drag `rho Cd A / 2`, N s^2/m^2 (twin: 500 x 1.2 x 0.053). Default 31.8.
+    pub surge_drag_quad_n_s2_per_m2: f64,
+    /// Yaw inertia with added inertia, kg m^2 (twin: 0.1014 + 0.0473). Default 0.149.
+    pub yaw_inertia_kg_m2: f64,
+    /// Linear yaw damping, N m s/rad (twin: 0.261). Default 0.261.
+    pub yaw_damping_n_m_s: f64,
+    /// Quadratic yaw drag, N m s^2/rad^2 (fitted in the twin: 0.30 rad/s at r = 400, x = 0). Default 5.4.
+    pub yaw_drag_quad_n_m_s2: f64,
+    /// Lateral lever of each rear thruster, m (twin: 0.1435). Default 0.1435.
+    pub thruster_lever_m: f64,
+    /// PWM microseconds per stick unit (400 us x JS_GAIN 0.5 / 1000). Default 0.2.
+    pub us_per_stick: f64,
+    /// Surge stick clip |x|. Default 600.
+    pub max_x: f64,
+    /// Yaw stick clip |r|. Default 600.
     pub max_r: f64,
-    /// Integral gain on the cross-track error, r units per (m s). Default 40.
-    pub cross_track_ki: f64,
-    /// Bound on the integral term |ki I|, r units. Default 80.
-    pub integral_limit_r: f64,
-    /// Integrate only while |heading error| is below this, rad. Default 0.5.
-    pub integral_max_heading_error_rad: f64,
     /// Weight of a new frame in the exponential smoothing, 0..1 (1 = none). Default 0.6.
     pub smoothing: f64,
     /// Largest heading change of the line between frames accepted as the same line, rad. Default 0.5.
@@ -84,9 +179,9 @@ pub struct FollowerConfig {
     pub max_rejected_frames: u32,
     /// No command when the estimate's capture is older than this, s. Default 1.5.
     pub timeout_s: f64,
-    /// Forward speed per surge unit for the displacement model, m/s per x unit (0: rotation
-    /// only). Default 2.5e-4 (the paper's 6 m lap in about 2 min at x = 190).
-    pub speed_per_x_mps: f64,
+    /// The down camera's position along body x from the yaw centre (the body origin), m
+    /// (twin: -0.046). Default -0.046.
+    pub camera_x_m: f64,
     /// Height of the camera above the sonar along body z, m (twin: 0.069 + 0.08). Default 0.149.
     pub camera_above_sonar_m: f64,
     /// Camera height above the floor when the sonar gives none, m. Default 1.0 (the tank:
@@ -108,21 +203,38 @@ impl Default for FollowerConfig {
     fn default() -> Self {
         Self {
             lookahead_m: 0.35,
-            cruise_x: 190,
-            min_x: 60,
-            slow_heading_rad: 0.8,
-            slow_curvature_inv_m: 4.0,
-            yaw_gain_r_m: 40.0,
-            max_r: 200.0,
-            cross_track_ki: 40.0,
-            integral_limit_r: 80.0,
-            integral_max_heading_error_rad: 0.5,
+            min_lookahead_m: 0.08,
+            cruise_speed_mps: 0.08,
+            hold_gain_per_s: 0.3,
+            slow_distance_m: 0.25,
+            corner_speed_frac: 0.5,
+            turn_in_place_rad: 0.2,
+            yaw_rate_per_rad: 0.8,
+            max_yaw_rate_rps: 0.45,
+            yaw_rate_gain_per_s: 10.0,
+            cross_track_ki_per_s2: 0.0,
+            integral_limit_mps: 0.05,
+            observer_gain: 0.3,
+            max_current_mps: 0.5,
+            observer_max_heading_rad: 1.6,
+            observer_all_lines_when_holding: false,
+            observer_max_turn_rad: 0.05,
+            surge_mass_kg: 10.7,
+            surge_drag_lin_n_s_per_m: 1.59,
+            surge_drag_quad_n_s2_per_m2: 31.8,
+            yaw_inertia_kg_m2: 0.149,
+            yaw_damping_n_m_s: 0.261,
+            yaw_drag_quad_n_m_s2: 5.4,
+            thruster_lever_m: 0.1435,
+            us_per_stick: 0.2,
+            max_x: 600.0,
+            max_r: 600.0,
             smoothing: 0.6,
             gate_heading_rad: 0.5,
             gate_offset_m: 0.15,
             max_rejected_frames: 2,
             timeout_s: 1.5,
-            speed_per_x_mps: 2.5e-4,
+            camera_x_m: -0.046,
             camera_above_sonar_m: 0.149,
             fallback_camera_height_m: 1.0,
             fit_radius_m: 0.6,
@@ -191,10 +303,10 @@ pub struct PathEstimate {
 }
 
 impl PathEstimate {
-    fn propagated(&self, t_s: f64, yaw_rad: f64, speed_mps: f64) -> Self {
+    /// The estimate seen from yaw `yaw_rad` after the vehicle moved by `disp_ned_m` (north, east, m).
+    fn propagated(&self, yaw_rad: f64, disp_ned_m: [f64; 2]) -> Self {
         let dpsi = wrap_pi(yaw_rad - self.yaw_capture_rad);
-        let s = speed_mps * (t_s - self.t_capture_s).max(0.0);
-        let t = [s * (0.5 * dpsi).cos(), s * (0.5 * dpsi).sin()];
+        let t = rot(disp_ned_m, -self.yaw_capture_rad);
         Self {
             t_capture_s: self.t_capture_s,
             yaw_capture_rad: yaw_rad,
@@ -234,6 +346,12 @@ pub struct FollowerCommand {
     pub lookahead_point_m: [f64; 2],
     /// Pursuit curvature `2 g_y / l^2`, 1/m; positive to starboard.
     pub curvature_inv_m: f64,
+    /// Heading wanted relative to the current heading (of the water-relative velocity), rad.
+    pub heading_wanted_rad: f64,
+    /// Surge speed wanted through the water, m/s.
+    pub speed_wanted_mps: f64,
+    /// The current observer's estimate (north, east), m/s.
+    pub current_ned_mps: [f64; 2],
 }
 
 /// The camera's height above a flat floor from a sonar range along body z, m; the fallback
@@ -264,13 +382,43 @@ pub struct GroundFollower {
     rejected: u32,
     integral_m_s: f64,
     last_t_s: Option<f64>,
-    last_x: i16,
+    last_yaw_rad: Option<f64>,
+    /// Dead-reckoned position (north, east) from the speed model and the current estimate, m.
+    odo_m: [f64; 2],
+    /// `(t, odo)` at the last command ticks, for the displacement since a capture.
+    history: VecDeque<(f64, [f64; 2])>,
+    /// The speed model's surge speed through the water, m/s.
+    u_hat_mps: f64,
+    /// Surge force of the last command, N.
+    force_n: f64,
+    /// Estimated current (north, east), m/s.
+    current_mps: [f64; 2],
+    /// Whether the last command was to go along the line (else station keeping).
+    going: bool,
 }
 
 impl GroundFollower {
     /// A follower with no estimate.
     pub fn new(cfg: FollowerConfig) -> Self {
-        Self { cfg, est: None, rejected: 0, integral_m_s: 0.0, last_t_s: None, last_x: 0 }
+        Self {
+            cfg,
+            est: None,
+            rejected: 0,
+            integral_m_s: 0.0,
+            last_t_s: None,
+            last_yaw_rad: None,
+            odo_m: [0.0, 0.0],
+            history: VecDeque::new(),
+            u_hat_mps: 0.0,
+            force_n: 0.0,
+            current_mps: [0.0, 0.0],
+            going: false,
+        }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &FollowerConfig {
+        &self.cfg
     }
 
     /// The current path estimate, in the ground frame of its capture.
@@ -283,9 +431,71 @@ impl GroundFollower {
         self.integral_m_s
     }
 
-    /// Forgets the estimate and the integral.
+    /// The observer's current estimate (north, east), m/s.
+    pub fn current_ned_mps(&self) -> [f64; 2] {
+        self.current_mps
+    }
+
+    /// The speed model's surge speed through the water, m/s.
+    pub fn speed_model_mps(&self) -> f64 {
+        self.u_hat_mps
+    }
+
+    /// Forgets the estimate, the integral, the odometry and the current.
     pub fn reset(&mut self) {
         *self = Self::new(self.cfg);
+    }
+
+    /// The current observer. A line of the new fit (within `observer_max_heading_rad` of the
+    /// heading) that matches its prediction from the previous estimate moved by the dead
+    /// reckoning: an offset the prediction missed is a drift across that line the model does
+    /// not know, `drift = -(o_new - o_pred) / dt`. It updates the current's component along
+    /// the line's normal, `c += gain drift n`. Station keeping (no speed through the water to
+    /// get wrong), every matching line is used: the two branches of a corner give both
+    /// components; moving, only the line most nearly along the heading.
+    fn observe_current(&mut self, t_s: f64, yaw_rad: f64, prior: &PathEstimate, new: &PathEstimate) {
+        let c = self.cfg;
+        let dt = t_s - self.est.map_or(t_s, |e| e.t_capture_s);
+        let turned = self.est.map_or(0.0, |e| wrap_pi(yaw_rad - e.yaw_capture_rad).abs());
+        if c.observer_gain <= 0.0 || dt <= 0.05 || dt > 1.0 || turned > c.observer_max_turn_rad {
+            return;
+        }
+        let pairs = [Some((new.line, prior.line)), new.branch.zip(prior.branch)];
+        let mut used: Vec<(GroundLine, GroundLine)> = pairs
+            .into_iter()
+            .flatten()
+            .filter(|(n, p)| n.matches(p, &c) && along_heading(n) <= c.observer_max_heading_rad)
+            .collect();
+        if self.going || !c.observer_all_lines_when_holding {
+            // moving: only the line most nearly along the heading (across the heading, drift
+            // and an error of the speed model look the same)
+            used.sort_by(|a, b| along_heading(&a.0).total_cmp(&along_heading(&b.0)));
+            used.truncate(1);
+        }
+        for (n, p) in used {
+            let drift_mps = -(n.offset_m - p.offset_m) / dt;
+            let n_ned = rot(p.normal(), yaw_rad);
+            let cur = add(self.current_mps, scale(n_ned, c.observer_gain * drift_mps));
+            let m = dot(cur, cur).sqrt();
+            self.current_mps = if m > c.max_current_mps { scale(cur, c.max_current_mps / m) } else { cur };
+        }
+    }
+
+    /// The dead-reckoned position at `t_s`, interpolated between command ticks (clamped to
+    /// the ticks kept, the last 3 s).
+    fn odo_at(&self, t_s: f64) -> [f64; 2] {
+        let h = &self.history;
+        match (h.front(), h.back()) {
+            (None, _) | (_, None) => [0.0, 0.0],
+            (Some(f), _) if t_s <= f.0 => f.1,
+            (_, Some(b)) if t_s >= b.0 => b.1,
+            _ => {
+                let i = h.partition_point(|e| e.0 < t_s);
+                let (a, b) = (h[i - 1], h[i]);
+                let w = (t_s - a.0) / (b.0 - a.0).max(1e-12);
+                add(a.1, scale(sub(b.1, a.1), w))
+            }
+        }
     }
 
     /// Takes one perception frame: `attitude_at_capture` (rad) and `sonar_range_m` (range to
@@ -312,7 +522,7 @@ impl GroundFollower {
         let prior = self
             .est
             .filter(|e| t - e.t_capture_s <= c.timeout_s)
-            .map(|e| e.propagated(t, yaw, c.speed_per_x_mps * self.last_x as f64));
+            .map(|e| e.propagated(yaw, sub(self.odo_at(t), self.odo_at(e.t_capture_s))));
         let Some((line, branch)) = fit_path(&pts, &c, prior.as_ref()) else {
             return FrameUpdate::NoLine;
         };
@@ -328,6 +538,7 @@ impl GroundFollower {
         match (update, prior) {
             (FrameUpdate::Rejected, _) => {}
             (FrameUpdate::Accepted, Some(p)) => {
+                self.observe_current(t, yaw, &p, &new);
                 let a = c.smoothing.clamp(0.0, 1.0);
                 let heading_rad = wrap_pi(p.line.heading_rad + a * wrap_pi(line.heading_rad - p.line.heading_rad));
                 let offset_m = p.line.offset_m + a * (line.offset_m - p.line.offset_m);
@@ -339,53 +550,179 @@ impl GroundFollower {
         update
     }
 
-    /// The command at time `t_s` (s) and current yaw `yaw_now_rad` (rad); `None` without an
-    /// estimate captured within `timeout_s`. Call it at the command rate (e.g. 20 Hz): the
-    /// cross-track integral uses the time between calls.
-    pub fn command(&mut self, t_s: f64, yaw_now_rad: f64) -> Option<FollowerCommand> {
+    /// The command at time `t_s` (s), current yaw `yaw_now_rad` (rad) and yaw rate
+    /// `yaw_rate_rps` (rad/s, IMU); `None` without an estimate captured within `timeout_s`.
+    /// Call it at the command rate (e.g. 20 Hz) and send its sticks: the dead reckoning
+    /// integrates the speed model between calls.
+    pub fn command(&mut self, t_s: f64, yaw_now_rad: f64, yaw_rate_rps: f64) -> Option<FollowerCommand> {
+        self.command_with(t_s, yaw_now_rad, yaw_rate_rps, true)
+    }
+
+    /// [`GroundFollower::command`], or with `go = false` station keeping over the line: no
+    /// speed along it, `hold_gain_per_s` times the cross-track error across it, against the
+    /// estimated current (for the start-up phases, while the depth settles).
+    pub fn command_with(&mut self, t_s: f64, yaw_now_rad: f64, yaw_rate_rps: f64, go: bool) -> Option<FollowerCommand> {
         let c = self.cfg;
         let dt = self.last_t_s.map_or(0.0, |t0| (t_s - t0).clamp(0.0, 0.5));
         self.last_t_s = Some(t_s);
+        self.going = go;
+        // dead reckoning: the speed model driven by the last command's force, plus the current
+        let yaw_mid = self.last_yaw_rad.map_or(yaw_now_rad, |y| y + 0.5 * wrap_pi(yaw_now_rad - y));
+        self.last_yaw_rad = Some(yaw_now_rad);
+        let v_ned = add(scale([yaw_mid.cos(), yaw_mid.sin()], self.u_hat_mps), self.current_mps);
+        self.odo_m = add(self.odo_m, scale(v_ned, dt));
+        let u = self.u_hat_mps;
+        let drag = c.surge_drag_lin_n_s_per_m * u + c.surge_drag_quad_n_s2_per_m2 * u * u.abs();
+        self.u_hat_mps += (self.force_n - drag) / c.surge_mass_kg.max(1e-3) * dt;
+        // the reference is the camera's nadir, off the yaw centre (the body origin)
+        let cam_m = add(self.odo_m, rot([c.camera_x_m, 0.0], yaw_now_rad));
+        self.history.push_back((t_s, cam_m));
+        while self.history.front().is_some_and(|h| h.0 < t_s - 3.0) {
+            self.history.pop_front();
+        }
+        self.force_n = 0.0;
         let est = self.est.filter(|e| (t_s - e.t_capture_s) <= c.timeout_s)?;
-        let e = est.propagated(t_s, yaw_now_rad, c.speed_per_x_mps * self.last_x as f64);
+        let e = est.propagated(yaw_now_rad, sub(cam_m, self.odo_at(est.t_capture_s)));
         let (a, l) = (e.line, c.lookahead_m);
         // Path parameter sigma: <= 0 on the line up to the corner C, >= 0 on the branch.
-        let (active, goal, cornering) = match e.branch.and_then(|b| a.cross(&b).map(|k| (b, k))) {
-            None => (a, add(scale(a.normal(), a.offset_m), scale(a.dir(), l)), false),
+        let (active, goal, corner_m) = match e.branch.and_then(|b| a.cross(&b).map(|k| (b, k))) {
+            None => (a, add(scale(a.normal(), a.offset_m), scale(a.dir(), l)), None),
             Some((b, k)) => {
                 let s1 = (-dot(a.dir(), k)).min(0.0);
                 let s2 = (-dot(b.dir(), k)).max(0.0);
                 let (p1, p2) = (add(k, scale(a.dir(), s1)), add(k, scale(b.dir(), s2)));
                 let on_branch = dot(p2, p2) <= dot(p1, p1);
-                let sg = if on_branch { s2 } else { s1 } + l;
+                let l_eff = if on_branch { l } else { l.min((-s1).max(c.min_lookahead_m)) };
+                let sg = if on_branch { s2 } else { s1 } + l_eff;
                 let goal = if sg <= 0.0 { add(k, scale(a.dir(), sg)) } else { add(k, scale(b.dir(), sg)) };
-                (if on_branch { b } else { a }, goal, !on_branch && sg > 0.0)
+                (if on_branch { b } else { a }, goal, (!on_branch).then_some(-s1))
             }
         };
         let d2 = dot(goal, goal).max(1e-9);
         let kappa = if goal[0] >= 0.0 { 2.0 * goal[1] / d2 } else { 2.0 * goal[1].signum() / d2.sqrt() };
         let (cross_track_m, heading_error_rad) = (active.offset_m, active.heading_rad);
-        let (xt, he) = (cross_track_m, heading_error_rad);
-        let r_p = c.yaw_gain_r_m * kappa;
-        let i_bound = if c.cross_track_ki == 0.0 { 0.0 } else { (c.integral_limit_r / c.cross_track_ki).abs() };
-        let r_try = r_p + c.cross_track_ki * self.integral_m_s;
-        let winding = r_try.abs() >= c.max_r && r_try * xt > 0.0;
-        if !cornering && he.abs() < c.integral_max_heading_error_rad && !winding {
-            self.integral_m_s = (self.integral_m_s + xt * dt).clamp(-i_bound, i_bound);
+        // the ground velocity wanted: towards the goal, slower before a corner
+        let corner_frac = corner_m.map_or(1.0, |d| (d / c.slow_distance_m.max(1e-6)).clamp(c.corner_speed_frac, 1.0));
+        let g_hat = scale(goal, 1.0 / d2.sqrt());
+        let mut v_ground = if go {
+            scale(g_hat, c.cruise_speed_mps * corner_frac)
+        } else {
+            let v = (c.hold_gain_per_s * cross_track_m).clamp(-c.cruise_speed_mps, c.cruise_speed_mps);
+            scale(active.normal(), v)
+        };
+        if c.cross_track_ki_per_s2 != 0.0 {
+            let bound = (c.integral_limit_mps / c.cross_track_ki_per_s2).abs();
+            if corner_m.is_none() {
+                self.integral_m_s = (self.integral_m_s + cross_track_m * dt).clamp(-bound, bound);
+            }
+            v_ground = add(v_ground, scale(active.normal(), c.cross_track_ki_per_s2 * self.integral_m_s));
         }
-        let r = (r_p + c.cross_track_ki * self.integral_m_s).clamp(-c.max_r, c.max_r).round() as i16;
-        let u = ((he / c.slow_heading_rad).powi(2)).max((kappa / c.slow_curvature_inv_m).powi(2)).min(1.0);
-        let x = (c.cruise_x as f64 - (c.cruise_x as f64 - c.min_x as f64) * u).round() as i16;
-        self.last_x = x;
+        // through the water: minus the current (the vehicle cannot sway, so it points along it)
+        let w = sub(v_ground, rot(self.current_mps, -yaw_now_rad));
+        let w_norm = dot(w, w).sqrt();
+        let beta = if w_norm > 0.01 * c.cruise_speed_mps.max(1e-3) && (go || w_norm > 0.2 * c.cruise_speed_mps) {
+            w[1].atan2(w[0])
+        } else {
+            goal[1].atan2(goal[0])
+        };
+        // turn (nearly) in place before going: the ground part is scaled down by the heading
+        // error, the current's part is not (it is what holds the vehicle where it is)
+        let go_frac = (-(beta / c.turn_in_place_rad.max(1e-3)).powi(2)).exp();
+        let c_b = rot(self.current_mps, -yaw_now_rad);
+        let speed = (go_frac * v_ground[0] - c_b[0]).max(0.0);
+        // surge force (quadratic drag and the speed model's lag) and yaw moment (rate loop)
+        let force = c.surge_drag_lin_n_s_per_m * speed
+            + c.surge_drag_quad_n_s2_per_m2 * speed * speed
+            + c.surge_mass_kg * (speed - self.u_hat_mps) / 2.0;
+        let w_d = (c.yaw_rate_per_rad * beta).clamp(-c.max_yaw_rate_rps, c.max_yaw_rate_rps);
+        let moment = c.yaw_inertia_kg_m2 * c.yaw_rate_gain_per_s * (w_d - yaw_rate_rps)
+            + c.yaw_damping_n_m_s * w_d
+            + c.yaw_drag_quad_n_m_s2 * w_d * w_d.abs();
+        // allocation on the two rear thrusters, through the inverse T200 curve
+        let b = c.thruster_lever_m.max(1e-3);
+        let (p_l, p_r) = (pwm_offset_us(0.5 * force + 0.5 * moment / b), pwm_offset_us(0.5 * force - 0.5 * moment / b));
+        let k = 0.5 / c.us_per_stick.max(1e-6);
+        let x = ((p_l + p_r) * k).clamp(-c.max_x, c.max_x).round();
+        let r = ((p_l - p_r) * k).clamp(-c.max_r, c.max_r).round();
+        self.force_n = thrust_n((x + r) * c.us_per_stick) + thrust_n((x - r) * c.us_per_stick);
         Some(FollowerCommand {
-            x,
-            r,
+            x: x as i16,
+            r: r as i16,
             cross_track_m,
             heading_error_rad,
             lookahead_point_m: goal,
             curvature_inv_m: kappa,
+            heading_wanted_rad: beta,
+            speed_wanted_mps: speed,
+            current_ned_mps: self.current_mps,
         })
     }
+}
+
+/// Steady thrust of one T200 at `offset_us` from 1500 us ([`T200_FORWARD_N`], [`T200_REVERSE_N`]), N.
+pub fn thrust_n(offset_us: f64) -> f64 {
+    let interp = |t: &[[f64; 2]; 12], x: f64| -> f64 {
+        if x <= t[0][0] {
+            return 0.0;
+        }
+        for w in t.windows(2) {
+            if x <= w[1][0] {
+                return w[0][1] + (w[1][1] - w[0][1]) * (x - w[0][0]) / (w[1][0] - w[0][0]);
+            }
+        }
+        t[11][1]
+    };
+    if offset_us >= 0.0 {
+        interp(&T200_FORWARD_N, offset_us)
+    } else {
+        -interp(&T200_REVERSE_N, -offset_us)
+    }
+}
+
+/// The inverse of [`thrust_n`]: the PWM offset from 1500 us for a thrust, us (0 for 0 N, the
+/// dead-band edge for the smallest thrusts, saturated at the table's end).
+pub fn pwm_offset_us(thrust_n: f64) -> f64 {
+    let inv = |t: &[[f64; 2]; 12], f: f64| -> f64 {
+        for w in t.windows(2) {
+            if f <= w[1][1] {
+                return w[0][0] + (w[1][0] - w[0][0]) * (f - w[0][1]) / (w[1][1] - w[0][1]).max(1e-12);
+            }
+        }
+        t[11][0]
+    };
+    if thrust_n == 0.0 || thrust_n.is_nan() {
+        0.0
+    } else if thrust_n > 0.0 {
+        inv(&T200_FORWARD_N, thrust_n)
+    } else {
+        -inv(&T200_REVERSE_N, -thrust_n)
+    }
+}
+
+/// The direction of the estimate's line under the vehicle: the branch once the vehicle is
+/// nearer to it than to the incoming line.
+fn active_dir(p: &PathEstimate) -> [f64; 2] {
+    let branch = p.branch.filter(|b| {
+        p.line.cross(b).is_some_and(|k| {
+            let s1 = (-dot(p.line.dir(), k)).min(0.0);
+            let s2 = (-dot(b.dir(), k)).max(0.0);
+            let (p1, p2) = (add(k, scale(p.line.dir(), s1)), add(k, scale(b.dir(), s2)));
+            dot(p2, p2) <= dot(p1, p1)
+        })
+    });
+    branch.unwrap_or(p.line).dir()
+}
+
+/// How far a line's direction is from the heading (either way along it), rad, 0..pi/2.
+fn along_heading(l: &GroundLine) -> f64 {
+    let a = wrap_pi(l.heading_rad).abs();
+    a.min(std::f64::consts::PI - a)
+}
+
+/// `a` rotated by `angle_rad` (x towards y).
+fn rot(a: [f64; 2], angle_rad: f64) -> [f64; 2] {
+    let (s, c) = angle_rad.sin_cos();
+    [c * a[0] - s * a[1], s * a[0] + c * a[1]]
 }
 
 fn dot(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -475,7 +812,10 @@ fn fit_path(pts: &[[f64; 2]], c: &FollowerConfig, prior: Option<&PathEstimate>) 
             let (g1, f1) = gap_and_far_end(k, in1.iter().map(|&i| pts[i]));
             let (g2, f2) = gap_and_far_end(k, in2.iter().map(|&i| rest[i]));
             if g1 <= c.corner_gap_m && g2 <= c.corner_gap_m {
-                let (inc_far, ahead_far) = if f1[0] >= f2[0] { (f2, f1) } else { (f1, f2) };
+                // "ahead" along the direction of travel: the prior's active line, else the heading
+                // (a vehicle crabbing into a current does not head along the line)
+                let fwd = prior.map_or([1.0, 0.0], active_dir);
+                let (inc_far, ahead_far) = if dot(f1, fwd) >= dot(f2, fwd) { (f2, f1) } else { (f1, f2) };
                 let incoming = GroundLine::through(k, sub(k, inc_far));
                 let ahead = GroundLine::through(k, sub(ahead_far, k));
                 return Some((incoming, Some(ahead)));
@@ -558,7 +898,7 @@ mod tests {
     }
 
     fn with_line(a: f64, o: f64, t: f64) -> GroundFollower {
-        let mut f = GroundFollower::new(FollowerConfig { speed_per_x_mps: 0.0, ..FollowerConfig::default() });
+        let mut f = GroundFollower::new(FollowerConfig::default());
         let line = GroundLine { heading_rad: a, offset_m: o };
         f.est = Some(PathEstimate { t_capture_s: t, yaw_capture_rad: 0.0, line, branch: None });
         f
@@ -601,15 +941,47 @@ mod tests {
         }
     }
 
+    /// An L seen level from 1 m: along x to a corner `d` m ahead, then to starboard.
+    fn corner_at_px(d: f64) -> Vec<[f32; 2]> {
+        let mut floor = segment([-0.6, 0.0], [d, 0.0]);
+        floor.extend(segment([d, 0.0], [d, 0.6]));
+        render(&floor, Euler::default(), 1.0)
+    }
+
     #[test]
-    fn lookahead_goes_onto_the_branch_ahead_at_a_corner() {
+    fn lookahead_point_on_a_straight_line() {
+        // The foot of the perpendicular plus the lookahead along the line, in closed form.
+        for (a, o) in [(0.0, 0.1), (0.0, -0.1), (0.3, 0.05), (-0.2, -0.07)] {
+            let mut f = with_line(a, o, 0.0);
+            let k = f.command(0.1, 0.0, 0.0).unwrap();
+            let l = GroundLine { heading_rad: a, offset_m: o };
+            let g = add(scale(l.normal(), o), scale(l.dir(), 0.35));
+            assert!((k.lookahead_point_m[0] - g[0]).abs() < 1e-12 && (k.lookahead_point_m[1] - g[1]).abs() < 1e-12);
+            assert!((k.curvature_inv_m - 2.0 * g[1] / dot(g, g)).abs() < 1e-12, "{k:?}");
+            assert!((k.cross_track_m - o).abs() < 1e-12 && (k.heading_error_rad - a).abs() < 1e-12);
+            // no current estimated: the wanted heading points at the goal, and the yaw command
+            // turns towards it
+            assert!((k.heading_wanted_rad - g[1].atan2(g[0])).abs() < 1e-12, "{k:?}");
+            assert_eq!(k.r.signum(), g[1].signum() as i16, "{k:?}");
+        }
+    }
+
+    #[test]
+    fn lookahead_stays_on_the_corner_then_goes_onto_the_branch() {
+        // Corner 0.15 m ahead (> min_lookahead 0.08): the goal is the corner itself.
         let mut f = GroundFollower::new(FollowerConfig::default());
-        f.observe(&obs(1.0, corner_px()), &cam(), Euler::default(), None);
-        let k = f.command(1.0, 0.0).unwrap();
-        // Foot (0, 0), 0.15 m to the corner, 0.2 m more along the branch to starboard.
+        f.observe(&obs(1.0, corner_at_px(0.15)), &cam(), Euler::default(), None);
+        let k = f.command(1.0, 0.0, 0.0).unwrap();
         let g = k.lookahead_point_m;
-        assert!((g[0] - 0.15).abs() < 0.01 && (g[1] - 0.2).abs() < 0.01, "{k:?}");
-        assert!(k.r > 100 && k.x < 190 && k.heading_error_rad.abs() < 0.02, "{k:?}");
+        assert!((g[0] - 0.15).abs() < 0.01 && g[1].abs() < 0.01, "{k:?}");
+        // Corner 0.05 m ahead: the goal is min_lookahead - 0.05 = 0.03 m along the branch.
+        let mut f = GroundFollower::new(FollowerConfig::default());
+        f.observe(&obs(1.0, corner_at_px(0.05)), &cam(), Euler::default(), None);
+        let k = f.command(1.0, 0.0, 0.0).unwrap();
+        let g = k.lookahead_point_m;
+        assert!((g[0] - 0.05).abs() < 0.01 && (g[1] - 0.03).abs() < 0.01, "{k:?}");
+        // the goal is 31 deg to starboard: turn there first, hardly any surge (turn in place)
+        assert!(k.r > 100 && k.speed_wanted_mps < 0.01 && k.heading_error_rad.abs() < 0.02, "{k:?}");
     }
 
     #[test]
@@ -619,45 +991,105 @@ mod tests {
         // Turned onto the branch (yaw +90 deg): it now runs ahead, 0.15 m to port.
         let yawed = Euler::new(0.0, 0.0, std::f64::consts::FRAC_PI_2);
         assert_eq!(f.observe(&obs(0.3, line_px(0.0, -0.15)), &cam(), yawed, None), FrameUpdate::Advanced);
-        let k = f.command(0.3, yawed.yaw_rad).unwrap();
+        let k = f.command(0.3, yawed.yaw_rad, 0.0).unwrap();
         assert!(k.heading_error_rad.abs() < 0.01 && (k.cross_track_m + 0.15).abs() < 0.005 && k.r < 0, "{k:?}");
     }
 
     #[test]
-    fn pure_pursuit_curvature_and_sign() {
-        for o in [0.1, -0.1] {
-            let mut f = with_line(0.0, o, 0.0);
-            let k = f.command(0.1, 0.0).unwrap();
-            let kappa = 2.0 * o / (0.35f64.powi(2) + o * o);
-            assert!((k.curvature_inv_m - kappa).abs() < 1e-12, "{k:?}");
-            assert!((k.lookahead_point_m[0] - 0.35).abs() < 1e-12 && (k.lookahead_point_m[1] - o).abs() < 1e-12);
-            assert_eq!(k.r, (40.0 * kappa).round() as i16);
-            assert_eq!(k.r.signum(), o.signum() as i16);
-            assert!((k.cross_track_m - o).abs() < 1e-12);
-        }
+    fn latency_compensation_by_a_known_yaw_change() {
+        // Captured at yaw 0: a line along x, 0.1 m to starboard. The vehicle has since turned
+        // by 10 deg about its yaw centre, which moved the camera (0.046 m behind it) to port by
+        // 0.046 sin(10 deg): the line now heads -10 deg and lies 0.1 + 0.046 sin(10 deg) away.
+        let mut f = GroundFollower::new(FollowerConfig::default());
+        assert!(f.command(10.0, 0.0, 0.0).is_none()); // dead reckoning starts; no estimate yet
+        let line = GroundLine { heading_rad: 0.0, offset_m: 0.1 };
+        f.est = Some(PathEstimate { t_capture_s: 10.0, yaw_capture_rad: 0.0, line, branch: None });
+        let dpsi = 10f64.to_radians();
+        let k = f.command(10.2, dpsi, 0.0).unwrap();
+        assert!((k.heading_error_rad + dpsi).abs() < 1e-12, "{k:?}");
+        let want = 0.1 + 0.046 * dpsi.sin();
+        assert!((k.cross_track_m - want).abs() < 1e-12, "{} vs {want}", k.cross_track_m);
+        // the same line seen without the turn: no change
+        let mut g = with_line(0.0, 0.1, 10.0);
+        let k0 = g.command(10.2, 0.0, 0.0).unwrap();
+        assert!(k0.heading_error_rad.abs() < 1e-12 && (k0.cross_track_m - 0.1).abs() < 1e-12);
     }
 
     #[test]
-    fn latency_compensation_rotates_the_line() {
-        let mut f = with_line(0.0, 0.0, 10.0);
-        let k = f.command(10.2, 10f64.to_radians()).unwrap();
-        assert!((k.heading_error_rad + 10f64.to_radians()).abs() < 1e-12, "{k:?}");
-        assert!(k.r < 0);
+    fn thrust_model_inverts() {
+        for o in [30.0, 40.0, 55.0, 100.0, 250.0, 399.0, -33.0, -60.0, -300.0] {
+            assert!((pwm_offset_us(thrust_n(o)) - o).abs() < 1e-9, "{o}");
+        }
+        assert_eq!(thrust_n(20.0), 0.0); // dead band
+        assert_eq!(pwm_offset_us(0.0), 0.0);
+        assert!((pwm_offset_us(1e-6) - 28.0).abs() < 0.01); // the smallest thrust: the band's edge
+        assert_eq!(pwm_offset_us(100.0), 400.0); // saturated
     }
 
     #[test]
     fn integral_grows_and_is_clamped() {
-        let mut f = with_line(0.0, 0.05, 0.0);
-        let mut rs = Vec::new();
-        for i in 0..1000 {
-            let t = i as f64 * 0.05;
+        let cfg = FollowerConfig { cross_track_ki_per_s2: 0.2, integral_limit_mps: 0.02, ..FollowerConfig::default() };
+        let mut f = GroundFollower::new(cfg);
+        let line = GroundLine { heading_rad: 0.0, offset_m: 0.05 };
+        f.est = Some(PathEstimate { t_capture_s: 0.0, yaw_capture_rad: 0.0, line, branch: None });
+        f.command(0.0, 0.0, 0.0).unwrap();
+        let mut i = Vec::new();
+        for k in 1..400 {
+            let t = k as f64 * 0.05;
             f.est.as_mut().unwrap().t_capture_s = t;
-            rs.push(f.command(t, 0.0).unwrap().r);
+            f.history.clear(); // hold the vehicle still: the line stays 5 cm to starboard
+            f.u_hat_mps = 0.0;
+            f.command(t, 0.0, 0.0).unwrap();
+            i.push(f.integral_m_s());
         }
-        assert!(rs[20] > rs[0] && rs[40] > rs[20], "{rs:?}");
-        let kappa: f64 = 0.1 / (0.1225 + 0.0025);
-        assert_eq!(*rs.last().unwrap(), (40.0 * kappa + 80.0).round() as i16);
-        assert!((f.integral_m_s() - 2.0).abs() < 1e-12);
+        assert!((i[0] - 0.05 * 0.05).abs() < 1e-12 && (i[9] - 10.0 * 0.05 * 0.05).abs() < 1e-12, "{i:?}");
+        assert!((i.last().unwrap() - 0.1).abs() < 1e-12, "bound 0.02 / 0.2 = 0.1 m s: {i:?}");
+    }
+
+    /// A toy closed loop: a kinematic vehicle (the follower's own speed model, yaw at the
+    /// wanted rate) in a constant current across a straight line along north at e = 0,
+    /// frames rendered at 3.6 Hz with 0.275 s latency. Returns (current estimate, |e| at the end, max |e| in the last 20 s).
+    fn toy_mission(current_ned_mps: [f64; 2], cfg: FollowerConfig) -> ([f64; 2], f64, f64) {
+        let mut f = GroundFollower::new(cfg);
+        let (mut p, mut psi) = ([0.0f64, 0.03f64], 0.0f64);
+        let mut pending: Vec<(f64, LineObservation, Euler)> = Vec::new();
+        let (dt, mut next_frame, mut rate, mut worst) = (0.05, 0.0, 0.0, 0.0f64);
+        let cam_e = |p: [f64; 2], psi: f64| p[1] + cfg.camera_x_m * psi.sin();
+        for k in 0..1600 {
+            let t = k as f64 * dt;
+            if t + 1e-9 >= next_frame {
+                next_frame += 1.0 / 3.6;
+                let px = line_at(-psi, -cam_e(p, psi), Euler::default(), 1.0);
+                pending.push((t + 0.275, obs(t, px), Euler::new(0.0, 0.0, psi)));
+            }
+            while pending.first().is_some_and(|o| o.0 <= t + 1e-9) {
+                let (_, o, att) = pending.remove(0);
+                f.observe(&o, &cam(), att, None);
+            }
+            let Some(k) = f.command(t, psi, rate) else { continue };
+            rate = (cfg.yaw_rate_per_rad * k.heading_wanted_rad).clamp(-cfg.max_yaw_rate_rps, cfg.max_yaw_rate_rps);
+            let u = f.speed_model_mps();
+            p = add(p, scale(add(scale([psi.cos(), psi.sin()], u), current_ned_mps), dt));
+            psi += rate * dt;
+            if t > 60.0 {
+                worst = worst.max(cam_e(p, psi).abs());
+            }
+        }
+        (f.current_ned_mps(), cam_e(p, psi).abs(), worst)
+    }
+
+    #[test]
+    fn observer_converges_on_a_constant_cross_current() {
+        let c = [0.0, 0.05];
+        let (est, e_end, worst) = toy_mission(c, FollowerConfig::default());
+        assert!((est[0] - c[0]).abs() < 0.01 && (est[1] - c[1]).abs() < 0.005, "estimate {est:?}");
+        assert!(e_end < 0.01 && worst < 0.02, "end {e_end}, worst {worst}");
+        // without the observer the follower still holds the line, but only by pointing its
+        // pure pursuit off the line: a standing offset
+        let off = FollowerConfig { observer_gain: 0.0, ..FollowerConfig::default() };
+        let (est0, e0, _) = toy_mission(c, off);
+        assert_eq!(est0, [0.0, 0.0]);
+        assert!(e0 > 2.0 * e_end.max(0.005), "without {e0}, with {e_end}");
     }
 
     #[test]
@@ -680,10 +1112,10 @@ mod tests {
     #[test]
     fn timeout_gives_none() {
         let mut f = GroundFollower::new(FollowerConfig::default());
-        assert!(f.command(0.0, 0.0).is_none());
+        assert!(f.command(0.0, 0.0, 0.0).is_none());
         f.observe(&obs(0.0, line_px(0.0, 0.0)), &cam(), Euler::default(), None);
-        assert!(f.command(1.4, 0.0).is_some());
-        assert!(f.command(1.6, 0.0).is_none());
+        assert!(f.command(1.4, 0.0, 0.0).is_some());
+        assert!(f.command(1.6, 0.0, 0.0).is_none());
         assert_eq!(f.observe(&obs(2.0, vec![]), &cam(), Euler::default(), None), FrameUpdate::NoLine);
     }
 

@@ -10,6 +10,10 @@
 //!   acquire the line, hold depth, follow), producing ArduSub `MANUAL_CONTROL` sticks and
 //!   one-shot arm / mode / lights requests; the paper's timings by default
 //!   ([`AutopilotConfig::paper`]) and the code's as an option ([`AutopilotConfig::deployed`]).
+//! * [`follower`]: our line follower (the twin's `controller = "ours"`): the line on the floor
+//!   from the mask, the camera and the sonar; pure pursuit with latency compensation by the
+//!   IMU's yaw and dead reckoning; a current observer; thrust allocation through the drag
+//!   model and the inverse T200 curve. It replaces only the autopilot's sticks x and r.
 //!
 //! Everything here is pure: time is an argument, nothing reads a clock, spawns a thread or
 //! does I/O. The caller ticks the autopilot at 20 Hz and feeds it the planner's output
@@ -22,5 +26,6 @@ pub mod pid;
 pub mod planner;
 
 pub use autopilot::{Autopilot, AutopilotConfig, AutopilotStatus, Phase};
+pub use follower::{FollowerCommand, FollowerConfig, FrameUpdate, GroundFollower};
 pub use pid::{Pid, PidConfig, PidTerms};
 pub use planner::{ParsePlannerKindError, Planner, PlannerConfig, PlannerKind};

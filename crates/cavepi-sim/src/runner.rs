@@ -24,9 +24,12 @@ use crate::thruster::ThrusterBank;
 use crate::vehicle::VehicleParams;
 use crate::world::World;
 use cavepi_control::autopilot::{Autopilot, AutopilotConfig, Phase};
+use cavepi_control::follower::{FollowerConfig, FrameUpdate, GroundFollower};
 use cavepi_control::planner::{Planner, PlannerConfig};
 use cavepi_core::frames::{Euler, Vec3};
-use cavepi_core::messages::{DiverCommand, Guidance, LineObservation, SensorFrame, SonarReading, TrackingSignal};
+use cavepi_core::messages::{
+    DiverCommand, GrayImage, Guidance, LineObservation, RgbImage, SensorFrame, SonarReading, TrackingSignal,
+};
 use cavepi_core::rng::Rng;
 use cavepi_eval::stats::Stats;
 use cavepi_perception::pipeline::ContourConfig;
@@ -51,6 +54,40 @@ pub struct PerceptionConfig {
 impl Default for PerceptionConfig {
     fn default() -> Self {
         Self { rope: RopeMaskConfig::default(), contours: ContourConfig::default(), forward_roi_frac: 0.4 }
+    }
+}
+
+/// Which horizontal guidance flies the Follow phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerKind {
+    /// The paper's: the planner's psi into the autopilot's PD heading loop, x = 190 / -30.
+    #[default]
+    Paper,
+    /// `cavepi_control::follower::GroundFollower`: ground-plane pure pursuit with latency
+    /// compensation, a current observer and model-based thrust allocation (docs/follower.md).
+    /// Depth, arming, the state machine and the lost search stay the paper's.
+    Ours,
+}
+
+impl ControllerKind {
+    /// The name used in configs and on the command line.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            ControllerKind::Paper => "paper",
+            ControllerKind::Ours => "ours",
+        }
+    }
+}
+
+impl std::str::FromStr for ControllerKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "paper" => Ok(ControllerKind::Paper),
+            "ours" => Ok(ControllerKind::Ours),
+            _ => Err(format!("unknown controller `{s}`: expected `paper` or `ours`")),
+        }
     }
 }
 
@@ -92,6 +129,10 @@ pub struct RunConfig {
     pub planner: PlannerConfig,
     /// The autopilot.
     pub autopilot: AutopilotConfig,
+    /// Horizontal guidance in the Follow phase: `paper` (default) or `ours`.
+    pub controller: ControllerKind,
+    /// The ground-plane follower's settings (used when `controller = "ours"`).
+    pub follower: FollowerConfig,
 }
 
 impl Default for RunConfig {
@@ -114,6 +155,8 @@ impl Default for RunConfig {
             perception: PerceptionConfig::default(),
             planner: PlannerConfig::default(),
             autopilot: AutopilotConfig::default(),
+            controller: ControllerKind::Paper,
+            follower: FollowerConfig::default(),
         }
     }
 }
@@ -132,6 +175,26 @@ pub enum ConfigError {
     /// The vehicle parameters are not physical.
     #[error("vehicle: {0}")]
     Vehicle(#[from] crate::vehicle::ParamError),
+    /// An external segmenter ([`Segmentation`]) failed on a frame; the mission stops there.
+    #[error("perception ({name}) failed on the frame captured at t = {t_s:.3} s: {why}")]
+    Perception {
+        /// The segmenter's name.
+        name: String,
+        /// Capture time of the frame, s.
+        t_s: f64,
+        /// Its error.
+        why: String,
+    },
+}
+
+/// A down-camera segmenter that replaces the classical rope mask (for example a network run
+/// by `cavepi-onnx`): a frame-sized 0/255 mask per rendered frame. It must be deterministic
+/// for the twin to be (the same frame gives the same mask).
+pub trait Segmentation {
+    /// A short name for logs and errors.
+    fn name(&self) -> String;
+    /// The 0/255 mask of `image`, `image`'s size.
+    fn segment(&mut self, image: &RgbImage) -> Result<GrayImage, String>;
 }
 
 impl RunConfig {
@@ -357,6 +420,19 @@ impl EstimatorLog {
 
 /// Runs a mission. `progress` is called now and then with the simulated time, s.
 pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f64)) -> Result<Outcome, ConfigError> {
+    run_with(world, cfg, seed, progress, None)
+}
+
+/// [`run`] with the down camera's masks from `segmentation` instead of the classical rope
+/// mask (`cfg.perception.rope`); everything after the mask (the region of interest, contours,
+/// the estimator) is the same.
+pub fn run_with(
+    world: &World,
+    cfg: &RunConfig,
+    seed: u64,
+    progress: &mut dyn FnMut(f64),
+    mut segmentation: Option<&mut dyn Segmentation>,
+) -> Result<Outcome, ConfigError> {
     cfg.validate()?;
     let vehicle = Vehicle::new(cfg.vehicle.clone())?;
     let tp = &cfg.vehicle.thrusters;
@@ -368,6 +444,11 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     ap_cfg.depth_target_m = target;
     let mut autopilot = Autopilot::new(ap_cfg);
     let mut planner = Planner::new(cfg.planner);
+    let ours = cfg.controller == ControllerKind::Ours;
+    let mut follower = GroundFollower::new(cfg.follower);
+    // the follower's IMU readings at capture have their own noise stream, so the paper's
+    // controller sees exactly the same noise whether or not this exists
+    let mut rng_follow = Rng::new(seed, 6);
     let mut fc = FlightController::new(cfg.fc.clone());
     let mut thrusters = ThrusterBank::default();
     let start = world.spec.vehicle.start_m;
@@ -392,7 +473,8 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     let sonar_every = ((1.0 / cfg.sensors.sonar_rate_hz.max(1e-3) / dt).round() as u64).max(1);
     let frame_period = 1.0 / cfg.perception_rate_hz;
     let mut next_frame_t = 0.0;
-    let mut pending: VecDeque<LineObservation> = VecDeque::new();
+    // observations in flight, with the IMU attitude and the sonar range (m) at capture
+    let mut pending: VecDeque<(LineObservation, Euler, Option<f64>)> = VecDeque::new();
     let mut sonar: Option<SonarReading> = None;
     let mut armed_by_diver = false;
 
@@ -429,7 +511,26 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                 rot_opt_to_ned: r_nb * cavepi_core::frames::rot_down_optical_to_body(),
             };
             let frame = render(world, &cam, &pose, &shading, Some(rng_cam.next_u64()));
-            let mut mask = cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope);
+            let mut mask = match segmentation.as_deref_mut() {
+                None => cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope),
+                Some(s) => {
+                    let m = s.segment(&frame.image).map_err(|why| ConfigError::Perception {
+                        name: s.name(),
+                        t_s: t,
+                        why,
+                    })?;
+                    if (m.width, m.height) != (frame.image.width, frame.image.height)
+                        || m.data.len() != m.width as usize * m.height as usize
+                    {
+                        let why = format!(
+                            "returned a {}x{} mask for a {}x{} frame",
+                            m.width, m.height, frame.image.width, frame.image.height
+                        );
+                        return Err(ConfigError::Perception { name: s.name(), t_s: t, why });
+                    }
+                    m
+                }
+            };
             let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
             if autopilot.phase() == Phase::Follow {
                 // the paper's estimator, as the robot would compute it on board, with the
@@ -444,7 +545,7 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
             cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
             let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);
             let regions = cavepi_perception::pipeline::summarise_regions(&mask, &cfg.perception.contours);
-            pending.push_back(LineObservation {
+            let obs = LineObservation {
                 t_capture_s: t,
                 t_s: t + cfg.perception_latency_s,
                 width_px: cam.width_px,
@@ -452,7 +553,15 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
                 contours,
                 regions,
                 mask_samples_px,
-            });
+            };
+            let (att_capture, range_capture_m) = if ours {
+                let a = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_follow).attitude;
+                let s = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
+                (a, s.map(|s| s.distance_mm as f64 / 1000.0))
+            } else {
+                (Euler::default(), None)
+            };
+            pending.push_back((obs, att_capture, range_capture_m));
             frames += 1;
         }
         if k % sonar_every == 0 {
@@ -462,9 +571,19 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
         // control tick
         if k % control_every == 0 {
             let mut guidance: Option<Guidance> = None;
-            while pending.front().is_some_and(|o| o.t_s <= t + 1e-9) {
-                let obs = pending.pop_front().unwrap();
-                guidance = Some(planner.step(&obs));
+            while pending.front().is_some_and(|o| o.0.t_s <= t + 1e-9) {
+                let (obs, att_capture, range_capture_m) = pending.pop_front().unwrap();
+                let mut g = planner.step(&obs);
+                if ours {
+                    let update = follower.observe(&obs, &cam, att_capture, range_capture_m);
+                    // in Follow, "line in view" is the follower's own: a line fitted on the
+                    // floor in the whole image (the planner searches the forward part only)
+                    if autopilot.phase() == Phase::Follow && update != FrameUpdate::NoLine && !g.line_seen {
+                        g.line_seen = true;
+                        g.direction = TrackingSignal::Straight;
+                    }
+                }
+                guidance = Some(g);
             }
             let rates = [st.nu[3], st.nu[4], st.nu[5]];
             let frame = SensorFrame {
@@ -479,7 +598,19 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
             } else {
                 DiverCommand::Keep
             };
-            let cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
+            let mut cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
+            let phase = autopilot.phase();
+            if ours && matches!(phase, Phase::Acquire | Phase::DepthHold | Phase::Follow) {
+                // ours replaces only the horizontal sticks: station keeping over the line in the
+                // start-up phases (the paper's sticks are neutral there and a current carries the
+                // vehicle away), following in Follow; the lost search stays the paper's
+                let go = phase == Phase::Follow;
+                let k = follower.command_with(t, frame.imu.attitude.yaw_rad, frame.imu.rates_body_rps[2], go);
+                if let Some(k) = k.filter(|_| autopilot.tracking() != TrackingSignal::Lost) {
+                    cmd.manual.x = k.x;
+                    cmd.manual.r = k.r;
+                }
+            }
             fc.handle(t, &cmd);
 
             // bookkeeping of the follow phase
