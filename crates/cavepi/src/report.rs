@@ -2,15 +2,26 @@
 
 use anyhow::{Context, Result};
 use cavepi_eval::plots::{time_series, top_view, Series, TopView};
-use cavepi_sim::runner::{run, Outcome, RunConfig, Summary};
+use cavepi_sim::runner::{run_with, Outcome, RunConfig, Segmentation, Summary};
 use cavepi_sim::world::World;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
-/// Runs the mission, prints the summary table and writes the files into `out`.
-pub fn run_and_report(world: &World, cfg: &RunConfig, seed: u64, out: &Path, plots: bool, bar: bool) -> Result<()> {
+/// Runs the mission, prints the summary table and writes the files into `out`. `net`: a
+/// segmenter replacing the classical detector, and its description for the logs and
+/// summary.json's `perception` key.
+pub fn run_and_report(
+    world: &World,
+    cfg: &RunConfig,
+    seed: u64,
+    out: &Path,
+    plots: bool,
+    bar: bool,
+    net: Option<(&mut dyn Segmentation, String)>,
+) -> Result<()> {
+    let perception = net.as_ref().map_or_else(|| "classical rope detector".to_string(), |(_, d)| d.clone());
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
     eprintln!(
         "cavepi sim: world {} | seed {seed} | planner {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",
@@ -28,6 +39,7 @@ pub fn run_and_report(world: &World, cfg: &RunConfig, seed: u64, out: &Path, plo
         cfg.autopilot.depth_kd,
         cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m),
     );
+    eprintln!("perception: {perception}");
     let pb = if bar { ProgressBar::new(duration.ceil() as u64) } else { ProgressBar::hidden() };
     pb.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} sim s ({per_sec}, eta {eta})")
@@ -35,18 +47,20 @@ pub fn run_and_report(world: &World, cfg: &RunConfig, seed: u64, out: &Path, plo
             .progress_chars("=> "),
     );
     let wall = Instant::now();
-    let mut outcome = run(world, cfg, seed, &mut |t| pb.set_position(t as u64))?;
+    let mut outcome = run_with(world, cfg, seed, &mut |t| pb.set_position(t as u64), net.map(|(s, _)| s))?;
     pb.finish_and_clear();
     outcome.summary.wall_time_s = wall.elapsed().as_secs_f64();
-    write_outputs(world, &outcome, out, plots)?;
+    write_outputs(world, &outcome, out, plots, &perception)?;
     print_table(&outcome.summary);
     println!("wrote {}", out.display());
     Ok(())
 }
 
-fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool) -> Result<()> {
+fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool, perception: &str) -> Result<()> {
     let s = &o.summary;
-    let json = serde_json::to_string_pretty(s)?;
+    let mut value = serde_json::to_value(s)?;
+    value["perception"] = serde_json::Value::String(perception.to_string());
+    let json = serde_json::to_string_pretty(&value)?;
     std::fs::write(out.join("summary.json"), json + "\n").context("writing summary.json")?;
     let cfg: RunConfig = serde_json::from_value(s.config.clone())?;
     std::fs::write(out.join("config.toml"), toml::to_string_pretty(&cfg)?).context("writing config.toml")?;
