@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The one test command (README.md): exactly what CI runs, in tiers.
 #   0. environment: a Python virtual environment with the peers we test against
-#      (numpy, opencv-python-headless), created here if missing
+#      (numpy, opencv-python-headless), created here if missing; libudev-dev (gamepads)
 #   1. formatting and lints, warnings as errors
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin
@@ -17,6 +17,11 @@ fi
 if ! command -v python3 >/dev/null; then
   echo "python3 missing: installing it with apt-get" >&2
   apt-get update -q && apt-get install -y -q python3 python3-venv python3-pip
+fi
+if ! pkg-config --exists libudev 2>/dev/null; then
+  # gilrs (cavepi teleop's gamepad) links libudev
+  echo "libudev missing: installing libudev-dev and pkg-config with apt-get" >&2
+  apt-get update -q && apt-get install -y -q libudev-dev pkg-config
 fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv || { apt-get update -q && apt-get install -y -q python3-venv && python3 -m venv .venv; }

@@ -1,0 +1,561 @@
+//! A steppable twin: the vehicle side of [`crate::runner`] without the autonomy, for SITL.
+//!
+//! [`Twin`] holds the world, the Fossen state, the thruster bank, the ArduSub-like
+//! [`FlightController`] and the sensors' noise streams. The caller drives it:
+//!
+//! ```text
+//!   apply(ActuatorCommand)      what MANUAL_CONTROL / arm / mode brought (FlightController::handle)
+//!   step(dt_s)                  physics in physics_dt_s (5 ms) steps: FC -> PWM -> thrusters -> RK4 -> contact
+//!   imu() pressure() sonar()    the latest samples (IMU and Bar30 at the control rate, Ping2 at 10 Hz)
+//!   camera_snapshot() / render_down()   a down (or front) camera frame at the current pose
+//!   truth()                     ground truth: camera position, depth, signed distance to the line
+//! ```
+//!
+//! It composes the same parts as [`crate::runner::run_with`] in the same order within a step
+//! (sensors sampled at `t = k dt`, then the physics step from `t` to `t + dt`), with the same
+//! noise streams per seed (IMU 1, pressure 2, sonar 3, camera 4). Time is the step counter
+//! times `dt`; nothing reads a clock, so the same seed and the same commands at the same
+//! times give the same trajectory bit for bit. Pacing against the wall clock is the caller's
+//! (`cavepi sitl`).
+//!
+//! [`Scorer`] turns [`Truth`] samples into the runner's summary numbers (tracking error,
+//! depth error, progress along the line, laps) with the runner's definitions.
+
+use crate::dynamics::{RigidBodyState, Vehicle};
+use crate::flight_controller::FlightController;
+use crate::render::{render, CameraPose, Render, Shading};
+use crate::runner::{ConfigError, RunConfig};
+use crate::sensors;
+use crate::thruster::ThrusterBank;
+use crate::world::World;
+use cavepi_core::frames::{Euler, Vec3};
+use cavepi_core::messages::{ActuatorCommand, ImuReading, PressureReading, SonarReading};
+use cavepi_core::rng::Rng;
+use cavepi_core::units::FlightMode;
+use cavepi_eval::stats::Stats;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Which camera a snapshot is of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraKind {
+    /// The down camera (perception's).
+    Down,
+    /// The front camera.
+    Front,
+}
+
+/// Where a camera was when a frame was taken; rendering it needs only the world, so it can
+/// happen off the thread that steps the twin.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraSnapshot {
+    /// Twin time at capture, s.
+    pub t_s: f64,
+    /// Which camera.
+    pub camera: CameraKind,
+    /// Body origin, NED m.
+    pub body_ned_m: [f64; 3],
+    /// Attitude.
+    pub attitude: Euler,
+    /// Seed of this frame's pixel noise.
+    pub noise_seed: u64,
+}
+
+impl CameraSnapshot {
+    /// Renders the frame (rows in parallel, as the runner does).
+    pub fn render(&self, world: &World, cfg: &RunConfig) -> Render {
+        let (cam, rot) = match self.camera {
+            CameraKind::Down => (&cfg.sensors.down_camera, cavepi_core::frames::rot_down_optical_to_body()),
+            CameraKind::Front => (&cfg.sensors.front_camera, cavepi_core::frames::rot_front_optical_to_body()),
+        };
+        let r_nb = self.attitude.rot_body_to_ned();
+        let body = Vec3::from(self.body_ned_m);
+        let pose = CameraPose { pos_ned_m: body + r_nb * Vec3::from(cam.pos_body_m), rot_opt_to_ned: r_nb * rot };
+        let shading = Shading { noise_sd: cam.noise_sd, ..Shading::default() };
+        render(world, &cam.pinhole(), &pose, &shading, Some(self.noise_seed))
+    }
+}
+
+/// Ground truth at one instant.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Truth {
+    /// Twin time, s.
+    pub t_s: f64,
+    /// Down camera optical centre north, m.
+    pub cam_n_m: f64,
+    /// Down camera optical centre east, m.
+    pub cam_e_m: f64,
+    /// Body origin depth, m.
+    pub depth_m: f64,
+    /// Heading, deg.
+    pub yaw_deg: f64,
+    /// Surge speed, m/s.
+    pub surge_mps: f64,
+    /// Signed horizontal distance from the down camera to the line, cm (+ to its right).
+    pub tracking_error_cm: f64,
+    /// Arc length of the nearest line point, m.
+    pub line_s_m: f64,
+    /// Motors armed (the flight controller's view).
+    pub armed: bool,
+    /// The flight controller's mode.
+    pub mode: FlightMode,
+}
+
+/// The twin (see the module docs).
+#[derive(Debug, Clone)]
+pub struct Twin {
+    world: Arc<World>,
+    cfg: RunConfig,
+    vehicle: Vehicle,
+    fc: FlightController,
+    thrusters: ThrusterBank,
+    st: RigidBodyState,
+    k: u64,
+    control_every: u64,
+    sonar_every: u64,
+    /// The steps at which the sonar and the IMU / Bar30 are sampled next.
+    next_sonar_k: u64,
+    next_sample_k: u64,
+    rng_imu: Rng,
+    rng_press: Rng,
+    rng_sonar: Rng,
+    rng_cam: Rng,
+    imu: ImuReading,
+    pressure: PressureReading,
+    sonar: Option<SonarReading>,
+    collisions: u32,
+    in_contact: bool,
+    lights_on: bool,
+}
+
+impl Twin {
+    /// The vehicle at the world's start (`vehicle.start_m`, `start_yaw_deg`), at rest,
+    /// disarmed in MANUAL, with `cfg`'s vehicle, flight controller and sensors and the noise
+    /// streams of `seed`.
+    pub fn new(world: Arc<World>, cfg: &RunConfig, seed: u64) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        cfg.fc.validate().map_err(|e| ConfigError::Invalid { key: "fc".into(), why: e.to_string() })?;
+        let vehicle = Vehicle::new(cfg.vehicle.clone())?;
+        let start = world.spec.vehicle.start_m;
+        let st = RigidBodyState {
+            eta: [start[0], start[1], start[2], 0.0, 0.0, world.spec.vehicle.start_yaw_deg.to_radians()],
+            nu: [0.0; 6],
+        };
+        let dt = cfg.physics_dt_s;
+        let control_every = ((cfg.control_period_s / dt).round() as u64).max(1);
+        let sonar_every = ((1.0 / cfg.sensors.sonar_rate_hz.max(1e-3) / dt).round() as u64).max(1);
+        let mut twin = Self {
+            world,
+            cfg: cfg.clone(),
+            vehicle,
+            fc: FlightController::new(cfg.fc.clone()),
+            thrusters: ThrusterBank::default(),
+            st,
+            k: 0,
+            control_every,
+            sonar_every,
+            next_sonar_k: 0,
+            next_sample_k: 0,
+            rng_imu: Rng::new(seed, 1),
+            rng_press: Rng::new(seed, 2),
+            rng_sonar: Rng::new(seed, 3),
+            rng_cam: Rng::new(seed, 4),
+            imu: ImuReading { t_s: 0.0, attitude: Euler::default(), rates_body_rps: [0.0; 3] },
+            pressure: PressureReading { t_s: 0.0, press_abs_hpa: 0.0 },
+            sonar: None,
+            collisions: 0,
+            in_contact: false,
+            lights_on: false,
+        };
+        twin.sample_sensors();
+        Ok(twin)
+    }
+
+    /// The world.
+    pub fn world(&self) -> &Arc<World> {
+        &self.world
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &RunConfig {
+        &self.cfg
+    }
+
+    /// Twin time, s (`k * physics_dt_s`).
+    pub fn t_s(&self) -> f64 {
+        self.k as f64 * self.cfg.physics_dt_s
+    }
+
+    /// The rigid-body state (NED pose, FRD velocities).
+    pub fn state(&self) -> &RigidBodyState {
+        &self.st
+    }
+
+    /// The flight controller.
+    pub fn flight_controller(&self) -> &FlightController {
+        &self.fc
+    }
+
+    /// Whether the motors are armed.
+    pub fn armed(&self) -> bool {
+        self.fc.armed()
+    }
+
+    /// The flight controller's mode.
+    pub fn mode(&self) -> FlightMode {
+        self.fc.mode()
+    }
+
+    /// Lights, as last commanded.
+    pub fn lights_on(&self) -> bool {
+        self.lights_on
+    }
+
+    /// Contacts with the floor or a wall so far (rising edges).
+    pub fn collisions(&self) -> u32 {
+        self.collisions
+    }
+
+    /// Hands a command to the flight controller now (mode, arm, sticks, as
+    /// [`FlightController::handle`]); the lights are remembered.
+    pub fn apply(&mut self, cmd: &ActuatorCommand) {
+        if let Some(on) = cmd.lights_on {
+            self.lights_on = on;
+        }
+        let t = self.t_s();
+        self.fc.handle(t, cmd);
+    }
+
+    /// Advances by `dt_s`: the physics steps that end by `t_s() + dt_s` (a `dt_s` that is not a
+    /// whole number of steps is rounded down; pace by [`Twin::advance_to`] with absolute times
+    /// to keep no remainder).
+    pub fn step(&mut self, dt_s: f64) {
+        let target = self.t_s() + dt_s;
+        self.advance_to(target);
+    }
+
+    /// Runs physics steps while the next step ends at or before `t_s`.
+    pub fn advance_to(&mut self, t_s: f64) {
+        let dt = self.cfg.physics_dt_s;
+        while (self.k + 1) as f64 * dt <= t_s + 1e-9 {
+            self.physics_step();
+        }
+    }
+
+    fn attitude(&self) -> Euler {
+        Euler::new(self.st.eta[3], self.st.eta[4], self.st.eta[5])
+    }
+
+    fn rates(&self) -> [f64; 3] {
+        [self.st.nu[3], self.st.nu[4], self.st.nu[5]]
+    }
+
+    fn sample_sensors(&mut self) {
+        let t = self.t_s();
+        let att = self.attitude();
+        if self.k == self.next_sonar_k {
+            self.next_sonar_k += self.sonar_every;
+            let pos = Vec3::new(self.st.eta[0], self.st.eta[1], self.st.eta[2]);
+            let r_nb = att.rot_body_to_ned();
+            self.sonar = Some(sensors::sonar(t, &self.world, &pos, &r_nb, &self.cfg.sensors, &mut self.rng_sonar));
+        }
+        if self.k == self.next_sample_k {
+            self.next_sample_k += self.control_every;
+            self.imu = sensors::imu(t, att, self.rates(), &self.cfg.sensors, &mut self.rng_imu);
+            self.pressure = sensors::pressure(t, self.st.eta[2], &self.cfg.sensors, &mut self.rng_press);
+        }
+    }
+
+    /// One physics step from `t` to `t + dt`, then the sensors due at the new time.
+    fn physics_step(&mut self) {
+        let dt = self.cfg.physics_dt_s;
+        let t = self.t_s();
+        let tp = &self.cfg.vehicle.thrusters;
+        let pwm = self.fc.step(t, self.attitude(), self.rates(), self.st.eta[2], dt);
+        self.thrusters.step(tp, pwm, dt);
+        let tau = self.thrusters.tau_body(tp);
+        let current = self.world.spec.water.current_mps;
+        let buoyancy = self.cfg.contact.buoyancy_scale(self.st.eta[2]);
+        self.st = self.vehicle.step_rk4(&self.st, &tau, current, buoyancy, dt);
+        let contact = self.cfg.contact.resolve(&self.world, &mut self.st.eta, &mut self.st.nu);
+        let touching = contact.floor || contact.wall;
+        if touching && !self.in_contact {
+            self.collisions += 1;
+        }
+        self.in_contact = touching;
+        self.k += 1;
+        self.sample_sensors();
+    }
+
+    /// The latest IMU sample (attitude and body rates with noise, at the control rate).
+    pub fn imu(&self) -> ImuReading {
+        self.imu
+    }
+
+    /// The latest Bar30 sample (absolute pressure, hPa, with noise and 0.2 hPa resolution).
+    pub fn pressure(&self) -> PressureReading {
+        self.pressure
+    }
+
+    /// The latest Ping2 reading (10 Hz; `None` never after construction).
+    pub fn sonar(&self) -> Option<SonarReading> {
+        self.sonar
+    }
+
+    /// The pose of `camera` now, with the next frame's noise seed (from the camera stream).
+    pub fn camera_snapshot(&mut self, camera: CameraKind) -> CameraSnapshot {
+        CameraSnapshot {
+            t_s: self.t_s(),
+            camera,
+            body_ned_m: [self.st.eta[0], self.st.eta[1], self.st.eta[2]],
+            attitude: self.attitude(),
+            noise_seed: self.rng_cam.next_u64(),
+        }
+    }
+
+    /// A down-camera frame now (what `render::render_down` gives at this pose).
+    pub fn render_down(&mut self) -> Render {
+        let snap = self.camera_snapshot(CameraKind::Down);
+        snap.render(&self.world, &self.cfg)
+    }
+
+    /// Ground truth now.
+    pub fn truth(&self) -> Truth {
+        let att = self.attitude();
+        let r_nb = att.rot_body_to_ned();
+        let pos = Vec3::new(self.st.eta[0], self.st.eta[1], self.st.eta[2]);
+        let c = pos + r_nb * Vec3::from(self.cfg.sensors.down_camera.pos_body_m);
+        let (dist, s, side) = self.world.caveline.nearest_horizontal(c.x, c.y);
+        Truth {
+            t_s: self.t_s(),
+            cam_n_m: c.x,
+            cam_e_m: c.y,
+            depth_m: self.st.eta[2],
+            yaw_deg: self.st.eta[5].to_degrees(),
+            surge_mps: self.st.nu[0],
+            tracking_error_cm: side * dist * 100.0,
+            line_s_m: s,
+            armed: self.fc.armed(),
+            mode: self.fc.mode(),
+        }
+    }
+}
+
+/// The summary numbers of a scored run, with [`crate::runner::Summary`]'s definitions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Score {
+    /// |tracking error| over the scored samples, cm.
+    pub tracking_error_cm: Stats,
+    /// |depth - target| over the scored samples, cm.
+    pub depth_error_cm: Stats,
+    /// Distance along the line in the direction of travel, m.
+    pub progress_m: f64,
+    /// Completed laps of a closed line.
+    pub laps: u32,
+    /// Duration of each lap, s (the first from the first scored sample).
+    pub lap_time_s: Vec<f64>,
+    /// When scoring started, s.
+    pub scored_from_s: Option<f64>,
+    /// Scored samples.
+    pub samples: usize,
+}
+
+/// Accumulates [`Truth`] samples into a [`Score`] (progress: differences of the nearest arc
+/// length between scored samples, jumps over 0.5 m not counted; laps: whole line lengths).
+#[derive(Debug, Clone)]
+pub struct Scorer {
+    line_len_m: f64,
+    closed: bool,
+    last_s: Option<f64>,
+    progress_m: f64,
+    lap_marks: Vec<f64>,
+    track_abs_cm: Vec<f64>,
+    depth_abs_cm: Vec<f64>,
+    start_s: Option<f64>,
+}
+
+impl Scorer {
+    /// A scorer for `world`'s line.
+    pub fn new(world: &World) -> Self {
+        Self {
+            line_len_m: world.caveline.length_m(),
+            closed: world.caveline.closed,
+            last_s: None,
+            progress_m: 0.0,
+            lap_marks: Vec::new(),
+            track_abs_cm: Vec::new(),
+            depth_abs_cm: Vec::new(),
+            start_s: None,
+        }
+    }
+
+    /// One sample; only `scored` samples count (the runner scores its Follow phase).
+    pub fn record(&mut self, truth: &Truth, depth_target_m: f64, scored: bool) {
+        if !scored {
+            return;
+        }
+        self.start_s.get_or_insert(truth.t_s);
+        let s = truth.line_s_m;
+        if let Some(prev) = self.last_s {
+            let mut ds = s - prev;
+            let len = self.line_len_m;
+            if self.closed {
+                ds = (ds + 0.5 * len).rem_euclid(len) - 0.5 * len;
+            }
+            if ds.abs() < 0.5 {
+                let before = self.progress_m.abs();
+                self.progress_m += ds;
+                if self.closed
+                    && self.progress_m.abs() >= (self.lap_marks.len() + 1) as f64 * len
+                    && before < self.progress_m.abs()
+                {
+                    self.lap_marks.push(truth.t_s);
+                }
+            }
+        }
+        self.last_s = Some(s);
+        self.track_abs_cm.push(truth.tracking_error_cm.abs());
+        self.depth_abs_cm.push((truth.depth_m - depth_target_m).abs() * 100.0);
+    }
+
+    /// The numbers so far.
+    pub fn score(&self) -> Score {
+        let mut lap_time_s = Vec::new();
+        let mut prev = self.start_s.unwrap_or(0.0);
+        for &m in &self.lap_marks {
+            lap_time_s.push(m - prev);
+            prev = m;
+        }
+        Score {
+            tracking_error_cm: Stats::of(&self.track_abs_cm),
+            depth_error_cm: Stats::of(&self.depth_abs_cm),
+            progress_m: self.progress_m.abs(),
+            laps: self.lap_marks.len() as u32,
+            lap_time_s,
+            scored_from_s: self.start_s,
+            samples: self.track_abs_cm.len(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cavepi_core::messages::ManualControl;
+
+    fn twin() -> Twin {
+        let world = Arc::new(World::load("tank-rectangle").unwrap());
+        Twin::new(world, &RunConfig::default(), 7).unwrap()
+    }
+
+    fn cmd(t_s: f64, x: i16, z: i16, arm: Option<bool>, mode: Option<FlightMode>) -> ActuatorCommand {
+        ActuatorCommand { t_s, manual: ManualControl { x, y: 0, z, r: 0 }, arm, mode, lights_on: None }
+    }
+
+    /// Sticks at 20 Hz for `secs`, as the companion streams them.
+    fn fly(tw: &mut Twin, secs: f64, x: i16, z: i16) {
+        let n = (secs / 0.05).round() as usize;
+        for _ in 0..n {
+            tw.apply(&cmd(tw.t_s(), x, z, None, None));
+            tw.step(0.05);
+        }
+    }
+
+    #[test]
+    fn alt_hold_with_neutral_sticks_keeps_depth() {
+        let mut tw = twin();
+        // dive first in STABILIZE, then hold
+        tw.apply(&cmd(0.0, 0, 500, Some(true), Some(FlightMode::Stabilize)));
+        fly(&mut tw, 6.0, 0, 300);
+        assert!(tw.armed());
+        tw.apply(&cmd(tw.t_s(), 0, 500, None, Some(FlightMode::AltHold)));
+        fly(&mut tw, 2.0, 0, 500);
+        let d0 = tw.truth().depth_m;
+        fly(&mut tw, 10.0, 0, 500);
+        let d1 = tw.truth().depth_m;
+        assert!(tw.armed() && tw.mode() == FlightMode::AltHold);
+        assert!((d1 - d0).abs() < 0.03, "depth drifted from {d0:.3} to {d1:.3} m");
+        // the Bar30 agrees with the truth
+        let d_bar = cavepi_core::units::depth_from_press_abs_hpa(tw.pressure().press_abs_hpa);
+        assert!((d_bar - d1).abs() < 0.01, "bar30 {d_bar:.3} vs {d1:.3}");
+    }
+
+    #[test]
+    fn forward_stick_moves_forward() {
+        let mut tw = twin();
+        let yaw = tw.state().eta[5];
+        let p0 = tw.state().eta;
+        tw.apply(&cmd(0.0, 0, 500, Some(true), Some(FlightMode::Stabilize)));
+        fly(&mut tw, 8.0, 600, 500);
+        let p1 = tw.state().eta;
+        let along = (p1[0] - p0[0]) * yaw.cos() + (p1[1] - p0[1]) * yaw.sin();
+        assert!(along > 0.3, "moved {along:.3} m along the heading");
+        assert!(tw.state().nu[0] > 0.02, "surge {}", tw.state().nu[0]);
+    }
+
+    #[test]
+    fn pilot_input_timeout_disarms() {
+        let mut tw = twin();
+        tw.apply(&cmd(0.0, 0, 500, Some(true), Some(FlightMode::Manual)));
+        tw.step(1.0);
+        assert!(tw.armed());
+        tw.step(tw.config().fc.pilot_timeout_s + 0.5);
+        assert!(!tw.armed());
+    }
+
+    #[test]
+    fn deterministic_for_a_seed() {
+        let run = || {
+            let mut tw = twin();
+            tw.apply(&cmd(0.0, 0, 500, Some(true), Some(FlightMode::Stabilize)));
+            fly(&mut tw, 3.0, 400, 350);
+            let img = tw.render_down().image.data;
+            (tw.state().eta, tw.sonar(), tw.imu().attitude.yaw_rad, img)
+        };
+        assert_eq!(run(), run());
+        // advancing to absolute times in pieces of any size lands on the same physics steps
+        let mut a = twin();
+        let mut b = twin();
+        a.step(1.0);
+        for k in 1..=7 {
+            b.advance_to(k as f64 / 7.0);
+        }
+        assert_eq!(a.t_s(), b.t_s());
+        assert_eq!(a.state().eta, b.state().eta);
+    }
+
+    #[test]
+    fn sensors_and_camera_see_the_world() {
+        let mut tw = twin();
+        tw.step(0.2);
+        let s = tw.sonar().unwrap();
+        assert!(s.distance_mm > 300, "{s:?}");
+        let r = tw.render_down();
+        let c = &tw.config().sensors.down_camera;
+        assert_eq!((r.image.width, r.image.height), (c.width_px, c.height_px));
+        // the world's start is over the line: the true mask shows it
+        assert!(r.rope_mask.data.iter().any(|&v| v > 0), "no rope in view at the start");
+        let t = tw.truth();
+        assert!(t.tracking_error_cm.abs() < 20.0, "{t:?}");
+    }
+
+    #[test]
+    fn scorer_counts_progress_and_laps() {
+        let world = World::load("tank-rectangle").unwrap();
+        let len = world.caveline.length_m();
+        let mut sc = Scorer::new(&world);
+        let base = Twin::new(Arc::new(world.clone()), &RunConfig::default(), 1).unwrap().truth();
+        let n = 400;
+        for i in 0..=n + 20 {
+            let s = (i as f64 / n as f64 * len) % len;
+            let t = Truth { t_s: i as f64, line_s_m: s, tracking_error_cm: 3.0, depth_m: 0.36, ..base };
+            sc.record(&t, 0.35, i >= 1);
+        }
+        let score = sc.score();
+        assert_eq!(score.laps, 1);
+        assert!((score.progress_m - len * (n + 19) as f64 / n as f64).abs() < 1e-6, "{score:?}");
+        assert!((score.tracking_error_cm.mean - 3.0).abs() < 1e-9);
+        assert!((score.depth_error_cm.mean - 1.0).abs() < 1e-6);
+    }
+}

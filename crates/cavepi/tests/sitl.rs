@@ -1,0 +1,196 @@
+//! `cavepi sitl` and `cavepi run` in two processes on ephemeral ports: the twin as a vehicle on
+//! the wire and the autonomy against it (docs/sitl.md). Real time, about 45 s of wall time for
+//! the mission test and 20 s for the fault test (they run in parallel).
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_cavepi");
+
+fn tmp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cavepi-sitl-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// The endpoints `cavepi sitl` printed.
+struct Sitl {
+    child: Child,
+    mavlink: String,
+    sonar: String,
+    camera: String,
+}
+
+fn start_sitl(out: &Path, extra: &[&str]) -> Sitl {
+    let mut child = Command::new(BIN)
+        .args(["sitl", "--quiet", "--mavlink-bind", "127.0.0.1:0", "--sonar-bind", "127.0.0.1:0"])
+        .args(["--camera-bind", "127.0.0.1:0", "--out"])
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start cavepi sitl");
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    stdout.read_line(&mut line).unwrap();
+    assert!(line.starts_with("SITL READY"), "sitl said: {line:?}");
+    let field = |k: &str| {
+        line.split_whitespace()
+            .find_map(|w| w.strip_prefix(k))
+            .unwrap_or_else(|| panic!("no {k} in {line:?}"))
+            .to_string()
+    };
+    let (mavlink, sonar, camera) = (field("mavlink="), field("sonar="), field("camera="));
+    // keep draining stdout so the child never blocks on a full pipe
+    std::thread::spawn(move || {
+        let mut rest = String::new();
+        let _ = stdout.read_to_string(&mut rest);
+    });
+    Sitl { child, mavlink, sonar, camera }
+}
+
+fn start_run(s: &Sitl, out: &Path, extra: &[&str]) -> Child {
+    Command::new(BIN)
+        .args(["run", "--quiet", "--mavlink", &s.mavlink, "--sonar", &s.sonar, "--down-camera", &s.camera])
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start cavepi run")
+}
+
+fn wait_for(child: &mut Child, limit: Duration, what: &str) -> ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("{what} did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn stderr_of(child: &mut Child) -> String {
+    let mut s = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = e.read_to_string(&mut s);
+    }
+    s
+}
+
+fn interrupt(child: &Child) {
+    let st = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill -INT");
+    assert!(st.success());
+}
+
+#[test]
+fn two_processes_fly_the_default_mission() {
+    let dir = tmp_dir("mission");
+    let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "80"]);
+    let mut run = start_run(&sitl, &dir.join("run"), &["--classical", "--duration", "42"]);
+    let st = wait_for(&mut run, Duration::from_secs(70), "cavepi run");
+    let run_err = stderr_of(&mut run);
+    assert!(st.success(), "run failed ({st}):\n{run_err}");
+    assert!(run_err.contains("the vehicle is disarmed"), "{run_err}");
+    // the sitl's Ctrl-C path writes the summary
+    std::thread::sleep(Duration::from_millis(500));
+    interrupt(&sitl.child);
+    let st = wait_for(&mut sitl.child, Duration::from_secs(10), "cavepi sitl");
+    let sitl_err = stderr_of(&mut sitl.child);
+    assert!(st.success(), "sitl failed ({st}):\n{sitl_err}");
+    assert!(!run_err.contains("panicked") && !sitl_err.contains("panicked"));
+
+    let text = std::fs::read_to_string(dir.join("sitl/sitl-summary.json")).unwrap();
+    let s: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k} in {text}"));
+    assert_eq!(s["armed_ever"], true, "{text}");
+    assert_eq!(s["armed_at_end"], false, "{text}");
+    assert_eq!(s["lights_on_at_end"], false, "{text}");
+    assert!(s["disarm_reasons"].as_array().unwrap().iter().any(|r| r == "Command"), "{text}");
+    // dived to the target depth and held it while following
+    assert!((f("max_depth_m") - f("depth_target_m")).abs() < 0.08, "{text}");
+    let score = &s["score"];
+    assert!(score["samples"].as_u64().unwrap() > 100, "{text}");
+    assert!(score["depth_error_cm"]["mean"].as_f64().unwrap() < 5.0, "{text}");
+    // followed the line
+    assert!(score["progress_m"].as_f64().unwrap() > 0.6, "{text}");
+    assert!(score["tracking_error_cm"]["mean"].as_f64().unwrap() < 8.0, "{text}");
+    assert!(score["tracking_error_cm"]["p95"].as_f64().unwrap() < 20.0, "{text}");
+    assert_eq!(s["collisions"], 0, "{text}");
+    // the truth log is there
+    let csv = std::fs::read_to_string(dir.join("sitl/sitl-truth.csv")).unwrap();
+    assert!(csv.starts_with("t_s,cam_n_m"), "{}", &csv[..80.min(csv.len())]);
+    assert!(csv.lines().count() > 400);
+
+    // every hop is in the run log, and the shutdown was acknowledged
+    let log = std::fs::read_to_string(dir.join("run/run-log.jsonl")).unwrap();
+    let hops: std::collections::BTreeMap<String, usize> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .fold(Default::default(), |mut m, v| {
+            *m.entry(v["hop"].as_str().unwrap().to_string()).or_default() += 1;
+            m
+        });
+    for hop in ["frame_in", "observation", "guidance", "telemetry", "command", "sonar", "shutdown_done"] {
+        assert!(hops.get(hop).is_some_and(|&n| n > 0), "no {hop} in the run log: {hops:?}");
+    }
+    assert!(hops["frame_in"] > 100, "{hops:?}");
+    let last = log.lines().last().unwrap();
+    assert!(last.contains("shutdown_done") && last.contains("\"ok\":true"), "{last}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn killing_sitl_makes_run_shut_down_on_heartbeat_loss() {
+    let dir = tmp_dir("fault");
+    let mut sitl = start_sitl(&dir.join("sitl"), &[]);
+    let mut run = start_run(&sitl, &dir.join("run"), &["--classical"]);
+    // wait until the vehicle is armed (the run log says so), then pull the plug
+    let log_path = dir.join("run/run-log.jsonl");
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(&log_path).is_ok_and(|l| l.contains("armed: true")) {
+        assert!(t0.elapsed() < Duration::from_secs(20), "never armed");
+        assert!(run.try_wait().unwrap().is_none(), "run exited early: {}", stderr_of(&mut run));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    sitl.child.kill().unwrap();
+    sitl.child.wait().unwrap();
+    let st = wait_for(&mut run, Duration::from_secs(30), "cavepi run after the vehicle went away");
+    let err = stderr_of(&mut run);
+    assert_eq!(st.code(), Some(3), "expected exit 3 (heartbeat lost), got {st}:\n{err}");
+    assert!(err.contains("heartbeat was lost"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    assert!(log.contains("HeartbeatLost"), "no HeartbeatLost in the log");
+    assert!(log.lines().last().unwrap().contains("shutdown_done"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn bad_inputs_are_errors_not_panics() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["run", "--down-camera", "/dev/video0", "--classical"], "not supported in this build"),
+        (&["run", "--down-camera", "/no/such/folder", "--classical"], "/no/such/folder"),
+        (&["run", "--sonar", "ping:1", "--classical", "--down-camera", "tcp:127.0.0.1:9"], "expected udp:HOST:PORT"),
+        (&["sitl", "--speed", "0"], "--speed"),
+        (&["sitl", "--mavlink-bind", "nonsense"], "--mavlink-bind"),
+    ];
+    let dir = tmp_dir("bad");
+    for (args, want) in cases {
+        let o = Command::new(BIN).args(*args).arg("--out").arg(&dir).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
