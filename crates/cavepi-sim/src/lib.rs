@@ -11,10 +11,12 @@
 pub mod contact;
 pub mod dynamics;
 pub mod flight_controller;
+pub mod optics;
 pub mod render;
 pub mod runner;
 pub mod sensors;
 pub mod thruster;
 pub mod tune;
+pub mod twin;
 pub mod vehicle;
 pub mod world;

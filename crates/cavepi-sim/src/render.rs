@@ -6,9 +6,10 @@
 //! the set of pixels whose nearest hit is the rope, so a rope at a known position lands
 //! exactly on the pixels [`cavepi_core::frames::Pinhole::project`] predicts.
 //!
-//! Shading is deliberately simple (Lambert from a light at the camera, ambient, a
-//! range-dependent blend towards the water colour, Gaussian pixel noise); physically based
-//! underwater optics are a later layer on the same geometry.
+//! Shading is deliberately simple by default (Lambert from a light at the camera, ambient,
+//! a range-dependent blend towards the water colour, Gaussian pixel noise). A world with an
+//! `[optics]` table, or a call to [`render_physical`], gets the physically based underwater
+//! model of [`crate::optics`] on the same geometry (docs/rendering.md).
 //!
 //! Rope rasterisation: each capsule is projected to an image-space bounding box and only
 //! the pixels inside it are ray-tested, so the cost grows with the rope's image area, not
@@ -250,16 +251,11 @@ fn normal_table() -> &'static [f64] {
     })
 }
 
-/// Renders one frame of `cam` at `pose`. With `noise_seed` the image gets Gaussian pixel
-/// noise (sd `sh.noise_sd`) from a generator seeded per row by `(noise_seed, row)`, so the
-/// frame is the same whatever the number of threads rendering it.
-pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noise_seed: Option<u64>) -> Render {
-    use rayon::prelude::*;
+/// Each rope capsule's image-space bounding box (its part in front of the lens).
+fn rope_boxes(world: &World, cam: &Pinhole, pose: &CameraPose) -> Vec<RopeBox> {
     let (w, h) = (cam.width_px as usize, cam.height_px as usize);
     let o = pose.pos_ned_m;
-    let r = pose.rot_opt_to_ned;
-    let ned_to_opt = r.transpose();
-    // 1. each rope capsule's bounding box in the image (its part in front of the lens)
+    let ned_to_opt = pose.rot_opt_to_ned.transpose();
     let line = &world.caveline;
     let rad = line.radius_m;
     let mut boxes = Vec::new();
@@ -290,6 +286,90 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
             boxes.push(RopeBox { a, b, u0, u1, v0, v1 });
         }
     }
+    boxes
+}
+
+/// Range to the rope along each pixel ray of row `v` (infinity where it misses).
+fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<f64> {
+    let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
+    let rad = world.caveline.radius_m;
+    let mut rope_t = vec![f64::INFINITY; cam.width_px as usize];
+    for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
+        for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
+            let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
+            if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
+                if t < *slot {
+                    *slot = t;
+                }
+            }
+        }
+    }
+    rope_t
+}
+
+/// The nearest of floor, walls, water surface and rope (at `rope_t`) along the unit ray `d`.
+fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64) -> (Hit, f64) {
+    let mut best_t = MAX_RANGE_M;
+    let mut hit = Hit::None;
+    if let Some(t) = ray_floor(world, o, d) {
+        if t < best_t {
+            best_t = t;
+            hit = Hit::Floor;
+        }
+    }
+    if let Some((t, i)) = ray_walls(world, o, d) {
+        if t < best_t {
+            best_t = t;
+            hit = Hit::Wall(i);
+        }
+    }
+    if d.z < -1e-12 {
+        let t = -o.z / d.z;
+        if t > 0.0 && t < best_t {
+            best_t = t;
+            hit = Hit::Surface;
+        }
+    }
+    if rope_t <= best_t {
+        best_t = rope_t;
+        let p = o + d * best_t;
+        hit = Hit::Rope([p.x, p.y, p.z]);
+    }
+    (hit, best_t)
+}
+
+/// The floor's colour at `p`: its base colour, darker in the grout of a tile grid.
+fn floor_base(p: &Vec3, floor_rgb: [u8; 3], tile_m: f64) -> [u8; 3] {
+    let mut base = floor_rgb;
+    if tile_m > 0.0 {
+        let (qx, qy) = (p.x / tile_m, p.y / tile_m);
+        let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
+        let grout = 0.006 / tile_m;
+        if fx < grout || fy < grout {
+            base = [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20];
+        }
+    }
+    base
+}
+
+/// Renders one frame of `cam` at `pose`. With `noise_seed` the image gets Gaussian pixel
+/// noise (sd `sh.noise_sd`) from a generator seeded per row by `(noise_seed, row)`, so the
+/// frame is the same whatever the number of threads rendering it.
+///
+/// The hook for the physical model: a world with `[optics]` is rendered by
+/// [`render_physical`] instead (its lights placed as if `pose` were the down camera at its
+/// default mount, [`BodyView::from_down_camera`]; `sh` is then unused).
+pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noise_seed: Option<u64>) -> Render {
+    use rayon::prelude::*;
+    if let Some(optics) = &world.optics {
+        return render_physical(world, cam, &BodyView::from_down_camera(pose), optics, None, noise_seed);
+    }
+    let w = cam.width_px as usize;
+    let o = pose.pos_ned_m;
+    let r = pose.rot_opt_to_ned;
+    // 1. each rope capsule's bounding box in the image (its part in front of the lens)
+    let line = &world.caveline;
+    let boxes = rope_boxes(world, cam, pose);
     // 2. every row: nearest of rope, floor, walls and surface, then shading and noise
     let mut image = RgbImage::new(cam.width_px, cam.height_px);
     let mut mask = GrayImage::new(cam.width_px, cam.height_px);
@@ -299,45 +379,10 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
     image.data.par_chunks_mut(3 * w).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(
         |(v, (img_row, mask_row))| {
             let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
-            let mut rope_t = vec![f64::INFINITY; w];
-            for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
-                for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
-                    let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-                    if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
-                        if t < *slot {
-                            *slot = t;
-                        }
-                    }
-                }
-            }
+            let rope_t = rope_row(world, cam, pose, &boxes, v);
             for u in 0..w {
                 let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-                let mut best_t = MAX_RANGE_M;
-                let mut hit = Hit::None;
-                if let Some(t) = ray_floor(world, &o, &d) {
-                    if t < best_t {
-                        best_t = t;
-                        hit = Hit::Floor;
-                    }
-                }
-                if let Some((t, i)) = ray_walls(world, &o, &d) {
-                    if t < best_t {
-                        best_t = t;
-                        hit = Hit::Wall(i);
-                    }
-                }
-                if d.z < -1e-12 {
-                    let t = -o.z / d.z;
-                    if t > 0.0 && t < best_t {
-                        best_t = t;
-                        hit = Hit::Surface;
-                    }
-                }
-                if rope_t[u] <= best_t {
-                    best_t = rope_t[u];
-                    let p = o + d * best_t;
-                    hit = Hit::Rope([p.x, p.y, p.z]);
-                }
+                let (hit, best_t) = primary(world, &o, &d, rope_t[u]);
                 let p = o + d * best_t;
                 let rgb = match hit {
                     Hit::None => {
@@ -347,16 +392,7 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
                     Hit::Floor => {
                         let n = world.floor.normal_ned(p.x, p.y);
                         let lam = -(d.x * n[0] + d.y * n[1] + d.z * n[2]);
-                        let mut base = floor_rgb;
-                        if tile_m > 0.0 {
-                            let (qx, qy) = (p.x / tile_m, p.y / tile_m);
-                            let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
-                            let grout = 0.006 / tile_m;
-                            if fx < grout || fy < grout {
-                                base = [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20];
-                            }
-                        }
-                        shade(base, lam, best_t, world, sh)
+                        shade(floor_base(&p, floor_rgb, tile_m), lam, best_t, world, sh)
                     }
                     Hit::Wall(i) => {
                         let wp = &world.walls.planes[i];
@@ -385,6 +421,293 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
     Render { image, rope_mask: mask }
 }
 
+/// Where the vehicle is and where the camera sits on it: what the physical model needs to
+/// place the vehicle's lights and to move the camera during the exposure.
+#[derive(Debug, Clone, Copy)]
+pub struct BodyView {
+    /// Body origin, NED m.
+    pub body_pos_ned_m: Vec3,
+    /// Rotation body (FRD) -> NED.
+    pub r_nb: Mat3,
+    /// Optical centre in body FRD, m.
+    pub cam_pos_body_m: Vec3,
+    /// Rotation optical -> body.
+    pub rot_opt_to_body: Mat3,
+}
+
+impl BodyView {
+    /// The down camera at `mount` on a body at `body_ned_m` with attitude `att`.
+    pub fn down(mount: &crate::sensors::CameraParams, body_ned_m: Vec3, att: cavepi_core::frames::Euler) -> Self {
+        BodyView {
+            body_pos_ned_m: body_ned_m,
+            r_nb: att.rot_body_to_ned(),
+            cam_pos_body_m: Vec3::from(mount.pos_body_m),
+            rot_opt_to_body: cavepi_core::frames::rot_down_optical_to_body(),
+        }
+    }
+
+    /// The body that carries `pose` as its down camera at the default mount
+    /// ([`crate::sensors::CameraParams::default`]): the camera pose is kept exactly.
+    pub fn from_down_camera(pose: &CameraPose) -> Self {
+        let rot_opt_to_body = cavepi_core::frames::rot_down_optical_to_body();
+        let r_nb = pose.rot_opt_to_ned * rot_opt_to_body.transpose();
+        let cam_pos_body_m = Vec3::from(crate::sensors::CameraParams::default().pos_body_m);
+        BodyView { body_pos_ned_m: pose.pos_ned_m - r_nb * cam_pos_body_m, r_nb, cam_pos_body_m, rot_opt_to_body }
+    }
+
+    /// The camera's pose.
+    pub fn camera_pose(&self) -> CameraPose {
+        CameraPose {
+            pos_ned_m: self.body_pos_ned_m + self.r_nb * self.cam_pos_body_m,
+            rot_opt_to_ned: self.r_nb * self.rot_opt_to_body,
+        }
+    }
+
+    /// This view `tau_s` later, moving at `m`.
+    fn moved(&self, m: &Motion, tau_s: f64) -> Self {
+        let rot = nalgebra::Rotation3::new(Vec3::from(m.rates_body_rps) * tau_s).into_inner();
+        BodyView {
+            body_pos_ned_m: self.body_pos_ned_m + Vec3::from(m.vel_ned_mps) * tau_s,
+            r_nb: self.r_nb * rot,
+            ..*self
+        }
+    }
+}
+
+/// The vehicle's motion during an exposure (for motion blur).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Motion {
+    /// Velocity of the body origin, NED m/s.
+    pub vel_ned_mps: [f64; 3],
+    /// Body rates (roll, pitch, yaw rate about FRD), rad/s.
+    pub rates_body_rps: [f64; 3],
+}
+
+/// Cells of the spotlight-backscatter table across the image's larger side.
+const SCATTER_CELLS: usize = 24;
+/// Marine snow is drawn out to this range from the camera, m.
+const SNOW_RANGE_M: f64 = 2.0;
+/// Particles nearer the lens than this are not drawn, m.
+const SNOW_NEAR_M: f64 = 0.15;
+/// Opacity of a particle that covers a whole pixel (flocs are translucent).
+const SNOW_OPACITY: f64 = 0.7;
+/// At most this many particles a frame.
+const SNOW_MAX: usize = 20_000;
+/// Seed stream of the particles (rows use streams 0 .. height).
+const SNOW_STREAM: u64 = 0x736e_6f77_0000_0000;
+
+/// One exposure's radiance (scene units), range to the primary hit and the rope mask.
+struct Radiance {
+    rgb: Vec<[f32; 3]>,
+    range_m: Vec<f32>,
+    mask: GrayImage,
+}
+
+/// The physical model's radiance at the camera for every pixel (docs/rendering.md), on the
+/// same exact geometry as [`render`]: the mask is the set of pixels whose primary ray hits
+/// the rope.
+fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optics::Optics) -> Radiance {
+    use rayon::prelude::*;
+    let (w, h) = (cam.width_px as usize, cam.height_px as usize);
+    let pose = view.camera_pose();
+    let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
+    let lit = optics.lit(&view.body_pos_ned_m, &view.r_nb, &o);
+    let step = w.max(h).div_ceil(SCATTER_CELLS).max(2);
+    let scatter = crate::optics::ScatterTable::new(&lit, w, h, step, |u, v| (r * cam.ray(u, v)).normalize());
+    let boxes = rope_boxes(world, cam, &pose);
+    let (floor_rgb, tile_m) = world.floor_look();
+    let line = &world.caveline;
+    let albedo = |c: [u8; 3]| [c[0] as f64 / 255.0, c[1] as f64 / 255.0, c[2] as f64 / 255.0];
+    let sky = [0.8 * optics.daylight, 0.9 * optics.daylight, 0.95 * optics.daylight];
+    let mut rgb = vec![[0f32; 3]; w * h];
+    let mut range_m = vec![0f32; w * h];
+    let mut mask = GrayImage::new(cam.width_px, cam.height_px);
+    rgb.par_chunks_mut(w).zip(range_m.par_chunks_mut(w)).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(
+        |(v, ((rgb_row, range_row), mask_row))| {
+            let rope_t = rope_row(world, cam, &pose, &boxes, v);
+            for u in 0..w {
+                let (uc, vc) = (u as f64 + 0.5, v as f64 + 0.5);
+                let d = (r * cam.ray(uc, vc)).normalize();
+                let (hit, t) = primary(world, &o, &d, rope_t[u]);
+                let p = o + d * t;
+                // a surface's normal, turned towards the camera
+                let facing = |n: Vec3| if n.dot(&d) > 0.0 { -n } else { n };
+                let (l, t_scatter) = match hit {
+                    Hit::None => (lit.emitter([0.0; 3], f64::INFINITY), f64::INFINITY),
+                    Hit::Surface => (lit.emitter(sky, t), t),
+                    Hit::Floor => {
+                        let n = Vec3::from(world.floor.normal_ned(p.x, p.y));
+                        (lit.surface(albedo(floor_base(&p, floor_rgb, tile_m)), &p, &facing(n), t), t)
+                    }
+                    Hit::Wall(i) => {
+                        let wp = &world.walls.planes[i];
+                        let n = Vec3::new(wp.normal[0], wp.normal[1], 0.0);
+                        (lit.surface(albedo(wp.color_rgb), &p, &facing(n), t), t)
+                    }
+                    Hit::Rope(q) => {
+                        mask_row[u] = 255;
+                        let n = rope_normal(world, &Vec3::new(q[0], q[1], q[2]));
+                        (lit.surface(albedo(line.color_rgb), &p, &n, t), t)
+                    }
+                };
+                let s = scatter.lookup(uc, vc, t_scatter);
+                rgb_row[u] = [(l[0] + s[0]) as f32, (l[1] + s[1]) as f32, (l[2] + s[2]) as f32];
+                range_row[u] = t as f32;
+            }
+        },
+    );
+    Radiance { rgb, range_m, mask }
+}
+
+/// Marine snow: particles uniform in the camera's viewing pyramid out to [`SNOW_RANGE_M`],
+/// drawn from `seed` (fixed in NED for the whole exposure), in NED.
+fn snow_particles(cam: &Pinhole, pose: &CameraPose, optics: &crate::optics::Optics, seed: u64) -> Vec<Vec3> {
+    let (tx, ty) = (cam.width_px as f64 / cam.fx_px, cam.height_px as f64 / cam.fy_px);
+    let volume_m3 = SNOW_RANGE_M.powi(3) * tx * ty / 3.0;
+    let n = ((optics.snow_per_m3 * volume_m3).round() as usize).min(SNOW_MAX);
+    let mut g = Rng::new(seed, SNOW_STREAM);
+    (0..n)
+        .map(|_| {
+            // z ~ R u^(1/3) is uniform in the pyramid's volume
+            let z = SNOW_RANGE_M * g.uniform().cbrt();
+            let x = (g.uniform() - 0.5) * tx * z;
+            let y = (g.uniform() - 0.5) * ty * z;
+            pose.pos_ned_m + pose.rot_opt_to_ned * Vec3::new(x, y, z)
+        })
+        .collect()
+}
+
+/// Draws the particles into one exposure's radiance: each a small lit translucent floc
+/// (albedo 0.8, opacity [`SNOW_OPACITY`]) covering a disc of its projected radius, behind
+/// nothing nearer on its pixel.
+/// `snow`: each particle with the irradiance on it (computed once per exposure).
+fn draw_snow(
+    rad: &mut Radiance,
+    cam: &Pinhole,
+    view: &BodyView,
+    optics: &crate::optics::Optics,
+    snow: &[(Vec3, [f64; 3])],
+) {
+    let (w, h) = (cam.width_px as usize, cam.height_px as usize);
+    let pose = view.camera_pose();
+    let lit = optics.lit(&view.body_pos_ned_m, &view.r_nb, &pose.pos_ned_m);
+    let ned_to_opt = pose.rot_opt_to_ned.transpose();
+    for (q, e) in snow {
+        let po = ned_to_opt * (q - pose.pos_ned_m);
+        // nearer than this a particle is far out of focus: a faint blur, left out
+        if po.z < SNOW_NEAR_M {
+            continue;
+        }
+        let Some((uc, vc)) = cam.project(&po) else { continue };
+        let dist = po.norm();
+        let r_px = optics.snow_radius_m * cam.fx_px / po.z;
+        let lp: [f64; 3] =
+            std::array::from_fn(|c| 0.5 * 0.8 * e[c] * (-optics.beta_d_per_m[c] * dist).exp() + lit.veil(c, dist));
+        // sub-pixel particles spread their area over the pixel they fall on
+        let (peak, reach) = if r_px < 0.5 {
+            (SNOW_OPACITY * (std::f64::consts::PI * r_px * r_px).min(1.0), 0.0)
+        } else {
+            (SNOW_OPACITY, r_px)
+        };
+        let (u0, u1) = ((uc - reach - 0.5).floor().max(0.0) as usize, ((uc + reach + 0.5).ceil() as usize).min(w));
+        let (v0, v1) = ((vc - reach - 0.5).floor().max(0.0) as usize, ((vc + reach + 0.5).ceil() as usize).min(h));
+        for v in v0..v1 {
+            for u in u0..u1 {
+                let k = v * w + u;
+                if (rad.range_m[k] as f64) < dist {
+                    continue;
+                }
+                let dd = (u as f64 + 0.5 - uc).hypot(v as f64 + 0.5 - vc);
+                let a = if reach == 0.0 { peak } else { peak * (r_px + 0.5 - dd).clamp(0.0, 1.0) };
+                if a <= 0.0 {
+                    continue;
+                }
+                for (x, l) in rad.rgb[k].iter_mut().zip(&lp) {
+                    *x = ((1.0 - a) * *x as f64 + a * l) as f32;
+                }
+            }
+        }
+    }
+}
+
+/// Renders one frame with the physical underwater model (docs/rendering.md): per-channel
+/// attenuation and backscatter, daylight fading with depth, the vehicle's spotlights,
+/// marine snow, motion blur over `optics.blur_subframes` sub-frames when `motion` is given,
+/// vignetting, exposure, gain, shot and read noise (from a generator seeded per row by
+/// `(noise_seed, row)`; none without a seed). The rope mask is the primary-ray hit set at
+/// the middle of the exposure (the pose `view`), whatever the blur. Deterministic for a
+/// seed and independent of the number of threads.
+pub fn render_physical(
+    world: &World,
+    cam: &Pinhole,
+    view: &BodyView,
+    optics: &crate::optics::Optics,
+    motion: Option<&Motion>,
+    noise_seed: Option<u64>,
+) -> Render {
+    use rayon::prelude::*;
+    let w = cam.width_px as usize;
+    let snow: Vec<(Vec3, [f64; 3])> = match noise_seed {
+        Some(s) if optics.snow_per_m3 > 0.0 => {
+            let pose = view.camera_pose();
+            let lit = optics.lit(&view.body_pos_ned_m, &view.r_nb, &pose.pos_ned_m);
+            snow_particles(cam, &pose, optics, s).into_iter().map(|q| (q, lit.irradiance(&q, None))).collect()
+        }
+        _ => Vec::new(),
+    };
+    let n_sub = motion.map_or(1, |_| optics.blur_subframes.max(1) as usize);
+    let mut acc: Option<Vec<[f32; 3]>> = None;
+    let mut mask = None;
+    for k in 0..n_sub {
+        // sub-frame times spread over the exposure, centred on the view's instant
+        let tau_s = optics.exposure_time_s * ((k as f64 + 0.5) / n_sub as f64 - 0.5);
+        let vk = match motion {
+            Some(m) if n_sub > 1 => view.moved(m, tau_s),
+            _ => *view,
+        };
+        let mut rad = radiance(world, cam, &vk, optics);
+        draw_snow(&mut rad, cam, &vk, optics, &snow);
+        if 2 * k + 1 == n_sub {
+            mask = Some(rad.mask);
+        }
+        match acc.as_mut() {
+            None => acc = Some(rad.rgb),
+            Some(a) => a.iter_mut().zip(&rad.rgb).for_each(|(a, b)| (0..3).for_each(|c| a[c] += b[c])),
+        }
+    }
+    let mask = mask.unwrap_or_else(|| radiance(world, cam, view, optics).mask);
+    let mut rgb = acc.expect("at least one sub-frame");
+    if n_sub > 1 {
+        let inv = 1.0 / n_sub as f32;
+        rgb.iter_mut().for_each(|p| p.iter_mut().for_each(|x| *x *= inv));
+    }
+    // the sensor: vignetting, exposure, gain, shot and read noise, quantisation
+    let mut image = RgbImage::new(cam.width_px, cam.height_px);
+    let table = normal_table();
+    image.data.par_chunks_mut(3 * w).zip(rgb.par_chunks(w)).enumerate().for_each(|(v, (img_row, rad_row))| {
+        let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
+        for u in 0..w {
+            let ray = cam.ray(u as f64 + 0.5, v as f64 + 0.5);
+            let cos_axis = 1.0 / ray.norm();
+            // six standard normals a pixel (shot and read noise per channel) from 96 bits: each
+            // 16-bit slice of a draw indexes the table
+            let z: [f64; 6] = match rng.as_mut() {
+                Some(g) => {
+                    let (a, b) = (g.next_u64(), g.next_u64());
+                    let at = |x: u64, k: u32| table[((x >> (16 * k)) & 0xffff) as usize];
+                    [at(a, 3), at(a, 2), at(a, 1), at(a, 0), at(b, 3), at(b, 2)]
+                }
+                None => [0.0; 6],
+            };
+            for c in 0..3 {
+                let l = rad_row[u][c] as f64;
+                img_row[3 * u + c] = crate::optics::sensor_dn(optics, l, cos_axis, z[2 * c], z[2 * c + 1]);
+            }
+        }
+    });
+    Render { image, rope_mask: mask }
+}
+
 fn rope_normal(world: &World, q: &Vec3) -> Vec3 {
     let line = &world.caveline;
     let mut best = (f64::INFINITY, Vec3::z());
@@ -400,6 +723,48 @@ fn rope_normal(world: &World, q: &Vec3) -> Vec3 {
         }
     }
     best.1
+}
+
+/// The down camera's frame with the vehicle's body origin at `body_ned_m` and attitude `att`
+/// (the camera's mounting and noise from `cam`).
+pub fn render_down(
+    world: &World,
+    cam: &crate::sensors::CameraParams,
+    body_ned_m: Vec3,
+    att: cavepi_core::frames::Euler,
+    noise_seed: Option<u64>,
+) -> Render {
+    if let Some(optics) = &world.optics {
+        return render_physical(world, &cam.pinhole(), &BodyView::down(cam, body_ned_m, att), optics, None, noise_seed);
+    }
+    let r_nb = att.rot_body_to_ned();
+    let pose = CameraPose {
+        pos_ned_m: body_ned_m + r_nb * Vec3::from(cam.pos_body_m),
+        rot_opt_to_ned: r_nb * cavepi_core::frames::rot_down_optical_to_body(),
+    };
+    let shading = Shading { noise_sd: cam.noise_sd, ..Shading::default() };
+    render(world, &cam.pinhole(), &pose, &shading, noise_seed)
+}
+
+/// The down camera's frame over the line: the vehicle level at the mission's target depth,
+/// at arc-length fraction `frac` of the line, `lateral_m` to starboard of it, heading along
+/// it plus `yaw_offset_rad`. For test images, benchmarks and data sets.
+pub fn render_on_line(
+    world: &World,
+    cam: &crate::sensors::CameraParams,
+    frac: f64,
+    lateral_m: f64,
+    yaw_offset_rad: f64,
+    noise_seed: Option<u64>,
+) -> Render {
+    let line = &world.caveline;
+    let s = frac * line.length_m();
+    let p = line.point_at(s);
+    let q = line.point_at(s + 0.05);
+    let yaw = (q[1] - p[1]).atan2(q[0] - p[0]) + yaw_offset_rad;
+    let (sy, cy) = yaw.sin_cos();
+    let pos = Vec3::new(p[0] - sy * lateral_m, p[1] + cy * lateral_m, world.spec.mission.target_depth_m);
+    render_down(world, cam, pos, cavepi_core::frames::Euler::new(0.0, 0.0, yaw), noise_seed)
 }
 
 #[cfg(test)]

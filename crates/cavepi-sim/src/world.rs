@@ -36,6 +36,9 @@ pub struct WorldSpec {
     pub vehicle: VehicleStartSpec,
     /// What the mission asks for.
     pub mission: MissionSpec,
+    /// The physically based camera model (docs/rendering.md); absent = the simple shading.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub optics: Option<crate::optics::OpticsSpec>,
 }
 
 /// `[water]`.
@@ -396,6 +399,11 @@ impl WorldSpec {
         if !(m.duration_s > 0.0 && m.duration_s <= 36_000.0) {
             return bad("mission.duration_s", format!("must be in (0, 36000] s, got {}", m.duration_s));
         }
+        if let Some(o) = &self.optics {
+            if let Err((key, why)) = o.resolve() {
+                return bad(&format!("optics.{key}"), why);
+            }
+        }
         let fd = floor.depth_m(s[0], s[1]);
         if !(m.target_depth_m > 0.0 && m.target_depth_m < fd) {
             return bad(
@@ -742,6 +750,8 @@ pub struct World {
     pub walls: Walls,
     /// The line.
     pub caveline: Caveline,
+    /// The resolved physical camera model, when the world has `[optics]`.
+    pub optics: Option<crate::optics::Optics>,
 }
 
 impl World {
@@ -750,7 +760,9 @@ impl World {
         let floor = Floor::from_spec(&spec.floor, spec.water.depth_m);
         let walls = Walls::from_specs(&spec.walls);
         let caveline = Caveline::from_spec(&spec.caveline, &floor);
-        World { spec, floor, walls, caveline }
+        // validated by WorldSpec::validate; an unvalidated spec with bad optics panics here
+        let optics = spec.optics.as_ref().map(|o| o.resolve().unwrap_or_else(|(k, why)| panic!("optics.{k}: {why}")));
+        World { spec, floor, walls, caveline, optics }
     }
 
     /// Loads a built-in world by name or a TOML file.
@@ -821,6 +833,26 @@ mod tests {
         assert!(e.contains("lumpy"), "{e}");
         let e = err(&OK.replace("duration_s = 10.0", "duration_s = \"long\""));
         assert!(e.contains("duration_s"), "{e}");
+    }
+
+    #[test]
+    fn optics_table_loads_and_errors_name_the_key() {
+        let w = World::new(
+            WorldSpec::from_toml(&format!("{OK}[optics]\nwater = \"silty-cave\"\ngain = 3.0\n"), "my.toml").unwrap(),
+        );
+        let o = w.optics.unwrap();
+        assert_eq!((o.water.as_str(), o.gain), ("silty-cave", 3.0));
+        assert!(World::new(WorldSpec::from_toml(OK, "my.toml").unwrap()).optics.is_none());
+        let e = err(&format!("{OK}[optics]\nwater = \"murky\"\n"));
+        assert!(e.contains("optics.water") && e.contains("clear-spring"), "{e}");
+        let e = err(&format!("{OK}[optics]\nvignetting = 2.0\n"));
+        assert!(e.contains("optics.vignetting"), "{e}");
+        let e = err(&format!("{OK}[optics]\nbeta_d = [0.1, 0.1, 0.1]\n"));
+        assert!(e.contains("beta_d"), "{e}");
+        let e = err(&format!(
+            "{OK}[optics]\n[[optics.lights]]\npos_body_m = [0.0, 0.0, 0.0]\ndir_body = [0.0, 0.0, 0.0]\n"
+        ));
+        assert!(e.contains("optics.lights[0].dir_body"), "{e}");
     }
 
     #[test]

@@ -1,0 +1,49 @@
+//! Frames per second of the simple and the physical renderer at 640x480 and 256x256 (a
+//! measurement, not a test: `cargo run --release -p cavepi-sim --example render_fps`).
+
+use cavepi_core::frames::{Euler, Vec3};
+use cavepi_sim::render::{render_physical, BodyView, Motion};
+use cavepi_sim::sensors::CameraParams;
+use cavepi_sim::world::World;
+
+fn main() {
+    frames_per_second();
+}
+
+/// Frames per second of the simple and the physical renderer on tank-rectangle (all cores):
+/// `cargo run --release -p cavepi-sim --example render_fps`.
+fn frames_per_second() {
+    let simple = World::load("tank-rectangle").unwrap();
+    let mut spec = simple.spec.clone();
+    spec.optics = Some(cavepi_sim::optics::OpticsSpec { water: Some("tank".into()), ..Default::default() });
+    let phys = World::new(spec);
+    let motion = Motion { vel_ned_mps: [0.2, 0.0, 0.0], rates_body_rps: [0.0, 0.0, 0.3] };
+    for (w, h) in [(640, 480), (256, 256)] {
+        let cam = CameraParams { width_px: w, height_px: h, ..CameraParams::default() };
+        let time = |f: &dyn Fn(u64)| {
+            let n = if w > 300 { 40 } else { 150 };
+            let t0 = std::time::Instant::now();
+            for k in 0..n {
+                f(k);
+            }
+            n as f64 / t0.elapsed().as_secs_f64()
+        };
+        let fps_simple = time(&|k| {
+            cavepi_sim::render::render_on_line(&simple, &cam, 0.01 * k as f64, 0.05, 0.1, Some(k));
+        });
+        let fps_phys = time(&|k| {
+            cavepi_sim::render::render_on_line(&phys, &cam, 0.01 * k as f64, 0.05, 0.1, Some(k));
+        });
+        let mut o = phys.optics.clone().unwrap();
+        o.snow_per_m3 = 2000.0;
+        o.blur_subframes = 3;
+        let fps_full = time(&|k| {
+            let view = BodyView::down(&cam, Vec3::new(1.0, 0.5, 0.35), Euler::new(0.0, 0.0, 0.01 * k as f64));
+            render_physical(&phys, &cam.pinhole(), &view, &o, Some(&motion), Some(k));
+        });
+        println!(
+            "{w}x{h}: simple {fps_simple:.1} fps, physical (tank preset) {fps_phys:.1} fps, \
+             physical + snow 2000/m^3 + 3-sub-frame blur {fps_full:.1} fps"
+        );
+    }
+}

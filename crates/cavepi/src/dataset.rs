@@ -1,0 +1,423 @@
+//! `cavepi dataset`: labelled down-camera images from the twin with the physical camera
+//! model (docs/rendering.md), for training and scoring segmenters.
+//!
+//! Image `i` of a split depends only on `(seed, split, i)`: its world, pose, water, light,
+//! camera settings, motion and noise are drawn from a generator seeded by them, so a data
+//! set is byte-identical for a seed whatever the number of threads. Layout (what
+//! `cavepi eval-seg --data DIR` reads): `images/NNNNNN.png`, `masks/NNNNNN.png` (0 =
+//! background, 255 = caveline: exactly the pixels whose primary ray hits the rope) and
+//! `meta.jsonl` (one line per image, in order).
+
+use anyhow::{bail, Context, Result};
+use cavepi_core::frames::{Euler, Vec3};
+use cavepi_core::rng::Rng;
+use cavepi_sim::optics::{preset, Optics};
+use cavepi_sim::render::{render_physical, BodyView, Motion};
+use cavepi_sim::sensors::CameraParams;
+use cavepi_sim::world::{WallSpec, World, BUILTIN_WORLDS};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub(crate) struct DatasetArgs {
+    /// Output folder (images/, masks/, meta.jsonl).
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of images.
+    #[arg(long)]
+    count: usize,
+    /// Seed: the same seed, split and count give byte-identical files.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Worlds to sample, comma-separated built-in names or TOML files (default: every built-in world).
+    #[arg(long, value_delimiter = ',')]
+    worlds: Vec<String>,
+    /// Image size WxH.
+    #[arg(long, default_value = "640x480", value_name = "WxH")]
+    size: String,
+    /// `train`, `val` (the same conditions, other draws) or `challenge` (dark, turbid, strong
+    /// backscatter, dense snow, high gain, motion blur).
+    #[arg(long, default_value = "train")]
+    split: String,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+/// A split: how its conditions are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Split {
+    Train,
+    Val,
+    Challenge,
+}
+
+impl Split {
+    fn parse(s: &str) -> Result<Self> {
+        Ok(match s {
+            "train" => Split::Train,
+            "val" => Split::Val,
+            "challenge" => Split::Challenge,
+            other => bail!("--split {other}: expected `train`, `val` or `challenge`"),
+        })
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Challenge => "challenge",
+        }
+    }
+
+    /// Seed stream of image `i` (splits never share draws).
+    fn stream(self, i: usize) -> u64 {
+        let salt = match self {
+            Split::Train => 1u64,
+            Split::Val => 2,
+            Split::Challenge => 3,
+        };
+        (salt << 40) | i as u64
+    }
+}
+
+/// Fraction of images taken away from the line (their masks are empty).
+const AWAY_FRAC: f64 = 0.1;
+/// Tries to find a pose away from the line that sees no rope.
+const AWAY_TRIES: usize = 8;
+
+/// The body's pose of one image, NED m and degrees.
+#[derive(Debug, Clone, Copy, Serialize)]
+struct PoseMeta {
+    n_m: f64,
+    e_m: f64,
+    d_m: f64,
+    roll_deg: f64,
+    pitch_deg: f64,
+    yaw_deg: f64,
+}
+
+/// One line of meta.jsonl.
+#[derive(Debug, Clone, Serialize)]
+struct Meta {
+    id: String,
+    split: &'static str,
+    world: String,
+    pose: PoseMeta,
+    /// Height of the down camera above the floor below it, m.
+    altitude_m: f64,
+    /// Horizontal distance from the camera to the line, m.
+    line_distance_m: f64,
+    /// Taken away from the line on purpose.
+    away: bool,
+    /// Rope pixels in the mask.
+    rope_px: u64,
+    water: String,
+    /// Daylight at the camera's depth (the surface value times exp(-Kd z), green channel).
+    light_level: f64,
+    /// Turbidity: the backscatter coefficient, green channel, 1/m.
+    turbidity_per_m: f64,
+    lights_on: bool,
+    gain: f64,
+    exposure: f64,
+    snow_per_m3: f64,
+    vel_ned_mps: [f64; 3],
+    rates_body_rps: [f64; 3],
+    blur_subframes: u32,
+    /// Seed of the pixel noise and particles.
+    noise_seed: u64,
+    /// Every parameter of the camera model.
+    optics: Optics,
+}
+
+fn uniform(g: &mut Rng, lo: f64, hi: f64) -> f64 {
+    lo + (hi - lo) * g.uniform()
+}
+
+/// Log-uniform in [lo, hi].
+fn log_uniform(g: &mut Rng, lo: f64, hi: f64) -> f64 {
+    (lo.ln() + (hi.ln() - lo.ln()) * g.uniform()).exp()
+}
+
+/// The conditions of one image: water, light and camera.
+fn draw_optics(g: &mut Rng, split: Split) -> Optics {
+    let pick = |g: &mut Rng, names: &[(&str, f64)]| {
+        let total: f64 = names.iter().map(|(_, w)| w).sum();
+        let mut x = g.uniform() * total;
+        for (n, w) in names {
+            if x < *w {
+                return preset(n).expect("preset");
+            }
+            x -= w;
+        }
+        preset(names[names.len() - 1].0).expect("preset")
+    };
+    let scale3 = |v: [f64; 3], k: f64| [v[0] * k, v[1] * k, v[2] * k];
+    match split {
+        Split::Train | Split::Val => {
+            let mut o = pick(g, &[("clear-spring", 0.3), ("tank", 0.3), ("coastal", 0.25), ("silty-cave", 0.15)]);
+            o.beta_d_per_m = scale3(o.beta_d_per_m, uniform(g, 0.7, 1.4));
+            o.beta_b_per_m = scale3(o.beta_b_per_m, log_uniform(g, 0.5, 2.0));
+            o.b_inf_rgb = scale3(o.b_inf_rgb, uniform(g, 0.7, 1.3)).map(|x| x.min(1.0));
+            o.daylight = if g.uniform() < 0.15 { 0.0 } else { o.daylight.max(0.2) * uniform(g, 0.3, 1.5) };
+            o.lights_on = o.daylight < 0.05 || g.uniform() < 0.85;
+            let k = uniform(g, 0.5, 1.5);
+            o.lights.iter_mut().for_each(|l| l.intensity *= k);
+            o.exposure = uniform(g, 0.7, 1.4);
+            o.gain *= uniform(g, 1.0, 2.5);
+            o.vignetting = uniform(g, 0.2, 0.7);
+            o.snow_per_m3 = (o.snow_per_m3.max(20.0) * log_uniform(g, 0.3, 3.0)).min(1e4);
+            o.blur_subframes = if g.uniform() < 0.3 { 3 } else { 1 };
+            o.exposure_time_s = uniform(g, 1.0 / 120.0, 1.0 / 30.0);
+            o
+        }
+        Split::Challenge => {
+            let mut o = pick(g, &[("silty-cave", 0.7), ("coastal", 0.3)]);
+            o.beta_d_per_m = scale3(o.beta_d_per_m, uniform(g, 1.0, 1.6));
+            o.beta_b_per_m = scale3(o.beta_b_per_m, uniform(g, 1.5, 3.0)).map(|x| x.min(5.0));
+            o.b_inf_rgb = scale3(o.b_inf_rgb, uniform(g, 0.8, 1.5)).map(|x| x.min(1.0));
+            o.daylight = if g.uniform() < 0.7 { 0.0 } else { uniform(g, 0.05, 0.2) };
+            o.lights_on = true;
+            let k = uniform(g, 0.3, 1.0);
+            o.lights.iter_mut().for_each(|l| l.intensity *= k);
+            o.exposure = uniform(g, 0.5, 1.0);
+            o.gain = uniform(g, 3.0, 8.0);
+            o.vignetting = uniform(g, 0.4, 0.8);
+            o.snow_per_m3 = uniform(g, 2000.0, 6000.0);
+            o.blur_subframes = 3;
+            o.exposure_time_s = uniform(g, 1.0 / 60.0, 1.0 / 20.0);
+            o
+        }
+    }
+}
+
+/// A pose above the line (offset, yaw, roll / pitch jitter, altitude), inside the walls.
+fn pose_on_line(g: &mut Rng, world: &World) -> (Vec3, Euler) {
+    let line = &world.caveline;
+    for _ in 0..20 {
+        let s = g.uniform() * line.length_m();
+        let (p, q) = (line.point_at(s), line.point_at(s + 0.05));
+        let reverse = if g.uniform() < 0.2 { std::f64::consts::PI } else { 0.0 };
+        let yaw = (q[1] - p[1]).atan2(q[0] - p[0]) + reverse + uniform(g, -40f64, 40.0).to_radians();
+        let lateral = g.gauss(0.2).clamp(-0.6, 0.6);
+        let (sy, cy) = yaw.sin_cos();
+        let (n, e) = (p[0] - sy * lateral, p[1] + cy * lateral);
+        if let Some(pose) = finish_pose(g, world, n, e, yaw) {
+            return pose;
+        }
+    }
+    // the line's own point at the mission's depth: always valid for a built-in world
+    let p = line.point_at(0.0);
+    (Vec3::new(p[0], p[1], world.spec.mission.target_depth_m), Euler::new(0.0, 0.0, 0.0))
+}
+
+/// Depth from an altitude drawn over the floor at (n, e), attitude jitter; None when (n, e)
+/// is too close to a wall or the water too shallow.
+fn finish_pose(g: &mut Rng, world: &World, n: f64, e: f64, yaw: f64) -> Option<(Vec3, Euler)> {
+    if world.walls.penetration(n, e, 0.25).is_some() || !inside_boxes(world, n, e, 0.25) {
+        return None;
+    }
+    let floor = world.floor.depth_m(n, e);
+    let alt = uniform(g, 0.35, 1.6);
+    // at least 0.12 m deep and 0.25 m above the floor (clamp needs a non-empty range)
+    if floor < 0.37 {
+        return None;
+    }
+    let d = (floor - alt).clamp(0.12, floor - 0.25);
+    let att = Euler::new(g.gauss(4f64.to_radians()), g.gauss(4f64.to_radians()), yaw);
+    Some((Vec3::new(n, e, d), att))
+}
+
+/// Whether (n, e) is at least `margin_m` inside every box wall (a tank) of the world.
+fn inside_boxes(world: &World, n: f64, e: f64, margin_m: f64) -> bool {
+    world.spec.walls.iter().all(|w| match w {
+        WallSpec::Box { min_m, max_m, .. } => {
+            n > min_m[0] + margin_m && n < max_m[0] - margin_m && e > min_m[1] + margin_m && e < max_m[1] - margin_m
+        }
+        WallSpec::Segment { .. } => true,
+    })
+}
+
+/// A pose 1.5 to 5 m from the line, anywhere inside the walls.
+fn pose_away(g: &mut Rng, world: &World) -> Option<(Vec3, Euler)> {
+    let line = &world.caveline;
+    for _ in 0..30 {
+        let s = g.uniform() * line.length_m();
+        let p = line.point_at(s);
+        let ang = g.uniform() * std::f64::consts::TAU;
+        let r = uniform(g, 1.5, 5.0);
+        let (n, e) = (p[0] + r * ang.cos(), p[1] + r * ang.sin());
+        if line.nearest_horizontal(n, e).0 < 1.2 {
+            continue;
+        }
+        let yaw = g.uniform() * std::f64::consts::TAU;
+        if let Some(pose) = finish_pose(g, world, n, e, yaw) {
+            return Some(pose);
+        }
+    }
+    None
+}
+
+fn rope_px(mask: &cavepi_core::messages::GrayImage) -> u64 {
+    mask.data.iter().filter(|&&m| m > 0).count() as u64
+}
+
+/// One image: its render and its meta line.
+fn sample(
+    worlds: &[World],
+    cam: &CameraParams,
+    seed: u64,
+    split: Split,
+    i: usize,
+) -> (cavepi_sim::render::Render, Meta) {
+    let mut g = Rng::new(seed, split.stream(i));
+    let optics = draw_optics(&mut g, split);
+    let noise_seed = g.next_u64();
+    let fast = split == Split::Challenge;
+    let motion = Motion {
+        vel_ned_mps: [g.gauss(if fast { 0.3 } else { 0.15 }), g.gauss(0.08), g.gauss(0.03)],
+        rates_body_rps: [g.gauss(0.05), g.gauss(0.05), g.gauss(if fast { 0.5 } else { 0.2 })],
+    };
+    let mut away = g.uniform() < AWAY_FRAC;
+    let mut wi = (g.next_u64() % worlds.len() as u64) as usize;
+    let mut shot = None;
+    if away {
+        // a world and a pose that see no rope; a world too small for that is skipped
+        for _ in 0..AWAY_TRIES {
+            if let Some((pos, att)) = pose_away(&mut g, &worlds[wi]) {
+                let r = render_physical(
+                    &worlds[wi],
+                    &cam.pinhole(),
+                    &BodyView::down(cam, pos, att),
+                    &optics,
+                    Some(&motion),
+                    Some(noise_seed),
+                );
+                if rope_px(&r.rope_mask) == 0 {
+                    shot = Some((r, pos, att));
+                    break;
+                }
+            }
+            wi = (g.next_u64() % worlds.len() as u64) as usize;
+        }
+        away = shot.is_some();
+    }
+    let (r, pos, att) = match shot {
+        Some(s) => s,
+        None => {
+            let (pos, att) = pose_on_line(&mut g, &worlds[wi]);
+            let r = render_physical(
+                &worlds[wi],
+                &cam.pinhole(),
+                &BodyView::down(cam, pos, att),
+                &optics,
+                Some(&motion),
+                Some(noise_seed),
+            );
+            (r, pos, att)
+        }
+    };
+    let world = &worlds[wi];
+    let cam_ned = BodyView::down(cam, pos, att).camera_pose().pos_ned_m;
+    let meta = Meta {
+        id: format!("{i:06}"),
+        split: split.name(),
+        world: world.spec.name.clone(),
+        pose: PoseMeta {
+            n_m: pos.x,
+            e_m: pos.y,
+            d_m: pos.z,
+            roll_deg: att.roll_rad.to_degrees(),
+            pitch_deg: att.pitch_rad.to_degrees(),
+            yaw_deg: att.yaw_rad.to_degrees().rem_euclid(360.0),
+        },
+        altitude_m: world.floor.depth_m(cam_ned.x, cam_ned.y) - cam_ned.z,
+        line_distance_m: world.caveline.nearest_horizontal(cam_ned.x, cam_ned.y).0,
+        away,
+        rope_px: rope_px(&r.rope_mask),
+        water: optics.water.clone(),
+        light_level: optics.daylight * (-optics.kd_per_m[1] * cam_ned.z.max(0.0)).exp(),
+        turbidity_per_m: optics.beta_b_per_m[1],
+        lights_on: optics.lights_on,
+        gain: optics.gain,
+        exposure: optics.exposure,
+        snow_per_m3: optics.snow_per_m3,
+        vel_ned_mps: motion.vel_ned_mps,
+        rates_body_rps: motion.rates_body_rps,
+        blur_subframes: optics.blur_subframes,
+        noise_seed,
+        optics,
+    };
+    (r, meta)
+}
+
+pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
+    let split = Split::parse(&a.split)?;
+    if a.count == 0 || a.count > 1_000_000 {
+        bail!("--count {}: expected 1 to 1000000 images (file names have six digits)", a.count);
+    }
+    let wh = cavepi_onnx::metadata::parse_size_wh(&a.size)
+        .with_context(|| format!("--size {}: expected WxH, e.g. 256x256", a.size))?;
+    // parse_size_wh gives [height, width]
+    let (h, w) = (wh[0] as u32, wh[1] as u32);
+    if !(16..=4096).contains(&w) || !(16..=4096).contains(&h) {
+        bail!("--size {}: each side must be 16 to 4096 px", a.size);
+    }
+    let names: Vec<String> = if a.worlds.is_empty() {
+        BUILTIN_WORLDS.iter().map(|(n, _)| n.to_string()).collect()
+    } else {
+        a.worlds.clone()
+    };
+    let worlds: Vec<World> =
+        names.iter().map(|n| World::load(n).with_context(|| format!("--worlds {n}"))).collect::<Result<_>>()?;
+    let cam = CameraParams { width_px: w, height_px: h, ..CameraParams::default() };
+    let (img_dir, mask_dir) = (a.out.join("images"), a.out.join("masks"));
+    for d in [&img_dir, &mask_dir] {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let pb = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.count as u64) };
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{spinner} dataset [{elapsed_precise}] {bar:40} {pos}/{len} ({per_sec}, eta {eta})",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
+    let t0 = std::time::Instant::now();
+    let metas: Vec<Meta> = (0..a.count)
+        .into_par_iter()
+        .map(|i| -> Result<Meta> {
+            let (r, meta) = sample(&worlds, &cam, a.seed, split, i);
+            cavepi_eval::images::save_rgb(&img_dir.join(format!("{i:06}.png")), &r.image)?;
+            cavepi_eval::images::save_gray(&mask_dir.join(format!("{i:06}.png")), &r.rope_mask)?;
+            pb.inc(1);
+            Ok(meta)
+        })
+        .collect::<Result<_>>()?;
+    pb.finish_and_clear();
+    let path = a.out.join("meta.jsonl");
+    let mut f = std::io::BufWriter::new(
+        std::fs::File::create(&path).with_context(|| format!("cannot write {}", path.display()))?,
+    );
+    for m in &metas {
+        writeln!(f, "{}", serde_json::to_string(m)?)?;
+    }
+    f.flush()?;
+    let dt = t0.elapsed().as_secs_f64();
+    let away = metas.iter().filter(|m| m.away).count();
+    println!(
+        "wrote {} {} images {}x{} ({} away from the line) to {} in {:.1} s ({:.1} images/s)",
+        a.count,
+        split.name(),
+        w,
+        h,
+        away,
+        a.out.display(),
+        dt,
+        a.count as f64 / dt
+    );
+    Ok(())
+}

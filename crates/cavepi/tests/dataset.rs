@@ -1,0 +1,88 @@
+//! `cavepi dataset` end to end: the files, meta.jsonl, the masks against the images'
+//! pairing that `eval-seg` reads, and byte-identical output for a seed whatever the
+//! number of threads.
+
+use std::path::Path;
+use std::process::Command;
+
+fn dataset(out: &Path, split: &str, threads: &str) {
+    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
+        .args(["dataset", "--out", out.to_str().unwrap(), "--count", "12", "--seed", "7", "--size", "96x72"])
+        .args(["--split", split, "--quiet"])
+        .env("RAYON_NUM_THREADS", threads)
+        .output()
+        .expect("run cavepi");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let p = e.unwrap().path();
+            (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap())
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn two_splits_files_meta_and_determinism() {
+    let root = cavepi_testkit::temp_dir("dataset");
+    for split in ["train", "challenge"] {
+        let (a, b) = (root.join(format!("{split}-1")), root.join(format!("{split}-2")));
+        dataset(&a, split, "1");
+        dataset(&b, split, "2");
+        let (imgs, masks) = (files(&a.join("images")), files(&a.join("masks")));
+        assert_eq!(imgs.len(), 12);
+        assert_eq!(masks.len(), 12);
+        for (k, ((ni, _), (nm, _))) in imgs.iter().zip(&masks).enumerate() {
+            assert_eq!(ni, &format!("{k:06}.png"));
+            assert_eq!(nm, ni);
+        }
+        // byte-identical with one thread and with two
+        assert_eq!(imgs, files(&b.join("images")), "{split}: images differ between 1 and 2 threads");
+        assert_eq!(masks, files(&b.join("masks")));
+        let meta = std::fs::read_to_string(a.join("meta.jsonl")).unwrap();
+        assert_eq!(meta, std::fs::read_to_string(b.join("meta.jsonl")).unwrap());
+        let lines: Vec<serde_json::Value> = meta.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(lines.len(), 12);
+        for (k, m) in lines.iter().enumerate() {
+            assert_eq!(m["id"], format!("{k:06}"));
+            assert_eq!(m["split"], split);
+            for key in ["world", "pose", "altitude_m", "light_level", "turbidity_per_m", "water", "gain", "optics"] {
+                assert!(!m[key].is_null(), "{split} line {k}: no `{key}`");
+            }
+            // the mask's rope pixels are what meta says, and 0 / 255 only
+            let mask = cavepi_eval::images::load_gray(&a.join("masks").join(format!("{k:06}.png"))).unwrap();
+            assert!(mask.data.iter().all(|&x| x == 0 || x == 255));
+            let n = mask.data.iter().filter(|&&x| x == 255).count() as u64;
+            assert_eq!(m["rope_px"].as_u64(), Some(n));
+            if m["away"] == true {
+                assert_eq!(n, 0);
+            }
+        }
+        if split == "challenge" {
+            assert!(lines.iter().all(|m| m["water"] == "silty-cave" || m["water"] == "coastal"));
+        }
+    }
+    // another seed, other images
+    let c = root.join("train-seed8");
+    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
+        .args(["dataset", "--out", c.to_str().unwrap(), "--count", "3", "--seed", "8", "--size", "96x72", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    assert_ne!(files(&c.join("images"))[0], files(&root.join("train-1").join("images"))[0]);
+    // bad arguments are errors, not panics
+    for bad in [["--split", "test"], ["--size", "96"], ["--worlds", "nowhere"]] {
+        let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
+            .args(["dataset", "--out", root.join("bad").to_str().unwrap(), "--count", "2", "--quiet"])
+            .args(bad)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("error") && !err.contains("panicked"), "{bad:?}: {err}");
+    }
+}
