@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The one test command (README.md): exactly what CI runs, in tiers.
 #   0. environment: a Python virtual environment with the peers we test against
-#      (numpy, opencv-python-headless), created here if missing; libudev-dev (gamepads)
+#      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
+#      imageio-ffmpeg), created here if missing; libudev-dev (gamepads) from Debian
 #   1. formatting and lints, warnings as errors
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin

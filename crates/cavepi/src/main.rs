@@ -1,6 +1,13 @@
 //! `cavepi`: the command-line program. Thin glue over the library crates.
 
+mod camera_stream;
+mod compare;
+mod dataset;
+mod perception;
 mod report;
+mod run;
+mod sitl;
+mod teleop;
 mod tune;
 
 use anyhow::{bail, Context, Result};
@@ -46,6 +53,45 @@ enum Cmd {
     },
     /// Render one down- or front-camera frame of a world and its true rope mask as PNG.
     Snapshot(SnapshotArgs),
+    /// Fly line followers side by side (default: the paper's and ours) over worlds,
+    /// cross-currents, perception latencies and seeds; a table of tracking error, line
+    /// losses, lap time and depth error. Writes compare.json and compare.md into --out.
+    Compare(compare::CompareArgs),
+    /// Detect the line in images, folders of images or videos with a network or the
+    /// classical detector; writes masks/, overlays/ and detections.jsonl (one line per frame).
+    Detect(perception::DetectArgs),
+    /// Score a segmenter on image/mask pairs: per-class IoU, mIoU, precision and recall of
+    /// the caveline class (summed over the set), and a per-image CSV.
+    EvalSeg(perception::EvalSegArgs),
+    /// Time the perception chain per stage for each model, backend and thread count
+    /// (medians), optionally side by side with the authors' Python pipeline.
+    Bench(perception::BenchArgs),
+    /// The twin as a vehicle on the wire, in real time (or --speed K x): an ArduSub-like
+    /// MAVLink endpoint, a Ping2 on UDP and the down camera as a TCP frame stream
+    /// (docs/sitl.md). Writes sitl-truth.csv and sitl-summary.json into --out.
+    Sitl(sitl::SitlArgs),
+    /// The autonomy (perception, planner, autopilot) against a vehicle on the wire: the twin's
+    /// `cavepi sitl` or ArduSub and a Ping2 (docs/sitl.md). Writes run-log.jsonl into --out.
+    Run(run::RunArgs),
+    /// Drive a vehicle (or `cavepi sitl`) from the keyboard over MAVLink: the authors' map
+    /// q w e / a d / z x c, i / k up / down, r / v power; 1 arm, 0 disarm, Esc quit
+    /// (docs/vehicle.md). The current command is shown on one status line.
+    Teleop(teleop::TeleopArgs),
+    /// Write a labelled data set from the twin with the physical camera model: images/,
+    /// masks/ (0 background, 255 caveline) and meta.jsonl; poses along the line and away
+    /// from it, randomised water, light and camera per image (docs/rendering.md).
+    Dataset(dataset::DatasetArgs),
+    /// Write a linear colour classifier (the redness rule r - (g + b)/2 > 60.25) as an ONNX
+    /// model: a baseline with meaningful output for detect, eval-seg, bench and
+    /// `sim --perception onnx:`, not a trained network.
+    ColourModel {
+        /// Output .onnx file.
+        #[arg(long, default_value = "redness.onnx")]
+        out: PathBuf,
+        /// Network input size WxH.
+        #[arg(long, default_value = "256x256", value_name = "WxH")]
+        input_size: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -85,9 +131,28 @@ struct SimArgs {
     /// authors' code: fitted segments).
     #[arg(long)]
     planner: Option<String>,
+    /// Horizontal guidance: `paper` (the PD on psi, the default) or `ours` (ground-plane
+    /// pure pursuit with a current observer; docs/follower.md). Same as `--set controller=...`.
+    #[arg(long)]
+    controller: Option<String>,
     /// Output folder (default: runs/<world>-<seed>/).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Down-camera segmentation: `classical` (the twin's colour detector) or `onnx:M.onnx`
+    /// (a network in the loop, run with --backend and --threads).
+    #[arg(long, default_value = "classical")]
+    perception: String,
+    /// Inference backend for `--perception onnx:`: `tract` or `onnxruntime`.
+    #[arg(long, default_value = "tract")]
+    backend: String,
+    /// Inference threads for `--perception onnx:` (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// With a network: `measured` sets perception_latency_s to the chain's median time on
+    /// this machine (timed on rendered frames before the run) and caps perception_rate_hz at
+    /// its inverse; `config` keeps both as configured.
+    #[arg(long, default_value = "measured")]
+    latency_model: String,
     #[command(flatten)]
     config: ConfigArgs,
     /// Skip the PNG plots.
@@ -180,6 +245,23 @@ fn real_main() -> Result<()> {
             Ok(())
         }
         Cmd::Snapshot(a) => snapshot(a),
+        Cmd::Compare(a) => compare::compare(a),
+        Cmd::Detect(a) => perception::detect(a),
+        Cmd::EvalSeg(a) => perception::eval_seg(a),
+        Cmd::Bench(a) => perception::bench(a),
+        Cmd::Sitl(a) => sitl::sitl(a),
+        Cmd::Run(a) => run::run(a),
+        Cmd::Teleop(a) => teleop::teleop(a),
+        Cmd::Dataset(a) => dataset::dataset(a),
+        Cmd::ColourModel { out, input_size } => {
+            let hw = cavepi_onnx::metadata::parse_size_wh(&input_size)
+                .with_context(|| format!("--input-size {input_size}: expected WxH, e.g. 256x256"))?;
+            let rule = cavepi_onnx::models::ColourRule::redness();
+            let bytes = cavepi_onnx::models::colour_classifier(&rule, hw, cavepi_onnx::ChannelOrder::Bgr);
+            std::fs::write(&out, bytes).with_context(|| format!("cannot write {}", out.display()))?;
+            println!("wrote {} ({}x{} input, BGR, paper normalisation)", out.display(), hw[1], hw[0]);
+            Ok(())
+        }
         Cmd::Tune { cmd: Some(TuneCmd::Merge { files, out }), .. } => tune::merge(&files, &out),
         Cmd::Tune { cmd: None, args } => tune::tune(args),
     }
@@ -197,10 +279,48 @@ fn sim(a: SimArgs) -> Result<()> {
         }
         first.push(format!("planner.kind=\"{p}\""));
     }
-    let cfg = a.config.load(&first)?;
+    if let Some(c) = &a.controller {
+        c.parse::<cavepi_sim::runner::ControllerKind>().map_err(|e| anyhow::anyhow!("--controller: {e}"))?;
+        first.push(format!("controller=\"{c}\""));
+    }
+    let mut cfg = a.config.load(&first)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", world.spec.name, a.seed)));
+    let net = match a.perception.as_str() {
+        "classical" => None,
+        p if p.starts_with("onnx:") => {
+            let path = PathBuf::from(&p["onnx:".len()..]);
+            if a.threads == Some(0) {
+                bail!("--threads must be at least 1");
+            }
+            let det = perception::load_network(&path, a.backend.parse()?, a.threads, &Default::default())?;
+            match a.latency_model.as_str() {
+                "measured" => {
+                    let measured = perception::measure_chain_s(&det, &world, &cfg)?;
+                    cfg.perception_latency_s = measured;
+                    cfg.perception_rate_hz = cfg.perception_rate_hz.min(1.0 / measured);
+                    eprintln!(
+                        "perception chain: median {:.1} ms on this machine -> latency {:.3} s, rate {:.2} Hz",
+                        measured * 1e3,
+                        cfg.perception_latency_s,
+                        cfg.perception_rate_hz
+                    );
+                }
+                "config" => {}
+                other => bail!("--latency-model {other}: expected `measured` or `config`"),
+            }
+            Some(det)
+        }
+        other => bail!("--perception {other}: expected `classical` or `onnx:PATH`"),
+    };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet)
+    match &net {
+        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None),
+        Some(det) => {
+            let mut seg = perception::SimSegmentation(det);
+            let desc = det.describe();
+            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, Some((&mut seg, desc)))
+        }
+    }
 }
 
 fn snapshot(a: SnapshotArgs) -> Result<()> {
