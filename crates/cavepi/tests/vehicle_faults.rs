@@ -219,7 +219,7 @@ fn a_sonar_that_stops_answering_keeps_the_last_good_reading() {
         std::thread::spawn(move || serve_one_client(&listener, 60.0, &s))
     };
     let run =
-        start_run(&sitl, &dir.join("run"), &format!("tcp:{cam}"), &format!("udp:{relay_addr}"), &["--duration", "7"]);
+        start_run(&sitl, &dir.join("run"), &format!("tcp:{cam}"), &format!("udp:{relay_addr}"), &["--duration", "10"]);
     let (st, err) = finish(run, Duration::from_secs(30), "cavepi run");
     stop.store(true, Ordering::Relaxed);
     cam_stop.store(true, Ordering::Relaxed);
