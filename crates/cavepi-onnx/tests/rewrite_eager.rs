@@ -3,43 +3,17 @@
 //! same products in the same order; measured bit-identical) and PyTorch's within the fixture
 //! bounds, with the same argmax, on 1 and 2 threads; and the scope does not outlive the load.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::knobs::KnobScope;
 
+mod rewrite_common;
+use rewrite_common::*;
+
 /// Eager vs lazy: the same products; only the summation order may change.
 const EAGER_MAX_ABS: f32 = 1e-5;
-/// The fixture bounds vs PyTorch.
-const TORCH_MAX_ABS: f32 = 1e-4;
-const TORCH_REL_L2: f64 = 2e-5;
-
-fn fixture(stem: &str) -> PathBuf {
-    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    if stem.contains("tiny") { here.join("tests/fixtures") } else { here.join("../../../shared/fixtures") }.join(stem)
-}
-
-fn read_f32(path: &Path) -> Vec<f32> {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
-    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
-}
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
-}
-
-fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
-    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
-    (num / den.max(f64::MIN_POSITIVE)).sqrt()
-}
-
-fn argmax(l: &[f32]) -> Vec<bool> {
-    let plane = l.len() / 2;
-    (0..plane).map(|i| l[plane + i] > l[i]).collect()
-}
 
 /// Everything else at its default (the other rewrites on, eager im2col on).
 fn cfg(eager: bool, threads: usize) -> SegmenterConfig {

@@ -5,45 +5,19 @@
 //! fires where its preconditions hold (and is exact to rounding there, also multi-threaded),
 //! and leaves every other convolution, and then the whole model, byte for byte as it was.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use cavepi_onnx::rewrite::read_model_proto;
 
 use cavepi_onnx::rewrite_taps::{split_dilated_taps, MAX_PIXELS};
 use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
-use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+use tract_onnx::pb::{self, attribute_proto::AttributeType};
+
+mod rewrite_common;
+use rewrite_common::*;
 
 /// Split vs unsplit: the same products minus exact zeros, summed in another order.
 const SPLIT_MAX_ABS: f32 = 1e-5;
-/// The fixture bounds vs PyTorch.
-const TORCH_MAX_ABS: f32 = 1e-4;
-const TORCH_REL_L2: f64 = 2e-5;
-
-fn fixture(stem: &str) -> PathBuf {
-    let here = Path::new(env!("CARGO_MANIFEST_DIR"));
-    if stem.contains("tiny") { here.join("tests/fixtures") } else { here.join("../../../shared/fixtures") }.join(stem)
-}
-
-fn read_f32(path: &Path) -> Vec<f32> {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
-    bytes.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
-}
-
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
-}
-
-fn rel_l2(a: &[f32], b: &[f32]) -> f64 {
-    let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
-    let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
-    (num / den.max(f64::MIN_POSITIVE)).sqrt()
-}
-
-fn argmax(l: &[f32]) -> Vec<bool> {
-    let plane = l.len() / 2;
-    (0..plane).map(|i| l[plane + i] > l[i]).collect()
-}
 
 /// The per-tap split on or off; the border split off (so that "off" is the unsplit
 /// convolution), the rest at its default.
@@ -150,45 +124,6 @@ impl ConvSpec {
     }
 }
 
-fn f32_tensor(name: &str, dims: &[usize], seed: u32) -> pb::TensorProto {
-    let n: usize = dims.iter().product();
-    let mut s = seed.wrapping_mul(2654435761).wrapping_add(12345);
-    let raw = (0..n)
-        .flat_map(|_| {
-            s = s.wrapping_mul(1664525).wrapping_add(1013904223);
-            ((s >> 8) as f32 / (1 << 24) as f32 - 0.5).to_le_bytes()
-        })
-        .collect();
-    pb::TensorProto {
-        name: name.into(),
-        dims: dims.iter().map(|&d| d as i64).collect(),
-        data_type: DataType::Float as i32,
-        raw_data: raw,
-        ..Default::default()
-    }
-}
-
-fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
-    use pb::tensor_shape_proto::{dimension::Value, Dimension};
-    let dim =
-        dims.iter().map(|&d| Dimension { value: Some(Value::DimValue(d as i64)), ..Default::default() }).collect();
-    pb::ValueInfoProto {
-        name: name.into(),
-        r#type: Some(pb::TypeProto {
-            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
-                elem_type: DataType::Float as i32,
-                shape: Some(pb::TensorShapeProto { dim }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
-fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
-    pb::AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
-}
-
 /// `input 1x3xHxW -> Conv 1x1 (3 -> C) -> Conv under test (C -> 2) -> output`.
 fn model(spec: &ConvSpec) -> pb::ModelProto {
     let [h, w] = spec.hw;
@@ -257,10 +192,6 @@ fn model(spec: &ConvSpec) -> pb::ModelProto {
         }),
         ..Default::default()
     }
-}
-
-fn input(hw: [usize; 2]) -> Vec<f32> {
-    (0..3 * hw[0] * hw[1]).map(|i| ((i * 7919 % 1009) as f32 / 1009.0 - 0.5) * 2.0).collect()
 }
 
 /// The per-tap split fires on `spec` in `taps` taps and gives the unsplit logits (to
