@@ -3,18 +3,11 @@
 //! the mission test and 20 s for the fault test (they run in parallel).
 
 use std::io::{BufRead, BufReader, Read};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_cavepi");
-
-fn tmp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cavepi-sitl-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// The endpoints `cavepi sitl` printed.
 struct Sitl {
@@ -94,7 +87,7 @@ fn interrupt(child: &Child) {
 
 #[test]
 fn two_processes_fly_the_default_mission() {
-    let dir = tmp_dir("mission");
+    let dir = cavepi_testkit::temp_dir("sitl-mission");
     let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "80"]);
     let mut run = start_run(&sitl, &dir.join("run"), &["--classical", "--duration", "42"]);
     let st = wait_for(&mut run, Duration::from_secs(70), "cavepi run");
@@ -151,7 +144,7 @@ fn two_processes_fly_the_default_mission() {
 
 #[test]
 fn killing_sitl_makes_run_shut_down_on_heartbeat_loss() {
-    let dir = tmp_dir("fault");
+    let dir = cavepi_testkit::temp_dir("sitl-fault");
     let mut sitl = start_sitl(&dir.join("sitl"), &[]);
     let mut run = start_run(&sitl, &dir.join("run"), &["--classical"]);
     // wait until the vehicle is armed (the run log says so), then pull the plug
@@ -184,7 +177,7 @@ fn bad_inputs_are_errors_not_panics() {
         (&["sitl", "--speed", "0"], "--speed"),
         (&["sitl", "--mavlink-bind", "nonsense"], "--mavlink-bind"),
     ];
-    let dir = tmp_dir("bad");
+    let dir = cavepi_testkit::temp_dir("sitl-bad");
     for (args, want) in cases {
         let o = Command::new(BIN).args(*args).arg("--out").arg(&dir).output().unwrap();
         let err = String::from_utf8_lossy(&o.stderr);

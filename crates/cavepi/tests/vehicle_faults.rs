@@ -4,20 +4,13 @@
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, UdpSocket};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_cavepi");
-
-fn tmp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cavepi-vehicle-test-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 struct Sitl {
     child: Child,
@@ -120,7 +113,7 @@ fn camera_events(log: &[serde_json::Value]) -> Vec<(f64, String)> {
 
 #[test]
 fn a_camera_that_drops_and_comes_back_is_reopened() {
-    let dir = tmp_dir("camera-back");
+    let dir = cavepi_testkit::temp_dir("vehicle-camera-back");
     let sitl = start_sitl(&dir.join("sitl"));
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
@@ -158,7 +151,7 @@ fn a_camera_that_drops_and_comes_back_is_reopened() {
 
 #[test]
 fn a_camera_that_never_comes_back_shuts_the_vehicle_down() {
-    let dir = tmp_dir("camera-gone");
+    let dir = cavepi_testkit::temp_dir("vehicle-camera-gone");
     let sitl = start_sitl(&dir.join("sitl"));
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = listener.local_addr().unwrap();
@@ -183,7 +176,7 @@ fn a_camera_that_never_comes_back_shuts_the_vehicle_down() {
 
 #[test]
 fn a_sonar_that_stops_answering_keeps_the_last_good_reading() {
-    let dir = tmp_dir("sonar");
+    let dir = cavepi_testkit::temp_dir("vehicle-sonar");
     let sitl = start_sitl(&dir.join("sitl"));
     // a UDP relay to the twin's sonar that goes silent after 3 s
     let relay = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -245,7 +238,7 @@ fn a_sonar_that_stops_answering_keeps_the_last_good_reading() {
 
 #[test]
 fn teleop_arms_the_twin_and_drives_it_down_and_round() {
-    let dir = tmp_dir("teleop");
+    let dir = cavepi_testkit::temp_dir("vehicle-teleop");
     let mut sitl = start_sitl(&dir.join("sitl"));
     let mut tele = Command::new(BIN)
         .args(["teleop", "--mavlink", &sitl.mavlink, "--power-pct", "40"])
