@@ -330,32 +330,8 @@ fn input_contract(session: &Session, path: &Path, cfg: &SegmenterConfig) -> Resu
     if ty != TensorElementType::Float32 {
         return Err(Error::contract(path, format!("input type is {ty}, expected f32")));
     }
-    if dims.len() != 4 {
-        return Err(Error::contract(
-            path,
-            format!("input has rank {} ({}), expected 4 (1x3xHxW)", dims.len(), show(&dims)),
-        ));
-    }
     let d: Vec<Option<usize>> = dims.iter().map(|&v| usize::try_from(v).ok()).collect();
-    if d[1] != Some(3) {
-        return Err(Error::contract(path, format!("input is {}, expected 3 channels (1x3xHxW)", show(&dims))));
-    }
-    if d[0].is_some_and(|n| n != 1) {
-        return Err(Error::contract(path, format!("input batch is {}, only batch 1 is supported", show(&dims))));
-    }
-    match (d[2], d[3], cfg.input_hw) {
-        (Some(h), Some(w), None) => Ok([h, w]),
-        (Some(h), Some(w), Some(o)) if o == [h, w] => Ok([h, w]),
-        (Some(h), Some(w), Some(o)) => Err(Error::contract(
-            path,
-            format!("the model's input is {h}x{w} but the configuration asks for {}x{}", o[0], o[1]),
-        )),
-        (_, _, Some(o)) if o[0] > 0 && o[1] > 0 => Ok(o),
-        _ => Err(Error::contract(
-            path,
-            format!("input is {}: H and W unknown; set SegmenterConfig::input_hw", show(&dims)),
-        )),
-    }
+    crate::segmenter::check_input_dims(path, &d, cfg)
 }
 
 /// Check the session's declared output (unknown dimensions pass; the run on zeros checks them).

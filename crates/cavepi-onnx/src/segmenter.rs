@@ -139,14 +139,21 @@ fn input_contract(model: &InferenceModel, path: &Path, cfg: &SegmenterConfig) ->
     let Some(d) = dims_of(fact) else {
         return Err(Error::contract(path, "the input's rank is unknown, expected 1x3xHxW"));
     };
+    check_input_dims(path, &d, cfg)
+}
+
+/// The contract on an input's dimensions (`None`: not a known integer), for both backends:
+/// rank 4, 3 channels, batch 1, H and W fixed in the model or given in
+/// [`SegmenterConfig::input_hw`] (and then agreeing). Returns `[H, W]`.
+pub(crate) fn check_input_dims(path: &Path, d: &[Option<usize>], cfg: &SegmenterConfig) -> Result<[usize; 2]> {
     if d.len() != 4 {
-        return Err(Error::contract(path, format!("input has rank {} ({}), expected 4 (1x3xHxW)", d.len(), show(&d))));
+        return Err(Error::contract(path, format!("input has rank {} ({}), expected 4 (1x3xHxW)", d.len(), show(d))));
     }
     if d[1] != Some(3) {
-        return Err(Error::contract(path, format!("input is {}, expected 3 channels (1x3xHxW)", show(&d))));
+        return Err(Error::contract(path, format!("input is {}, expected 3 channels (1x3xHxW)", show(d))));
     }
     if d[0].is_some_and(|n| n != 1) {
-        return Err(Error::contract(path, format!("input batch is {}, only batch 1 is supported", show(&d))));
+        return Err(Error::contract(path, format!("input batch is {}, only batch 1 is supported", show(d))));
     }
     match (d[2], d[3], cfg.input_hw) {
         (Some(h), Some(w), None) => Ok([h, w]),
@@ -157,7 +164,7 @@ fn input_contract(model: &InferenceModel, path: &Path, cfg: &SegmenterConfig) ->
         )),
         (_, _, Some(o)) if o[0] > 0 && o[1] > 0 => Ok(o),
         _ => {
-            Err(Error::contract(path, format!("input is {}: H and W unknown; set SegmenterConfig::input_hw", show(&d))))
+            Err(Error::contract(path, format!("input is {}: H and W unknown; set SegmenterConfig::input_hw", show(d))))
         }
     }
 }
