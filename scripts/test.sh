@@ -2,7 +2,8 @@
 # The one test command (README.md): exactly what CI runs, in tiers.
 #   0. environment: a Python virtual environment with the peers we test against
 #      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
-#      imageio-ffmpeg), created here if missing; libudev-dev (gamepads) from Debian
+#      imageio-ffmpeg), created here if missing; from Debian libudev-dev (gamepads) and gcc +
+#      linux-libc-dev (the V4L2 layout test) if missing
 #   1. formatting and lints, warnings as errors
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin
@@ -18,6 +19,11 @@ fi
 if ! command -v python3 >/dev/null; then
   echo "python3 missing: installing it with apt-get" >&2
   apt-get update -q && apt-get install -y -q python3 python3-venv python3-pip
+fi
+if ! command -v cc >/dev/null 2>&1 || [ ! -f /usr/include/linux/videodev2.h ]; then
+  # cavepi-v4l2's layout test compiles a C program against the kernel's videodev2.h
+  echo "cc or linux/videodev2.h missing: installing gcc and linux-libc-dev with apt-get" >&2
+  apt-get update -q && apt-get install -y -q gcc linux-libc-dev
 fi
 if ! pkg-config --exists libudev 2>/dev/null; then
   # gilrs (cavepi teleop's gamepad) links libudev

@@ -2,7 +2,7 @@
 //! or ArduSub and a Ping2), on wall-clock time (docs/sitl.md).
 //!
 //! ```text
-//!  camera thread:     tcp:HOST:PORT (CPF1 frames) | image folder | video (ffmpeg) -> latest frame
+//!  camera thread:     tcp:HOST:PORT (CPF1 frames) | /dev/videoN (V4L2) | image folder | video (ffmpeg) -> latest frame
 //!  perception thread: latest frame -> Detector (classical or ONNX) -> LineObservation -> channel
 //!  sonar thread:      PingClient (udp:HOST:PORT) distance every 0.1 s -> channel
 //!  main loop, 20 Hz:  observations -> Planner -> Guidance
@@ -18,10 +18,11 @@
 //! authors' way (lights off, sticks neutral, disarm); exit status 0, 1 (error), 3
 //! (heartbeat lost) or 4 (the down camera's stream dropped and could not be re-opened).
 //!
-//! Faults (docs/vehicle.md): a streamed camera is opened up to 10 times at start and re-opened
-//! up to 5 times after each drop (the authors' numbers), every attempt a `camera_event`; a
-//! sonar that stops answering gives `sonar_error` events, then `sonar_silent` after 2 s, and
-//! the autopilot goes on with the last accepted bottom distance (depth from pressure).
+//! Faults (docs/vehicle.md): a streamed camera (`tcp:` or V4L2) is opened up to 10 times at
+//! start and re-opened up to 5 times after each drop (the authors' numbers), every attempt a
+//! `camera_event`; a sonar that stops answering gives `sonar_error` events, then
+//! `sonar_silent` after 2 s, and the autopilot goes on with the last accepted bottom distance
+//! (depth from pressure).
 
 use crate::camera_stream;
 use crate::perception::{expand_inputs, Detector, Input, ModelArgs, StageMs, VideoFrames};
@@ -74,9 +75,10 @@ pub(crate) struct RunArgs {
     /// beforehand with stty, docs/sitl.md), or `none`.
     #[arg(long, default_value = "udp:127.0.0.1:12345")]
     sonar: String,
-    /// The down camera: `tcp:HOST:PORT` (the twin's frame stream; opened up to 10 times at
-    /// start, re-opened up to 5 times after a drop, then exit 4), an image folder, image files
-    /// or a video file. V4L2 devices (/dev/videoN) are not supported in this build.
+    /// The down camera: `tcp:HOST:PORT` (the twin's frame stream) or a V4L2 device
+    /// (`/dev/videoN`, `v4l2:N`, `v4l2:PATH`; 640x480 at 30 fps), both opened up to 10 times at
+    /// start and re-opened up to 5 times after a drop, then exit 4; or an image folder, image
+    /// files or a video file.
     #[arg(long, default_value = "tcp:127.0.0.1:5600")]
     down_camera: String,
     /// The front camera, same forms; its frames are received and logged (no QR reader yet).
@@ -161,7 +163,53 @@ impl Latest {
 /// Where frames come from.
 enum CameraSource {
     Tcp(String),
+    /// A V4L2 capture device (cavepi-v4l2), by path.
+    V4l2(PathBuf),
     Files(Vec<Input>),
+}
+
+impl CameraSource {
+    /// The source as the user named it, for messages.
+    fn describe(&self) -> String {
+        match self {
+            CameraSource::Tcp(addr) => format!("tcp:{addr}"),
+            CameraSource::V4l2(dev) => dev.display().to_string(),
+            CameraSource::Files(_) => "files".into(),
+        }
+    }
+}
+
+/// An open streamed camera: a CPF1 connection or a V4L2 device.
+enum Stream {
+    Tcp(TcpStream),
+    V4l2(Box<cavepi_v4l2::Camera>),
+}
+
+impl Stream {
+    /// Opens a streamed source (not `Files`).
+    fn open(src: &CameraSource) -> Result<Self> {
+        match src {
+            CameraSource::Tcp(addr) => open_tcp(addr).map(Stream::Tcp),
+            // the error text names the device and the ioctl (its source is already in it)
+            CameraSource::V4l2(dev) => cavepi_v4l2::Camera::open(dev, &cavepi_v4l2::Config::default())
+                .map(|c| Stream::V4l2(Box::new(c)))
+                .map_err(|e| anyhow!("{e}")),
+            CameraSource::Files(_) => bail!("not a streamed source"),
+        }
+    }
+
+    /// The next frame and its capture time, us (the twin's clock for CPF1, the buffer's
+    /// timestamp, usually CLOCK_MONOTONIC, for V4L2); `Ok(None)` when the stream ended.
+    fn read(&mut self) -> Result<Option<(Option<u64>, RgbImage)>> {
+        match self {
+            Stream::Tcp(s) => Ok(camera_stream::read_frame(s)?.map(|(h, image)| (Some(h.t_us), image))),
+            Stream::V4l2(cam) => {
+                let f = cam.next_frame(CAMERA_READ_TIMEOUT).map_err(|e| anyhow!("{e}"))?;
+                let image = RgbImage { width: f.width, height: f.height, data: f.rgb };
+                Ok(Some((Some(f.timestamp.as_micros() as u64), image)))
+            }
+        }
+    }
 }
 
 fn parse_camera(src: &str, flag: &str) -> Result<CameraSource> {
@@ -172,10 +220,9 @@ fn parse_camera(src: &str, flag: &str) -> Result<CameraSource> {
         return Ok(CameraSource::Tcp(addr.to_string()));
     }
     if src.starts_with("/dev/video") || src.starts_with("v4l2:") {
-        bail!(
-            "{flag} {src}: V4L2 cameras are not supported in this build; use the twin's stream (tcp:HOST:PORT), \
-             an image folder or a video file"
-        );
+        let spec = src.strip_prefix("v4l2:").unwrap_or(src);
+        let dev = cavepi_v4l2::device_path(spec).map_err(|e| anyhow!("{flag} {src}: {e}"))?;
+        return Ok(CameraSource::V4l2(dev));
     }
     let inputs = expand_inputs(&[PathBuf::from(src)]).with_context(|| format!("{flag} {src}"))?;
     Ok(CameraSource::Files(inputs))
@@ -195,7 +242,7 @@ fn start_camera(
         let res = (|| -> Result<()> {
             let mut seq = 0u64;
             match src {
-                CameraSource::Tcp(addr) => {
+                streamed @ (CameraSource::Tcp(_) | CameraSource::V4l2(_)) => {
                     // the authors' camera node: 10 attempts at start, 5 after each drop
                     let (mut attempts, mut backoff, mut reopen) = (CAMERA_OPEN_ATTEMPTS, CAMERA_OPEN_BACKOFF, false);
                     loop {
@@ -204,7 +251,7 @@ fn start_camera(
                             if stop.load(Ordering::Relaxed) {
                                 return Ok(());
                             }
-                            match open_tcp(&addr) {
+                            match Stream::open(&streamed) {
                                 Ok(s) => {
                                     let event = if reopen { "reopened" } else { "opened" };
                                     latest.note(json!({ "event": event, "attempt": attempt }));
@@ -222,17 +269,17 @@ fn start_camera(
                         }
                         let Some(mut s) = stream else {
                             latest.gave_up.store(true, Ordering::Relaxed);
-                            bail!("tcp:{addr}: no stream after {attempts} open attempts");
+                            bail!("{}: no stream after {attempts} open attempts", streamed.describe());
                         };
                         let why = loop {
                             if stop.load(Ordering::Relaxed) {
                                 return Ok(());
                             }
-                            match camera_stream::read_frame(&mut s) {
-                                Ok(Some((h, image))) => {
+                            match s.read() {
+                                Ok(Some((src_t_us, image))) => {
                                     seq += 1;
                                     let t_recv_s = t0.elapsed().as_secs_f64();
-                                    latest.put(Frame { seq, image, t_recv_s, src_t_us: Some(h.t_us) });
+                                    latest.put(Frame { seq, image, t_recv_s, src_t_us });
                                 }
                                 Ok(None) => break "the stream ended".to_string(),
                                 Err(e) => break format!("{e:#}"),

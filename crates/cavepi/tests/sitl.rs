@@ -171,7 +171,7 @@ fn killing_sitl_makes_run_shut_down_on_heartbeat_loss() {
 #[test]
 fn bad_inputs_are_errors_not_panics() {
     let cases: &[(&[&str], &str)] = &[
-        (&["run", "--down-camera", "/dev/video0", "--classical"], "not supported in this build"),
+        (&["run", "--down-camera", "v4l2:", "--classical"], "not a V4L2 device path or index"),
         (&["run", "--down-camera", "/no/such/folder", "--classical"], "/no/such/folder"),
         (&["run", "--sonar", "ping:1", "--classical", "--down-camera", "tcp:127.0.0.1:9"], "expected udp:HOST:PORT"),
         (&["sitl", "--speed", "0"], "--speed"),
