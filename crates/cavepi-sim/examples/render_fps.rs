@@ -1,5 +1,6 @@
-//! Frames per second of the simple and the physical renderer at 640x480 and 256x256 (a
-//! measurement, not a test: `cargo run --release -p cavepi-sim --example render_fps`).
+//! Frames per second of the simple and the physical renderer at 640x480 and 256x256, and of
+//! the worlds with scene content (a measurement, not a test:
+//! `cargo run --release -p cavepi-sim --example render_fps`).
 
 use cavepi_core::frames::{Euler, Vec3};
 use cavepi_sim::render::{render_physical, BodyView, Motion};
@@ -8,6 +9,24 @@ use cavepi_sim::world::World;
 
 fn main() {
     frames_per_second();
+    scene_worlds();
+}
+
+/// Frames per second of the worlds with scene content, each with its own renderer
+/// (physical optics, height-map floor, strands and markers), over their lines.
+fn scene_worlds() {
+    for name in ["tank-rectangle", "spring-current", "cave-grotto"] {
+        let world = World::load(name).unwrap();
+        for (w, h) in [(640, 480), (256, 256)] {
+            let cam = CameraParams { width_px: w, height_px: h, ..CameraParams::default() };
+            let n = if w > 300 { 20 } else { 80 };
+            let t0 = std::time::Instant::now();
+            for k in 0..n {
+                cavepi_sim::render::render_on_line(&world, &cam, k as f64 / n as f64, 0.05, 0.1, Some(k));
+            }
+            println!("{name} {w}x{h}: {:.1} fps (its own renderer)", n as f64 / t0.elapsed().as_secs_f64());
+        }
+    }
 }
 
 /// Frames per second of the simple and the physical renderer on tank-rectangle (all cores):

@@ -14,6 +14,7 @@ pub mod flight_controller;
 pub mod optics;
 pub mod render;
 pub mod runner;
+pub mod scene;
 pub mod sensors;
 pub mod thruster;
 pub mod tune;

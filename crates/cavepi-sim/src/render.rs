@@ -51,6 +51,9 @@ pub struct Render {
     pub image: RgbImage,
     /// The rope's true mask (255 where the nearest surface is the rope).
     pub rope_mask: GrayImage,
+    /// The class of the nearest surface of every pixel ([`crate::scene::class`]: 0
+    /// background, 1 caveline, 2 arrow, ...); where it is 1 the rope mask is 255.
+    pub class_mask: GrayImage,
 }
 
 #[derive(Clone, Copy)]
@@ -60,6 +63,97 @@ enum Hit {
     Wall(usize),
     Surface,
     Rope([f64; 3]),
+    /// Overhead rock.
+    Ceiling,
+    /// A scene object: a strand (index below the number of strands) or a marker after them.
+    Object(u32),
+}
+
+/// What a primary hit looks like: albedo (0..255 per channel), class id and the surface
+/// normal (not turned towards the camera; NED).
+struct Surf {
+    rgb: [f64; 3],
+    class_id: u8,
+    normal: Vec3,
+}
+
+fn rgb_f(c: [u8; 3]) -> [f64; 3] {
+    [c[0] as f64, c[1] as f64, c[2] as f64]
+}
+
+/// Horizontal distance from (n, e) to the nearest wall.
+fn wall_distance(world: &World, n: f64, e: f64) -> f64 {
+    let mut best = f64::INFINITY;
+    for w in &world.walls.planes {
+        let (dn, de) = (w.b[0] - w.a[0], w.b[1] - w.a[1]);
+        let l2 = dn * dn + de * de;
+        let t = (((n - w.a[0]) * dn + (e - w.a[1]) * de) / l2).clamp(0.0, 1.0);
+        best = best.min((n - w.a[0] - t * dn).hypot(e - w.a[1] - t * de));
+    }
+    best
+}
+
+/// The look of the primary hit `hit` at `p` (not for [`Hit::None`] and [`Hit::Surface`]).
+fn surface(world: &World, hit: Hit, p: &Vec3) -> Surf {
+    use crate::scene::class;
+    let (floor_rgb, tile_m) = world.floor_look();
+    let scene = world.scene.as_ref();
+    match hit {
+        Hit::Floor => {
+            let n = world.floor.normal_ned(p.x, p.y);
+            match scene {
+                None => Surf {
+                    rgb: rgb_f(floor_base(p, floor_rgb, tile_m)),
+                    class_id: class::BACKGROUND,
+                    normal: Vec3::new(n[0], n[1], n[2]),
+                },
+                Some(sc) => {
+                    let wd = if sc.spec.tank_edge_m > 0.0 { wall_distance(world, p.x, p.y) } else { f64::INFINITY };
+                    let (rgb, class_id, bump) = sc.floor_look([p.x, p.y, p.z], floor_rgb, tile_m, wd);
+                    let normal = if bump == [0.0; 2] {
+                        Vec3::new(n[0], n[1], n[2])
+                    } else {
+                        Vec3::new(n[0] - bump[0], n[1] - bump[1], n[2]).normalize()
+                    };
+                    Surf { rgb, class_id, normal }
+                }
+            }
+        }
+        Hit::Wall(i) => {
+            let wp = &world.walls.planes[i];
+            let normal = Vec3::new(wp.normal[0], wp.normal[1], 0.0);
+            match scene {
+                None => Surf { rgb: rgb_f(wp.color_rgb), class_id: class::WALL, normal },
+                Some(sc) => {
+                    let along = (p.x - wp.a[0]) * -wp.normal[1] + (p.y - wp.a[1]) * wp.normal[0];
+                    let height = world.floor.depth_m(p.x, p.y) - p.z;
+                    let (rgb, class_id) = sc.wall_look(along, [p.x, p.y, p.z], height, wp.color_rgb);
+                    Surf { rgb, class_id, normal }
+                }
+            }
+        }
+        Hit::Rope(q) => Surf {
+            rgb: rgb_f(world.caveline.color_rgb),
+            class_id: class::CAVELINE,
+            normal: rope_normal(&world.caveline, &Vec3::new(q[0], q[1], q[2])),
+        },
+        Hit::Ceiling => {
+            let rgb = scene.map_or([90.0; 3], |sc| sc.ceiling_look(p.x, p.y));
+            Surf { rgb, class_id: class::CEILING, normal: Vec3::new(0.0, 0.0, 1.0) }
+        }
+        Hit::Object(k) => {
+            let sc = scene.expect("objects come from a scene");
+            let k = k as usize;
+            if k < sc.strands.len() {
+                let st = &sc.strands[k];
+                Surf { rgb: rgb_f(st.line.color_rgb), class_id: st.class_id, normal: rope_normal(&st.line, p) }
+            } else {
+                let m = &sc.markers[k - sc.strands.len()];
+                Surf { rgb: rgb_f(m.color_rgb), class_id: m.class_id, normal: Vec3::new(0.0, 0.0, -1.0) }
+            }
+        }
+        Hit::None | Hit::Surface => Surf { rgb: [0.0; 3], class_id: class::BACKGROUND, normal: Vec3::z() },
+    }
 }
 
 const MAX_RANGE_M: f64 = 60.0;
@@ -113,24 +207,131 @@ fn ray_floor(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
     if let crate::world::Floor::Slopes { axis, profile } = &world.floor {
         return ray_slopes(*axis, profile, o, d);
     }
+    // a world with `[scene]` gets the exact height-map intersection; one without keeps the
+    // march it was rendered with before (bit for bit)
+    if let (crate::world::Floor::Heightmap { origin, cell, depths, .. }, Some(_)) = (&world.floor, &world.scene) {
+        return ray_heightmap(*origin, *cell, depths, o, d);
+    }
     ray_march(world, o, d)
+}
+
+/// Exact intersection with a bilinear height map: walk the grid's cells along the ray (and
+/// the clamped regions beyond its edges) and solve, in each, the quadratic that the
+/// bilinear patch makes along a straight ray.
+fn ray_heightmap(origin: [f64; 2], cell: f64, depths: &[Vec<f64>], o: &Vec3, d: &Vec3) -> Option<f64> {
+    let (rows, cols) = (depths.len() as i64, depths[0].len() as i64);
+    // region along an axis: -1 before the first node, n - 1 past the last, else the cell
+    let region = |x: f64, x0: f64, n: i64| (((x - x0) / cell).floor().clamp(-1.0, (n - 1) as f64)) as i64;
+    let (mut i, mut j) = (region(o.x, origin[0], rows), region(o.y, origin[1], cols));
+    let exit = |k: i64, n: i64, x0: f64, ox: f64, dx: f64| {
+        if dx > 0.0 && k < n - 1 {
+            (x0 + (k + 1) as f64 * cell - ox) / dx
+        } else if dx < 0.0 && k >= 0 {
+            (x0 + k as f64 * cell - ox) / dx
+        } else {
+            f64::INFINITY
+        }
+    };
+    // the patch of region k along an axis: (cell index, local coordinate at t = 0, its rate)
+    let piece = |k: i64, n: i64, x0: f64, ox: f64, dx: f64| {
+        if k < 0 {
+            (0usize, 0.0, 0.0)
+        } else if k >= n - 1 {
+            ((n - 2) as usize, 1.0, 0.0)
+        } else {
+            (k as usize, (ox - (x0 + k as f64 * cell)) / cell, dx / cell)
+        }
+    };
+    let mut t = 0.0;
+    loop {
+        let (ti_exit, tj_exit) = (exit(i, rows, origin[0], o.x, d.x), exit(j, cols, origin[1], o.y, d.y));
+        let t_out = ti_exit.min(tj_exit).min(MAX_RANGE_M);
+        let (ci, a0, sa) = piece(i, rows, origin[0], o.x, d.x);
+        let (cj, b0, sb) = piece(j, cols, origin[1], o.y, d.y);
+        let (d00, d10, d01, d11) = (depths[ci][cj], depths[ci + 1][cj], depths[ci][cj + 1], depths[ci + 1][cj + 1]);
+        let (fb, fc, fd) = (d10 - d00, d01 - d00, d11 - d10 - d01 + d00);
+        // below(t) = o.z + d.z t - f(a0 + sa t, b0 + sb t) = qa t^2 + qb t + qc
+        let qa = -fd * sa * sb;
+        let qb = d.z - fb * sa - fc * sb - fd * (a0 * sb + b0 * sa);
+        let qc = o.z - d00 - fb * a0 - fc * b0 - fd * a0 * b0;
+        let at = |x: f64| (qa * x + qb) * x + qc;
+        if at(t) >= 0.0 {
+            return Some(t);
+        }
+        let mut root: Option<f64> = None;
+        if qa.abs() < 1e-12 * (qb.abs() + 1e-300) || qa == 0.0 {
+            if qb > 0.0 {
+                root = Some(-qc / qb);
+            }
+        } else {
+            let disc = qb * qb - 4.0 * qa * qc;
+            if disc >= 0.0 {
+                let sq = disc.sqrt();
+                let q = -0.5 * (qb + qb.signum() * sq);
+                let (r1, r2) = (q / qa, if q != 0.0 { qc / q } else { f64::INFINITY });
+                let (lo, hi) = (r1.min(r2), r1.max(r2));
+                root = [lo, hi].into_iter().find(|r| *r >= t);
+            }
+        }
+        if let Some(r) = root {
+            if r <= t_out {
+                return Some(r.max(t)).filter(|r| *r > 0.0 || t == 0.0);
+            }
+        }
+        // out of range, or going up through the surface
+        if t_out >= MAX_RANGE_M || (d.z < 0.0 && o.z + d.z * t_out < 0.0) {
+            return None;
+        }
+        t = t_out;
+        if ti_exit <= tj_exit {
+            i += if d.x > 0.0 { 1 } else { -1 };
+        }
+        if tj_exit <= ti_exit {
+            j += if d.y > 0.0 { 1 } else { -1 };
+        }
+    }
 }
 
 /// The general floor intersection: march in 2 cm steps, then bisect. The reference for
 /// the analytic paths, and the path for height maps.
+///
+/// On a height map the floor's slope is bounded ([`crate::world::Floor::Heightmap`]'s
+/// `max_slope`), so from a point a gap `g` above the floor the ray cannot reach it for
+/// `g / (d.z + max_slope |d_ne|)` metres: the steps in that stretch are taken without
+/// evaluating the floor. The steps (and so the result) are the same as marching every one.
 fn ray_march(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
     let below = |t: f64| {
         let p = o + d * t;
         p.z - world.floor.depth_m(p.x, p.y)
     };
-    if below(0.0) >= 0.0 {
+    let rate = match world.floor {
+        crate::world::Floor::Heightmap { max_slope, .. } => d.z + max_slope * d.x.hypot(d.y),
+        _ => f64::NAN,
+    };
+    // the range before which the ray is certainly above the floor, from the gap at `t`
+    let safe_until = |t: f64, gap: f64| {
+        if rate.is_nan() {
+            t
+        } else if rate <= 0.0 {
+            f64::INFINITY
+        } else {
+            t + 0.999 * gap / rate - 1e-9
+        }
+    };
+    let b0 = below(0.0);
+    if b0 >= 0.0 {
         return Some(0.0);
     }
+    let mut safe = safe_until(0.0, -b0);
     let step = 0.02;
     let mut t0 = 0.0;
     let mut t = step;
     while t < MAX_RANGE_M {
-        if below(t) >= 0.0 {
+        let b = if t < safe { -1.0 } else { below(t) };
+        if b < 0.0 && t >= safe {
+            safe = safe_until(t, -b);
+        }
+        if b >= 0.0 {
             let (mut lo, mut hi) = (t0, t);
             for _ in 0..20 {
                 let mid = 0.5 * (lo + hi);
@@ -203,13 +404,13 @@ fn ray_walls(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, usize)> {
     best
 }
 
-fn shade(base: [u8; 3], lambert: f64, range_m: f64, world: &World, sh: &Shading) -> [f64; 3] {
+fn shade(base: [f64; 3], lambert: f64, range_m: f64, world: &World, sh: &Shading) -> [f64; 3] {
     let light = sh.ambient + (1.0 - sh.ambient) * lambert.clamp(0.0, 1.0) / (1.0 + 0.15 * range_m * range_m);
     let k = (-world.spec.water.attenuation_per_m * range_m).exp();
     let w = world.spec.water.color_rgb;
     let mut out = [0.0; 3];
     for c in 0..3 {
-        out[c] = base[c] as f64 * light * k + w[c] as f64 * (1.0 - k);
+        out[c] = base[c] * light * k + w[c] as f64 * (1.0 - k);
     }
     out
 }
@@ -227,10 +428,80 @@ pub fn first_hit(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
             best = Some(best.map_or(t, |x: f64| x.min(t)));
         }
     }
+    if let Some((t, _)) = first_object(world, o, d) {
+        best = Some(best.map_or(t, |x: f64| x.min(t)));
+    }
+    if let Some(t) = ray_ceiling(world, o, d) {
+        best = Some(best.map_or(t, |x: f64| x.min(t)));
+    }
     best
 }
 
-/// A rope capsule's image-space bounding box and its end points (NED).
+/// The class of the first surface along a unit ray (a reference for the class mask: every
+/// object tested, no bounding boxes); the water and the surface are background.
+pub fn first_hit_class(world: &World, o: &Vec3, d: &Vec3) -> u8 {
+    let mut rope_t = f64::INFINITY;
+    let line = &world.caveline;
+    for i in 0..line.n_segments() {
+        let (a, b) = line.segment(i);
+        if let Some(t) = ray_capsule(o, d, &Vec3::new(a[0], a[1], a[2]), &Vec3::new(b[0], b[1], b[2]), line.radius_m) {
+            rope_t = rope_t.min(t);
+        }
+    }
+    let obj = first_object(world, o, d).unwrap_or((f64::INFINITY, u32::MAX));
+    let (hit, t) = primary(world, o, d, rope_t, obj);
+    surface(world, hit, &(o + d * t)).class_id
+}
+
+/// The nearest scene object along a unit ray, every object tested: (range, object index).
+fn first_object(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, u32)> {
+    let sc = world.scene.as_ref()?;
+    let mut best: Option<(f64, u32)> = None;
+    for (k, st) in sc.strands.iter().enumerate() {
+        for i in 0..st.line.n_segments() {
+            let (a, b) = st.line.segment(i);
+            let (a, b) = (Vec3::new(a[0], a[1], a[2]), Vec3::new(b[0], b[1], b[2]));
+            if let Some(t) = ray_capsule(o, d, &a, &b, st.line.radius_m) {
+                if best.is_none_or(|(bt, _)| t < bt) {
+                    best = Some((t, k as u32));
+                }
+            }
+        }
+    }
+    for (k, m) in sc.markers.iter().enumerate() {
+        if let Some(t) = ray_marker(m, o, d) {
+            if best.is_none_or(|(bt, _)| t < bt) {
+                best = Some((t, (sc.strands.len() + k) as u32));
+            }
+        }
+    }
+    best
+}
+
+/// Range along a unit ray to a flat marker.
+fn ray_marker(m: &crate::scene::Marker, o: &Vec3, d: &Vec3) -> Option<f64> {
+    if d.z.abs() < 1e-12 {
+        return None;
+    }
+    let t = (m.centre_ned_m[2] - o.z) / d.z;
+    if t <= 0.0 {
+        return None;
+    }
+    let p = o + d * t;
+    m.contains(p.x, p.y).then_some(t)
+}
+
+/// Range along a unit ray to the ceiling.
+fn ray_ceiling(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
+    let c = world.scene.as_ref()?.spec.ceiling_depth_m?;
+    if d.z >= -1e-12 {
+        return None;
+    }
+    let t = (c - o.z) / d.z;
+    (t > 0.0 && t < MAX_RANGE_M).then_some(t)
+}
+
+/// A rope capsule's (or a scene object's) image-space bounding box and its end points (NED).
 struct RopeBox {
     a: Vec3,
     b: Vec3,
@@ -238,6 +509,8 @@ struct RopeBox {
     u1: usize,
     v0: usize,
     v1: usize,
+    /// Scene objects: the object (strand or marker) index.
+    tag: u32,
 }
 
 /// A table of standard normal samples: pixel noise draws an index per sample from the
@@ -253,10 +526,52 @@ fn normal_table() -> &'static [f64] {
 
 /// Each rope capsule's image-space bounding box (its part in front of the lens).
 fn rope_boxes(world: &World, cam: &Pinhole, pose: &CameraPose) -> Vec<RopeBox> {
+    capsule_boxes(&world.caveline, cam, pose, 0)
+}
+
+/// Every scene object's image-space bounding boxes: strands' capsules and markers.
+fn object_boxes(world: &World, cam: &Pinhole, pose: &CameraPose) -> Vec<RopeBox> {
+    let Some(sc) = world.scene.as_ref() else { return Vec::new() };
+    let mut boxes = Vec::new();
+    for (k, st) in sc.strands.iter().enumerate() {
+        boxes.extend(capsule_boxes(&st.line, cam, pose, k as u32));
+    }
+    let (w, h) = (cam.width_px as usize, cam.height_px as usize);
+    let ned_to_opt = pose.rot_opt_to_ned.transpose();
+    for (k, m) in sc.markers.iter().enumerate() {
+        let corners = m.bounds_ned_m().map(|c| ned_to_opt * (Vec3::new(c[0], c[1], c[2]) - pose.pos_ned_m));
+        let tag = (sc.strands.len() + k) as u32;
+        let c = Vec3::from(m.centre_ned_m);
+        if corners.iter().all(|q| q.z < 0.02) {
+            continue;
+        }
+        let (u0, u1, v0, v1) = if corners.iter().any(|q| q.z < 0.02) {
+            (0, w, 0, h) // straddling the lens plane: test the whole image
+        } else {
+            let uv: Vec<(f64, f64)> = corners.iter().filter_map(|q| cam.project(q)).collect();
+            let umin = uv.iter().map(|x| x.0).fold(f64::INFINITY, f64::min) - 2.0;
+            let umax = uv.iter().map(|x| x.0).fold(f64::NEG_INFINITY, f64::max) + 2.0;
+            let vmin = uv.iter().map(|x| x.1).fold(f64::INFINITY, f64::min) - 2.0;
+            let vmax = uv.iter().map(|x| x.1).fold(f64::NEG_INFINITY, f64::max) + 2.0;
+            (
+                umin.floor().max(0.0) as usize,
+                (umax.ceil().max(0.0) as usize).min(w),
+                vmin.floor().max(0.0) as usize,
+                (vmax.ceil().max(0.0) as usize).min(h),
+            )
+        };
+        if u0 < u1 && v0 < v1 {
+            boxes.push(RopeBox { a: c, b: c, u0, u1, v0, v1, tag });
+        }
+    }
+    boxes
+}
+
+/// The bounding boxes of a capsule chain's capsules, each tagged `tag`.
+fn capsule_boxes(line: &crate::world::Caveline, cam: &Pinhole, pose: &CameraPose, tag: u32) -> Vec<RopeBox> {
     let (w, h) = (cam.width_px as usize, cam.height_px as usize);
     let o = pose.pos_ned_m;
     let ned_to_opt = pose.rot_opt_to_ned.transpose();
-    let line = &world.caveline;
     let rad = line.radius_m;
     let mut boxes = Vec::new();
     for i in 0..line.n_segments() {
@@ -283,7 +598,7 @@ fn rope_boxes(world: &World, cam: &Pinhole, pose: &CameraPose) -> Vec<RopeBox> {
         let u1 = ((ua.max(ub) + margin).ceil().max(0.0) as usize).min(w);
         let v1 = ((va.max(vb) + margin).ceil().max(0.0) as usize).min(h);
         if u0 < u1 && v0 < v1 {
-            boxes.push(RopeBox { a, b, u0, u1, v0, v1 });
+            boxes.push(RopeBox { a, b, u0, u1, v0, v1, tag });
         }
     }
     boxes
@@ -307,8 +622,35 @@ fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], 
     rope_t
 }
 
-/// The nearest of floor, walls, water surface and rope (at `rope_t`) along the unit ray `d`.
-fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64) -> (Hit, f64) {
+/// Range and object index of the nearest scene object along each pixel ray of row `v`
+/// (infinity and `u32::MAX` where it misses).
+fn object_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<(f64, u32)> {
+    let mut out = vec![(f64::INFINITY, u32::MAX); cam.width_px as usize];
+    let Some(sc) = world.scene.as_ref() else { return out };
+    let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
+    let ns = sc.strands.len();
+    for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
+        let k = bx.tag as usize;
+        for (u, slot) in out.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
+            let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
+            let t = if k < ns {
+                ray_capsule(&o, &d, &bx.a, &bx.b, sc.strands[k].line.radius_m)
+            } else {
+                ray_marker(&sc.markers[k - ns], &o, &d)
+            };
+            if let Some(t) = t {
+                if t < slot.0 {
+                    *slot = (t, bx.tag);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The nearest of floor, walls, water surface (or ceiling), rope (at `rope_t`) and scene
+/// objects (at `obj.0`) along the unit ray `d`.
+fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64, obj: (f64, u32)) -> (Hit, f64) {
     let mut best_t = MAX_RANGE_M;
     let mut hit = Hit::None;
     if let Some(t) = ray_floor(world, o, d) {
@@ -323,7 +665,12 @@ fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64) -> (Hit, f64) {
             hit = Hit::Wall(i);
         }
     }
-    if d.z < -1e-12 {
+    if let Some(t) = ray_ceiling(world, o, d) {
+        if t < best_t {
+            best_t = t;
+            hit = Hit::Ceiling;
+        }
+    } else if d.z < -1e-12 {
         let t = -o.z / d.z;
         if t > 0.0 && t < best_t {
             best_t = t;
@@ -335,21 +682,20 @@ fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64) -> (Hit, f64) {
         let p = o + d * best_t;
         hit = Hit::Rope([p.x, p.y, p.z]);
     }
+    if obj.0 < best_t {
+        best_t = obj.0;
+        hit = Hit::Object(obj.1);
+    }
     (hit, best_t)
 }
 
 /// The floor's colour at `p`: its base colour, darker in the grout of a tile grid.
 fn floor_base(p: &Vec3, floor_rgb: [u8; 3], tile_m: f64) -> [u8; 3] {
-    let mut base = floor_rgb;
     if tile_m > 0.0 {
-        let (qx, qy) = (p.x / tile_m, p.y / tile_m);
-        let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
-        let grout = 0.006 / tile_m;
-        if fx < grout || fy < grout {
-            base = [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20];
-        }
+        crate::scene::tiles_grout(p.x, p.y, floor_rgb, tile_m)
+    } else {
+        floor_rgb
     }
-    base
 }
 
 /// Renders one frame of `cam` at `pose`. With `noise_seed` the image gets Gaussian pixel
@@ -368,42 +714,48 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
     let o = pose.pos_ned_m;
     let r = pose.rot_opt_to_ned;
     // 1. each rope capsule's bounding box in the image (its part in front of the lens)
-    let line = &world.caveline;
     let boxes = rope_boxes(world, cam, pose);
     // 2. every row: nearest of rope, floor, walls and surface, then shading and noise
+    let objs = object_boxes(world, cam, pose);
     let mut image = RgbImage::new(cam.width_px, cam.height_px);
     let mut mask = GrayImage::new(cam.width_px, cam.height_px);
-    let (floor_rgb, tile_m) = world.floor_look();
+    let mut classes = GrayImage::new(cam.width_px, cam.height_px);
     let table = normal_table();
     let noise_sd = sh.noise_sd * 255.0;
-    image.data.par_chunks_mut(3 * w).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(
-        |(v, (img_row, mask_row))| {
+    image
+        .data
+        .par_chunks_mut(3 * w)
+        .zip(mask.data.par_chunks_mut(w))
+        .zip(classes.data.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(v, ((img_row, mask_row), class_row))| {
             let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
             let rope_t = rope_row(world, cam, pose, &boxes, v);
+            let obj = object_row(world, cam, pose, &objs, v);
             for u in 0..w {
                 let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-                let (hit, best_t) = primary(world, &o, &d, rope_t[u]);
+                let (hit, best_t) = primary(world, &o, &d, rope_t[u], obj[u]);
                 let p = o + d * best_t;
                 let rgb = match hit {
                     Hit::None => {
                         let c = world.spec.water.color_rgb;
                         [c[0] as f64, c[1] as f64, c[2] as f64]
                     }
-                    Hit::Floor => {
-                        let n = world.floor.normal_ned(p.x, p.y);
-                        let lam = -(d.x * n[0] + d.y * n[1] + d.z * n[2]);
-                        shade(floor_base(&p, floor_rgb, tile_m), lam, best_t, world, sh)
-                    }
-                    Hit::Wall(i) => {
-                        let wp = &world.walls.planes[i];
-                        let lam = (d.x * wp.normal[0] + d.y * wp.normal[1]).abs();
-                        shade(wp.color_rgb, lam, best_t, world, sh)
-                    }
-                    Hit::Surface => shade([200, 220, 230], 1.0, best_t, world, sh),
-                    Hit::Rope(q) => {
-                        mask_row[u] = 255;
-                        let nrm = rope_normal(world, &Vec3::new(q[0], q[1], q[2]));
-                        shade(line.color_rgb, -d.dot(&nrm), best_t, world, sh)
+                    Hit::Surface => shade([200.0, 220.0, 230.0], 1.0, best_t, world, sh),
+                    _ => {
+                        let sf = surface(world, hit, &p);
+                        class_row[u] = sf.class_id;
+                        let n = sf.normal;
+                        let lam = match hit {
+                            Hit::Floor => -(d.x * n.x + d.y * n.y + d.z * n.z),
+                            Hit::Wall(_) => (d.x * n.x + d.y * n.y).abs(),
+                            Hit::Rope(_) => {
+                                mask_row[u] = 255;
+                                -d.dot(&n)
+                            }
+                            _ => d.dot(&n).abs(),
+                        };
+                        shade(sf.rgb, lam, best_t, world, sh)
                     }
                 };
                 let px = &mut img_row[3 * u..3 * u + 3];
@@ -416,9 +768,8 @@ pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noi
                     px[c] = ((rgb[c] + noise).clamp(0.0, 255.0) + 0.5) as u8;
                 }
             }
-        },
-    );
-    Render { image, rope_mask: mask }
+        });
+    Render { image, rope_mask: mask, class_mask: classes }
 }
 
 /// Where the vehicle is and where the camera sits on it: what the physical model needs to
@@ -501,6 +852,7 @@ struct Radiance {
     rgb: Vec<[f32; 3]>,
     range_m: Vec<f32>,
     mask: GrayImage,
+    classes: GrayImage,
 }
 
 /// The physical model's radiance at the camera for every pixel (docs/rendering.md), on the
@@ -515,48 +867,50 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
     let step = w.max(h).div_ceil(SCATTER_CELLS).max(2);
     let scatter = crate::optics::ScatterTable::new(&lit, w, h, step, |u, v| (r * cam.ray(u, v)).normalize());
     let boxes = rope_boxes(world, cam, &pose);
-    let (floor_rgb, tile_m) = world.floor_look();
-    let line = &world.caveline;
-    let albedo = |c: [u8; 3]| [c[0] as f64 / 255.0, c[1] as f64 / 255.0, c[2] as f64 / 255.0];
+    let objs = object_boxes(world, cam, &pose);
+    let albedo = |c: [f64; 3]| [c[0] / 255.0, c[1] / 255.0, c[2] / 255.0];
     let sky = [0.8 * optics.daylight, 0.9 * optics.daylight, 0.95 * optics.daylight];
     let mut rgb = vec![[0f32; 3]; w * h];
     let mut range_m = vec![0f32; w * h];
     let mut mask = GrayImage::new(cam.width_px, cam.height_px);
-    rgb.par_chunks_mut(w).zip(range_m.par_chunks_mut(w)).zip(mask.data.par_chunks_mut(w)).enumerate().for_each(
-        |(v, ((rgb_row, range_row), mask_row))| {
+    let mut classes = GrayImage::new(cam.width_px, cam.height_px);
+    rgb.par_chunks_mut(w)
+        .zip(range_m.par_chunks_mut(w))
+        .zip(mask.data.par_chunks_mut(w))
+        .zip(classes.data.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(v, (((rgb_row, range_row), mask_row), class_row))| {
             let rope_t = rope_row(world, cam, &pose, &boxes, v);
+            let obj = object_row(world, cam, &pose, &objs, v);
             for u in 0..w {
                 let (uc, vc) = (u as f64 + 0.5, v as f64 + 0.5);
                 let d = (r * cam.ray(uc, vc)).normalize();
-                let (hit, t) = primary(world, &o, &d, rope_t[u]);
+                let (hit, t) = primary(world, &o, &d, rope_t[u], obj[u]);
                 let p = o + d * t;
                 // a surface's normal, turned towards the camera
                 let facing = |n: Vec3| if n.dot(&d) > 0.0 { -n } else { n };
                 let (l, t_scatter) = match hit {
                     Hit::None => (lit.emitter([0.0; 3], f64::INFINITY), f64::INFINITY),
                     Hit::Surface => (lit.emitter(sky, t), t),
-                    Hit::Floor => {
-                        let n = Vec3::from(world.floor.normal_ned(p.x, p.y));
-                        (lit.surface(albedo(floor_base(&p, floor_rgb, tile_m)), &p, &facing(n), t), t)
-                    }
-                    Hit::Wall(i) => {
-                        let wp = &world.walls.planes[i];
-                        let n = Vec3::new(wp.normal[0], wp.normal[1], 0.0);
-                        (lit.surface(albedo(wp.color_rgb), &p, &facing(n), t), t)
-                    }
-                    Hit::Rope(q) => {
-                        mask_row[u] = 255;
-                        let n = rope_normal(world, &Vec3::new(q[0], q[1], q[2]));
-                        (lit.surface(albedo(line.color_rgb), &p, &n, t), t)
+                    _ => {
+                        let sf = surface(world, hit, &p);
+                        class_row[u] = sf.class_id;
+                        let n = match hit {
+                            Hit::Rope(_) => {
+                                mask_row[u] = 255;
+                                sf.normal
+                            }
+                            _ => facing(sf.normal),
+                        };
+                        (lit.surface(albedo(sf.rgb), &p, &n, t), t)
                     }
                 };
                 let s = scatter.lookup(uc, vc, t_scatter);
                 rgb_row[u] = [(l[0] + s[0]) as f32, (l[1] + s[1]) as f32, (l[2] + s[2]) as f32];
                 range_row[u] = t as f32;
             }
-        },
-    );
-    Radiance { rgb, range_m, mask }
+        });
+    Radiance { rgb, range_m, mask, classes }
 }
 
 /// Marine snow: particles uniform in the camera's viewing pyramid out to [`SNOW_RANGE_M`],
@@ -668,14 +1022,17 @@ pub fn render_physical(
         let mut rad = radiance(world, cam, &vk, optics);
         draw_snow(&mut rad, cam, &vk, optics, &snow);
         if 2 * k + 1 == n_sub {
-            mask = Some(rad.mask);
+            mask = Some((rad.mask, rad.classes));
         }
         match acc.as_mut() {
             None => acc = Some(rad.rgb),
             Some(a) => a.iter_mut().zip(&rad.rgb).for_each(|(a, b)| (0..3).for_each(|c| a[c] += b[c])),
         }
     }
-    let mask = mask.unwrap_or_else(|| radiance(world, cam, view, optics).mask);
+    let (mask, classes) = mask.unwrap_or_else(|| {
+        let rad = radiance(world, cam, view, optics);
+        (rad.mask, rad.classes)
+    });
     let mut rgb = acc.expect("at least one sub-frame");
     if n_sub > 1 {
         let inv = 1.0 / n_sub as f32;
@@ -705,11 +1062,11 @@ pub fn render_physical(
             }
         }
     });
-    Render { image, rope_mask: mask }
+    Render { image, rope_mask: mask, class_mask: classes }
 }
 
-fn rope_normal(world: &World, q: &Vec3) -> Vec3 {
-    let line = &world.caveline;
+/// The outward normal of a capsule chain at a point on it (from the nearest segment).
+fn rope_normal(line: &crate::world::Caveline, q: &Vec3) -> Vec3 {
     let mut best = (f64::INFINITY, Vec3::z());
     for i in 0..line.n_segments() {
         let (a, b) = line.segment(i);
@@ -833,6 +1190,35 @@ mod tests {
         let t = ray_capsule(&o, &d, &Vec3::new(-1.0, 0.0, 2.0), &Vec3::new(1.0, 0.0, 2.0), 0.1).unwrap();
         assert!((t - 1.9).abs() < 1e-12);
         assert!(ray_capsule(&o, &d, &Vec3::new(-1.0, 0.5, 2.0), &Vec3::new(1.0, 0.5, 2.0), 0.1).is_none());
+    }
+
+    /// The exact height-map intersection agrees with marching + bisection.
+    #[test]
+    fn heightmap_exact_agrees_with_the_march() {
+        let world = world_with_line(
+            "[[-3.0, 0.0], [3.0, 0.0]]",
+            "[floor]\nkind = \"heightmap\"\norigin_m = [-1.0, -1.0]\ncell_m = 0.5\n\
+             depths_m = [[2.0, 1.8, 2.1, 1.9], [1.7, 1.5, 1.9, 2.0], [2.2, 1.6, 1.4, 1.8], [1.9, 2.0, 1.7, 2.1]]",
+        );
+        let crate::world::Floor::Heightmap { origin, cell, depths, .. } = &world.floor else { panic!() };
+        let mut rng = Rng::new(6, 0);
+        let mut compared = 0;
+        for _ in 0..2000 {
+            let o = Vec3::new(5.0 * rng.uniform() - 2.5, 5.0 * rng.uniform() - 2.5, 0.2 + rng.uniform());
+            let d = Vec3::new(rng.uniform() - 0.5, rng.uniform() - 0.5, rng.uniform() - 0.15).normalize();
+            let (a, m) = (ray_heightmap(*origin, *cell, depths, &o, &d), ray_march(&world, &o, &d));
+            if let (Some(a), Some(m)) = (a, m) {
+                assert!((a - m).abs() < 1e-5, "exact {a} vs marched {m} for {o:?} {d:?}");
+                compared += 1;
+            } else if a.is_some() || m.is_some() {
+                // the march steps 2 cm and may step over a grazing tip; nothing else differs
+                let t = a.or(m).unwrap();
+                let p = o + d * t;
+                let grazing = (p.z - world.floor.depth_m(p.x, p.y)).abs() < 1e-6 && a.is_some();
+                assert!(grazing, "exact {a:?} vs marched {m:?} for {o:?} {d:?}");
+            }
+        }
+        assert!(compared > 1200, "{compared}");
     }
 
     #[test]

@@ -39,6 +39,10 @@ pub struct WorldSpec {
     /// The physically based camera model (docs/rendering.md); absent = the simple shading.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub optics: Option<crate::optics::OpticsSpec>,
+    /// Scene content: materials, ceiling, tank edge, markers, distractors (docs/worlds.md);
+    /// absent = the plain floor, walls and line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<crate::scene::SceneSpec>,
 }
 
 /// `[water]`.
@@ -174,7 +178,35 @@ pub struct CavelineSpec {
     /// Rope colour, RGB.
     #[serde(default = "default_rope_rgb")]
     pub color_rgb: [u8; 3],
+    /// Sag of the rope between two points, m: the middle of each span hangs this much below
+    /// the straight line between its ends (a parabola), resting on the floor where it reaches it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sag_m: f64,
+    /// Sections of the rope partly buried in the floor.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub buried: Vec<BuriedSpec>,
 }
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+/// `[[caveline.buried]]`: between arc lengths `from_s_m` and `to_s_m` the rope's centre sinks
+/// to `fraction` of its diameter below resting on the floor (0 = lying on it, 1 = just
+/// covered), ramping over [`BURY_RAMP_M`] at both ends.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BuriedSpec {
+    /// Start, horizontal arc length, m.
+    pub from_s_m: f64,
+    /// End, m.
+    pub to_s_m: f64,
+    /// How much of the diameter is under the floor (0..1).
+    pub fraction: f64,
+}
+
+/// Length of the ramp into and out of a buried section, m.
+pub const BURY_RAMP_M: f64 = 0.1;
 
 fn default_diameter() -> f64 {
     0.04
@@ -248,6 +280,8 @@ pub const BUILTIN_WORLDS: &[(&str, &str)] = &[
     ("hexagon", include_str!("../../../worlds/hexagon.toml")),
     ("lawnmower", include_str!("../../../worlds/lawnmower.toml")),
     ("spiral", include_str!("../../../worlds/spiral.toml")),
+    ("spring-current", include_str!("../../../worlds/spring-current.toml")),
+    ("cave-grotto", include_str!("../../../worlds/cave-grotto.toml")),
 ];
 
 /// The default world of `cavepi sim`.
@@ -369,6 +403,18 @@ impl WorldSpec {
         if !(c.diameter_m > 0.0 && c.diameter_m < 0.5) {
             return bad("caveline.diameter_m", format!("must be in (0, 0.5) m, got {}", c.diameter_m));
         }
+        if !(c.sag_m >= 0.0 && c.sag_m <= 5.0) {
+            return bad("caveline.sag_m", format!("must be in [0, 5] m, got {}", c.sag_m));
+        }
+        for (i, b) in c.buried.iter().enumerate() {
+            let key = format!("caveline.buried[{i}]");
+            if !(b.from_s_m >= 0.0 && b.to_s_m > b.from_s_m && b.to_s_m.is_finite()) {
+                return bad(&format!("{key}.to_s_m"), "needs 0 <= from_s_m < to_s_m".into());
+            }
+            if !(0.0..=1.0).contains(&b.fraction) {
+                return bad(&format!("{key}.fraction"), format!("must be in [0, 1], got {}", b.fraction));
+            }
+        }
         for (i, p) in c.points_m.iter().enumerate() {
             let key = format!("caveline.points_m[{i}]");
             if !(p.len() == 2 || p.len() == 3) || !finite(p) {
@@ -404,6 +450,19 @@ impl WorldSpec {
                 return bad(&format!("optics.{key}"), why);
             }
         }
+        if let Some(sc) = &self.scene {
+            if let Err((key, why)) = sc.validate() {
+                return bad(&format!("scene.{key}"), why);
+            }
+            if let Some(c) = sc.ceiling_depth_m {
+                if !(c < m.target_depth_m && c < s[2]) {
+                    return bad(
+                        "scene.ceiling_depth_m",
+                        format!("the ceiling ({c} m) must be above the start and the target depth"),
+                    );
+                }
+            }
+        }
         let fd = floor.depth_m(s[0], s[1]);
         if !(m.target_depth_m > 0.0 && m.target_depth_m < fd) {
             return bad(
@@ -435,6 +494,8 @@ pub enum Floor {
         cell: f64,
         /// Depths, rows north.
         depths: Vec<Vec<f64>>,
+        /// A bound on the horizontal gradient of the depth, m/m (for the renderer's march).
+        max_slope: f64,
     },
 }
 
@@ -445,7 +506,21 @@ impl Floor {
             FloorSpec::Flat { .. } => Floor::Flat(water_depth_m),
             FloorSpec::Slopes { axis, profile_m, .. } => Floor::Slopes { axis: *axis, profile: profile_m.clone() },
             FloorSpec::Heightmap { origin_m, cell_m, depths_m, .. } => {
-                Floor::Heightmap { origin: *origin_m, cell: *cell_m, depths: depths_m.clone() }
+                // bilinear: each partial derivative is bounded by the largest difference
+                // between neighbouring nodes along its axis over the cell size
+                let (mut gn, mut ge) = (0f64, 0f64);
+                for (i, row) in depths_m.iter().enumerate() {
+                    for (j, d) in row.iter().enumerate() {
+                        if let Some(next) = depths_m.get(i + 1).and_then(|r| r.get(j)) {
+                            gn = gn.max((next - d).abs());
+                        }
+                        if let Some(next) = row.get(j + 1) {
+                            ge = ge.max((next - d).abs());
+                        }
+                    }
+                }
+                let max_slope = gn.hypot(ge) / cell_m;
+                Floor::Heightmap { origin: *origin_m, cell: *cell_m, depths: depths_m.clone(), max_slope }
             }
         }
     }
@@ -461,7 +536,7 @@ impl Floor {
                 };
                 interp_profile(profile, x)
             }
-            Floor::Heightmap { origin, cell, depths } => {
+            Floor::Heightmap { origin, cell, depths, .. } => {
                 let rows = depths.len();
                 let cols = depths[0].len();
                 let fi = ((n - origin[0]) / cell).clamp(0.0, (rows - 1) as f64);
@@ -651,19 +726,22 @@ impl Caveline {
                 [p[0], p[1], p[2]]
             }
         };
+        // sag and burial need every span resampled (and change nothing when absent)
+        let dense = spec.sag_m > 0.0 || !spec.buried.is_empty();
         for i in 0..segs {
             let (pa, pb) = (&spec.points_m[i], &spec.points_m[(i + 1) % n]);
             let (a, b) = (pos(pa), pos(pb));
             pts.push(a);
             let drape = on_floor(pa) || on_floor(pb);
             let len = (b[0] - a[0]).hypot(b[1] - a[1]);
-            if drape && !floor.is_flat() && len > DRAPE_STEP_M {
+            if ((drape && !floor.is_flat()) || dense) && len > DRAPE_STEP_M {
                 let k = (len / DRAPE_STEP_M).ceil() as usize;
                 for j in 1..k {
                     let t = j as f64 / k as f64;
                     let (pn, pe) = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]));
-                    let d_lin = a[2] + t * (b[2] - a[2]);
-                    // a rope tied above the floor hangs straight; on the floor it follows it
+                    // a rope tied above the floor hangs (a parabola of depth sag_m mid-span);
+                    // on the floor it follows it
+                    let d_lin = a[2] + t * (b[2] - a[2]) + 4.0 * spec.sag_m * t * (1.0 - t);
                     let d_floor = floor.depth_m(pn, pe) - r;
                     let d = if on_floor(pa) && on_floor(pb) { d_floor } else { d_lin.min(d_floor) };
                     pts.push([pn, pe, d]);
@@ -680,6 +758,21 @@ impl Caveline {
             let (a, b) = (pts[i], pts[(i + 1) % m]);
             let prev = *s_m.last().unwrap();
             s_m.push(prev + (b[0] - a[0]).hypot(b[1] - a[1]));
+        }
+        if !spec.buried.is_empty() {
+            for (p, s) in pts.iter_mut().zip(&s_m) {
+                let f = spec
+                    .buried
+                    .iter()
+                    .map(|b| {
+                        let ramp = ((s - b.from_s_m).min(b.to_s_m - s) / BURY_RAMP_M).clamp(0.0, 1.0);
+                        b.fraction * ramp
+                    })
+                    .fold(0.0, f64::max);
+                if f > 0.0 {
+                    p[2] = p[2].max(floor.depth_m(p[0], p[1]) - r + 2.0 * r * f);
+                }
+            }
         }
         Caveline { points: pts, closed: spec.closed, radius_m: r, color_rgb: spec.color_rgb, s_m }
     }
@@ -752,6 +845,8 @@ pub struct World {
     pub caveline: Caveline,
     /// The resolved physical camera model, when the world has `[optics]`.
     pub optics: Option<crate::optics::Optics>,
+    /// The resolved scene content, when the world has `[scene]`.
+    pub scene: Option<crate::scene::Scene>,
 }
 
 impl World {
@@ -762,12 +857,33 @@ impl World {
         let caveline = Caveline::from_spec(&spec.caveline, &floor);
         // validated by WorldSpec::validate; an unvalidated spec with bad optics panics here
         let optics = spec.optics.as_ref().map(|o| o.resolve().unwrap_or_else(|(k, why)| panic!("optics.{k}: {why}")));
-        World { spec, floor, walls, caveline, optics }
+        let scene = spec.scene.as_ref().map(|s| crate::scene::Scene::new(s, &floor, &caveline));
+        World { spec, floor, walls, caveline, optics, scene }
     }
 
     /// Loads a built-in world by name or a TOML file.
     pub fn load(name_or_path: &str) -> Result<Self, WorldError> {
         Ok(Self::new(WorldSpec::load(name_or_path)?))
+    }
+
+    /// This world rendered with another camera model: `simple` (the simple shading, no
+    /// `[optics]`) or a water preset of [`crate::optics::PRESETS`] (the physical model with that
+    /// preset, replacing the world's `[optics]`). For `--optics` on the command line.
+    pub fn with_optics(self, preset: &str) -> Result<Self, WorldError> {
+        let mut spec = self.spec;
+        if preset == "simple" {
+            spec.optics = None;
+        } else if crate::optics::preset(preset).is_some() {
+            spec.optics = Some(crate::optics::OpticsSpec { water: Some(preset.to_string()), ..Default::default() });
+        } else {
+            let names: Vec<&str> = crate::optics::PRESETS.iter().map(|p| p.name).collect();
+            return Err(WorldError::Invalid {
+                file: "--optics".into(),
+                key: "optics".into(),
+                why: format!("no preset `{preset}`: expected `simple` or one of {}", names.join(", ")),
+            });
+        }
+        Ok(Self::new(spec))
     }
 
     /// The floor's colour and tile size.
@@ -853,6 +969,17 @@ mod tests {
             "{OK}[optics]\n[[optics.lights]]\npos_body_m = [0.0, 0.0, 0.0]\ndir_body = [0.0, 0.0, 0.0]\n"
         ));
         assert!(e.contains("optics.lights[0].dir_body"), "{e}");
+    }
+
+    #[test]
+    fn optics_override() {
+        let w = World::load("cave-grotto").unwrap();
+        assert!(w.optics.is_some());
+        assert!(w.clone().with_optics("simple").unwrap().optics.is_none());
+        let t = World::load(DEFAULT_WORLD).unwrap().with_optics("coastal").unwrap();
+        assert_eq!(t.optics.unwrap().water, "coastal");
+        let e = w.with_optics("murky").unwrap_err().to_string();
+        assert!(e.contains("murky") && e.contains("silty-cave"), "{e}");
     }
 
     #[test]

@@ -114,3 +114,10 @@ fn lawnmower_to_the_end() {
 fn spiral_to_the_end() {
     follows("spiral");
 }
+
+#[test]
+#[ignore = "long: a whole mission; the test script runs it with --release -- --include-ignored"]
+fn cave_grotto_to_the_end() {
+    // the physical model in the dark, roots, moss and arrows beside the line (issue 3)
+    follows("cave-grotto");
+}

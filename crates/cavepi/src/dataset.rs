@@ -5,8 +5,10 @@
 //! camera settings, motion and noise are drawn from a generator seeded by them, so a data
 //! set is byte-identical for a seed whatever the number of threads. Layout (what
 //! `cavepi eval-seg --data DIR` reads): `images/NNNNNN.png`, `masks/NNNNNN.png` (0 =
-//! background, 255 = caveline: exactly the pixels whose primary ray hits the rope) and
-//! `meta.jsonl` (one line per image, in order).
+//! background, 255 = caveline: exactly the pixels whose primary ray hits the rope),
+//! `classes/NNNNNN.png` (the class id of every pixel's nearest surface: 0 background,
+//! 1 caveline, 2 arrow, 3 cookie, 4 root, 5 moss, 6 other rope, 7 crack, 8 tank edge,
+//! 9 wall, 10 ceiling; docs/rendering.md) and `meta.jsonl` (one line per image, in order).
 
 use anyhow::{bail, Context, Result};
 use cavepi_core::frames::{Euler, Vec3};
@@ -23,7 +25,7 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub(crate) struct DatasetArgs {
-    /// Output folder (images/, masks/, meta.jsonl).
+    /// Output folder (images/, masks/, classes/, meta.jsonl).
     #[arg(long)]
     out: PathBuf,
     /// Number of images.
@@ -115,6 +117,10 @@ struct Meta {
     away: bool,
     /// Rope pixels in the mask.
     rope_px: u64,
+    /// The classes in view other than the background, by name (docs/rendering.md), in id order.
+    visible_classes: Vec<&'static str>,
+    /// Whether a marker or distractor (class 2 to 8) is in view.
+    distractors: bool,
     water: String,
     /// Daylight at the camera's depth (the surface value times exp(-Kd z), green channel).
     light_level: f64,
@@ -261,6 +267,27 @@ fn pose_away(g: &mut Rng, world: &World) -> Option<(Vec3, Euler)> {
     None
 }
 
+/// A world index: uniform for train and val; the challenge split favours worlds with many
+/// markers and distractors (weight 1 + objects / 10, at most 5).
+fn pick_world(g: &mut Rng, worlds: &[World], split: Split) -> usize {
+    if split != Split::Challenge {
+        return (g.next_u64() % worlds.len() as u64) as usize;
+    }
+    let weight = |w: &World| {
+        let objects = w.scene.as_ref().map_or(0, |s| s.strands.len() + s.markers.len() + s.cracks.len());
+        1.0 + (objects as f64 / 10.0).min(4.0)
+    };
+    let total: f64 = worlds.iter().map(weight).sum();
+    let mut x = g.uniform() * total;
+    for (i, w) in worlds.iter().enumerate() {
+        x -= weight(w);
+        if x < 0.0 {
+            return i;
+        }
+    }
+    worlds.len() - 1
+}
+
 fn rope_px(mask: &cavepi_core::messages::GrayImage) -> u64 {
     mask.data.iter().filter(|&&m| m > 0).count() as u64
 }
@@ -282,7 +309,7 @@ fn sample(
         rates_body_rps: [g.gauss(0.05), g.gauss(0.05), g.gauss(if fast { 0.5 } else { 0.2 })],
     };
     let mut away = g.uniform() < AWAY_FRAC;
-    let mut wi = (g.next_u64() % worlds.len() as u64) as usize;
+    let mut wi = pick_world(&mut g, worlds, split);
     let mut shot = None;
     if away {
         // a world and a pose that see no rope; a world too small for that is skipped
@@ -301,7 +328,7 @@ fn sample(
                     break;
                 }
             }
-            wi = (g.next_u64() % worlds.len() as u64) as usize;
+            wi = pick_world(&mut g, worlds, split);
         }
         away = shot.is_some();
     }
@@ -322,6 +349,11 @@ fn sample(
     };
     let world = &worlds[wi];
     let cam_ned = BodyView::down(cam, pos, att).camera_pose().pos_ned_m;
+    let mut seen = [false; 256];
+    r.class_mask.data.iter().for_each(|&c| seen[c as usize] = true);
+    let names = &cavepi_sim::scene::class::NAMES;
+    let visible_classes: Vec<&'static str> = (1..names.len()).filter(|&c| seen[c]).map(|c| names[c]).collect();
+    let distractors = (2..=8).any(|c| seen[c]);
     let meta = Meta {
         id: format!("{i:06}"),
         split: split.name(),
@@ -338,6 +370,8 @@ fn sample(
         line_distance_m: world.caveline.nearest_horizontal(cam_ned.x, cam_ned.y).0,
         away,
         rope_px: rope_px(&r.rope_mask),
+        visible_classes,
+        distractors,
         water: optics.water.clone(),
         light_level: optics.daylight * (-optics.kd_per_m[1] * cam_ned.z.max(0.0)).exp(),
         turbidity_per_m: optics.beta_b_per_m[1],
@@ -374,8 +408,8 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     let worlds: Vec<World> =
         names.iter().map(|n| World::load(n).with_context(|| format!("--worlds {n}"))).collect::<Result<_>>()?;
     let cam = CameraParams { width_px: w, height_px: h, ..CameraParams::default() };
-    let (img_dir, mask_dir) = (a.out.join("images"), a.out.join("masks"));
-    for d in [&img_dir, &mask_dir] {
+    let (img_dir, mask_dir, class_dir) = (a.out.join("images"), a.out.join("masks"), a.out.join("classes"));
+    for d in [&img_dir, &mask_dir, &class_dir] {
         std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
     }
     let pb = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.count as u64) };
@@ -393,6 +427,7 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
             let (r, meta) = sample(&worlds, &cam, a.seed, split, i);
             cavepi_eval::images::save_rgb(&img_dir.join(format!("{i:06}.png")), &r.image)?;
             cavepi_eval::images::save_gray(&mask_dir.join(format!("{i:06}.png")), &r.rope_mask)?;
+            cavepi_eval::images::save_gray(&class_dir.join(format!("{i:06}.png")), &r.class_mask)?;
             pb.inc(1);
             Ok(meta)
         })
@@ -408,13 +443,15 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     f.flush()?;
     let dt = t0.elapsed().as_secs_f64();
     let away = metas.iter().filter(|m| m.away).count();
+    let busy = metas.iter().filter(|m| m.distractors).count();
     println!(
-        "wrote {} {} images {}x{} ({} away from the line) to {} in {:.1} s ({:.1} images/s)",
+        "wrote {} {} images {}x{} ({} away from the line, {} with markers or distractors) to {} in {:.1} s ({:.1} images/s)",
         a.count,
         split.name(),
         w,
         h,
         away,
+        busy,
         a.out.display(),
         dt,
         a.count as f64 / dt

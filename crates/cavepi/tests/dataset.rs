@@ -44,6 +44,9 @@ fn two_splits_files_meta_and_determinism() {
         // byte-identical with one thread and with two
         assert_eq!(imgs, files(&b.join("images")), "{split}: images differ between 1 and 2 threads");
         assert_eq!(masks, files(&b.join("masks")));
+        let classes = files(&a.join("classes"));
+        assert_eq!(classes.len(), 12);
+        assert_eq!(classes, files(&b.join("classes")));
         let meta = std::fs::read_to_string(a.join("meta.jsonl")).unwrap();
         assert_eq!(meta, std::fs::read_to_string(b.join("meta.jsonl")).unwrap());
         let lines: Vec<serde_json::Value> = meta.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
@@ -62,9 +65,35 @@ fn two_splits_files_meta_and_determinism() {
             if m["away"] == true {
                 assert_eq!(n, 0);
             }
+            // the class mask: caveline (1) exactly where the mask is 255, ids in the table,
+            // and meta's visible classes are the ids present
+            let cls = cavepi_eval::images::load_gray(&a.join("classes").join(format!("{k:06}.png"))).unwrap();
+            assert_eq!(cls.data.len(), mask.data.len());
+            assert!(cls.data.iter().zip(&mask.data).all(|(&c, &m)| (c == 1) == (m == 255)));
+            assert!(cls.data.iter().all(|&c| c <= 10));
+            let names = [
+                "background",
+                "caveline",
+                "arrow",
+                "cookie",
+                "root",
+                "moss",
+                "other_rope",
+                "crack",
+                "tank_edge",
+                "wall",
+                "ceiling",
+            ];
+            let present: Vec<&str> = (1..=10u8).filter(|c| cls.data.contains(c)).map(|c| names[c as usize]).collect();
+            let listed: Vec<&str> =
+                m["visible_classes"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+            assert_eq!(listed, present, "{split} line {k}");
         }
         if split == "challenge" {
             assert!(lines.iter().all(|m| m["water"] == "silty-cave" || m["water"] == "coastal"));
+            // distractor-rich worlds are favoured: most challenge images see markers or distractors
+            let busy = lines.iter().filter(|m| m["distractors"] == true).count();
+            assert!(busy >= 6, "only {busy} of 12 challenge images see distractors");
         }
     }
     // another seed, other images
