@@ -67,8 +67,9 @@
 //!   surface, before the depth settles, is where a strong current still carries the vehicle off (docs/follower.md).
 //! * The camera intrinsics must match the image the mask samples come from.
 
+use crate::autopilot::Phase;
 use cavepi_core::frames::{wrap_pi, Euler, Pinhole};
-use cavepi_core::messages::LineObservation;
+use cavepi_core::messages::{ActuatorCommand, Guidance, ImuReading, LineObservation, TrackingSignal};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
@@ -828,6 +829,39 @@ fn fit_path(pts: &[[f64; 2]], c: &FollowerConfig, prior: Option<&PathEstimate>) 
     let closest = refs.iter().flatten().map(|l| l.dir()).max_by(|a, b| dot(d, *a).abs().total_cmp(&dot(d, *b).abs()));
     let flip = dot(d, closest.unwrap_or([1.0, 0.0])) < 0.0;
     Some((if flip { GroundLine::through(scale(l1.normal(), l1.offset_m), scale(d, -1.0)) } else { l1 }, None))
+}
+
+/// How `controller = "ours"` joins the paper's autopilot, the same in the twin's runner and in
+/// `cavepi run`: in Follow, a frame the follower fitted a line to counts as "line in view"
+/// (the follower fits on the whole image, the planner searches only its forward part).
+pub fn merge_guidance(g: &mut Guidance, phase: Phase, update: FrameUpdate) {
+    if phase == Phase::Follow && update != FrameUpdate::NoLine && !g.line_seen {
+        g.line_seen = true;
+        g.direction = TrackingSignal::Straight;
+    }
+}
+
+/// The follower's sticks in place of the autopilot's horizontal ones (`x`, `r`): station
+/// keeping over the line in the start-up phases (the paper's sticks are neutral there and a
+/// current carries the vehicle away), following in Follow. Depth, arming, the state machine
+/// and the lost search stay the paper's. Call once per control tick, after
+/// [`crate::autopilot::Autopilot::step`].
+pub fn steer(
+    follower: &mut GroundFollower,
+    cmd: &mut ActuatorCommand,
+    imu: &ImuReading,
+    phase: Phase,
+    tracking: TrackingSignal,
+) {
+    if !matches!(phase, Phase::Acquire | Phase::DepthHold | Phase::Follow) {
+        return;
+    }
+    let go = phase == Phase::Follow;
+    let k = follower.command_with(cmd.t_s, imu.attitude.yaw_rad, imu.rates_body_rps[2], go);
+    if let Some(k) = k.filter(|_| tracking != TrackingSignal::Lost) {
+        cmd.manual.x = k.x;
+        cmd.manual.r = k.r;
+    }
 }
 
 #[cfg(test)]

@@ -24,7 +24,7 @@ use crate::thruster::ThrusterBank;
 use crate::vehicle::VehicleParams;
 use crate::world::World;
 use cavepi_control::autopilot::{Autopilot, AutopilotConfig, Phase};
-use cavepi_control::follower::{FollowerConfig, FrameUpdate, GroundFollower};
+use cavepi_control::follower::{FollowerConfig, GroundFollower};
 use cavepi_control::planner::{Planner, PlannerConfig};
 use cavepi_core::frames::{Euler, Vec3};
 use cavepi_core::messages::{
@@ -576,12 +576,7 @@ pub fn run_with(
                 let mut g = planner.step(&obs);
                 if ours {
                     let update = follower.observe(&obs, &cam, att_capture, range_capture_m);
-                    // in Follow, "line in view" is the follower's own: a line fitted on the
-                    // floor in the whole image (the planner searches the forward part only)
-                    if autopilot.phase() == Phase::Follow && update != FrameUpdate::NoLine && !g.line_seen {
-                        g.line_seen = true;
-                        g.direction = TrackingSignal::Straight;
-                    }
+                    cavepi_control::follower::merge_guidance(&mut g, autopilot.phase(), update);
                 }
                 guidance = Some(g);
             }
@@ -599,17 +594,14 @@ pub fn run_with(
                 DiverCommand::Keep
             };
             let mut cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
-            let phase = autopilot.phase();
-            if ours && matches!(phase, Phase::Acquire | Phase::DepthHold | Phase::Follow) {
-                // ours replaces only the horizontal sticks: station keeping over the line in the
-                // start-up phases (the paper's sticks are neutral there and a current carries the
-                // vehicle away), following in Follow; the lost search stays the paper's
-                let go = phase == Phase::Follow;
-                let k = follower.command_with(t, frame.imu.attitude.yaw_rad, frame.imu.rates_body_rps[2], go);
-                if let Some(k) = k.filter(|_| autopilot.tracking() != TrackingSignal::Lost) {
-                    cmd.manual.x = k.x;
-                    cmd.manual.r = k.r;
-                }
+            if ours {
+                cavepi_control::follower::steer(
+                    &mut follower,
+                    &mut cmd,
+                    &frame.imu,
+                    autopilot.phase(),
+                    autopilot.tracking(),
+                );
             }
             fc.handle(t, &cmd);
 

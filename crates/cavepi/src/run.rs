@@ -29,6 +29,7 @@ use crate::perception::{expand_inputs, Detector, Input, ModelArgs, StageMs, Vide
 use crate::ConfigArgs;
 use anyhow::{anyhow, bail, Context, Result};
 use cavepi_control::autopilot::Autopilot;
+use cavepi_control::follower::{self, GroundFollower};
 use cavepi_control::planner::Planner;
 use cavepi_core::frames::Euler;
 use cavepi_core::messages::{
@@ -36,6 +37,7 @@ use cavepi_core::messages::{
 };
 use cavepi_mavlink::{Command, LinkEvent, SubMode, Vehicle, VehicleConfig};
 use cavepi_ping::{ConfidenceGate, PingClient};
+use cavepi_sim::runner::ControllerKind;
 use serde_json::json;
 use std::io::Write;
 use std::net::TcpStream;
@@ -474,7 +476,8 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         0.0,
         "start",
         json!({ "mavlink": a.mavlink, "sonar": a.sonar, "down_camera": a.down_camera,
-        "front_camera": a.front_camera, "detector": det.describe(), "arm_after_s": arm_after_s }),
+        "front_camera": a.front_camera, "detector": det.describe(), "arm_after_s": arm_after_s,
+        "controller": cfg.controller.as_str() }),
     );
 
     // sensors first (they retry), then the vehicle
@@ -591,6 +594,12 @@ fn control_loop(
     }
     let mut autopilot = Autopilot::new(ap_cfg);
     let mut planner = Planner::new(cfg.planner);
+    // controller = "ours" (docs/follower.md): the follower fits the line on the floor with the
+    // attitude at capture (from the ATTITUDE history) and replaces the horizontal sticks
+    let ours = cfg.controller == ControllerKind::Ours;
+    let mut ground = GroundFollower::new(cfg.follower);
+    let cam = cfg.sensors.down_camera.pinhole();
+    let mut att_hist: std::collections::VecDeque<(f64, Euler)> = std::collections::VecDeque::new();
     let mut gate = ConfidenceGate::new(cfg.autopilot.sonar_min_confidence_pct);
     let period = Duration::from_secs_f64(cfg.control_period_s);
     let mut next_tick = Instant::now();
@@ -662,7 +671,26 @@ fn control_loop(
                 json!({ "seq": p.seq, "t_capture_s": p.obs.t_capture_s, "t_s": p.obs.t_s,
                     "contours": p.obs.contours, "regions": p.obs.regions, "stages_ms": p.stages }),
             );
-            let g = planner.step(&p.obs);
+            let mut g = planner.step(&p.obs);
+            if ours {
+                if (p.obs.width_px, p.obs.height_px) != (cam.width_px, cam.height_px) {
+                    bail!(
+                        "controller \"ours\" projects the mask with the down camera's intrinsics ({}x{}, \
+                         sensors.down_camera), but the camera sends {}x{} frames: set them with --set or --config",
+                        cam.width_px,
+                        cam.height_px,
+                        p.obs.width_px,
+                        p.obs.height_px
+                    );
+                }
+                // the attitude at capture: the last ATTITUDE received before the frame
+                if let Some(&(_, att_c)) = att_hist.iter().rev().find(|(ta, _)| *ta <= p.obs.t_capture_s) {
+                    let range_m = gate.last_good().map(|s| s.distance_mm as f64 / 1000.0);
+                    let update = ground.observe(&p.obs, &cam, att_c, range_m);
+                    follower::merge_guidance(&mut g, autopilot.phase(), update);
+                    log.put(t, "follower_frame", json!(update));
+                }
+            }
             log.put(t, "guidance", serde_json::to_value(g)?);
             guidance = Some(g);
         }
@@ -706,11 +734,18 @@ fn control_loop(
             continue;
         };
         let since = *telemetry_since.get_or_insert(t);
+        let attitude = Euler::new(att.roll_rad, att.pitch_rad, att.yaw_rad);
+        if att_hist.back().is_none_or(|(ta, _)| *ta < t) {
+            att_hist.push_back((t, attitude));
+        }
+        while att_hist.front().is_some_and(|(ta, _)| *ta < t - 5.0) {
+            att_hist.pop_front();
+        }
         let frame = SensorFrame {
             t_s: t,
             imu: ImuReading {
                 t_s: att.t_s,
-                attitude: Euler::new(att.roll_rad, att.pitch_rad, att.yaw_rad),
+                attitude,
                 rates_body_rps: [att.roll_rate_rps, att.pitch_rate_rps, att.yaw_rate_rps],
             },
             pressure: PressureReading { t_s: press.t_s, press_abs_hpa: press.press_abs_hpa },
@@ -725,7 +760,10 @@ fn control_loop(
         };
 
         // autopilot -> vehicle
-        let cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
+        let mut cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
+        if ours {
+            follower::steer(&mut ground, &mut cmd, &frame.imu, autopilot.phase(), autopilot.tracking());
+        }
         vehicle.set_manual(cmd.manual, 0);
         if let Some(m) = cmd.mode {
             vehicle.request(Command::SetMode(SubMode::from(m)));
