@@ -5,8 +5,8 @@
 //! MANUAL (SET_MODE), arms, switches the lights on, flies MANUAL_CONTROL at 20 Hz, then stops the
 //! sticks and waits for the pilot-input failsafe to disarm.
 //!
-//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3` (no Python at all:
-//! SKIPPED; Python without pymavlink: the test fails, saying how to install it).
+//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`; without Python
+//! or without pymavlink the test fails, saying how to install it.
 
 mod common;
 
@@ -27,9 +27,7 @@ fn f(v: &Value, key: &str) -> f64 {
 
 #[test]
 fn pymavlink_gcs_flies_the_emulator_and_the_failsafe_disarms() {
-    let Some(python) = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "pymavlink", "pymavlink==2.4.50") else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "pymavlink", "pymavlink==2.4.50");
     let sub = UdpSub::bind("127.0.0.1:0", EmulatorConfig::default()).unwrap();
     let port = sub.local_addr().port();
     let stop = Arc::new(AtomicBool::new(false));

@@ -8,8 +8,8 @@
 //! our link raises HeartbeatLost within the configured time; and commands that get no ack are
 //! retried with `confirmation` counting up.
 //!
-//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3` (no Python at all:
-//! SKIPPED; Python without pymavlink: the test fails, saying how to install it).
+//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`; without Python
+//! or without pymavlink the test fails, saying how to install it.
 
 mod common;
 
@@ -21,7 +21,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn python() -> Option<PathBuf> {
+fn python() -> PathBuf {
     cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "pymavlink", "pymavlink==2.4.50")
 }
 
@@ -70,7 +70,7 @@ fn t(v: &Value) -> f64 {
 
 #[test]
 fn pymavlink_vehicle_sees_our_heartbeat_sticks_commands_and_shutdown() {
-    let Some(python) = python() else { return };
+    let python = python();
     let (child, port, stdout) = start_peer(&python, &["--duration-s", "8"]);
     let v = Vehicle::connect(&format!("udpout:127.0.0.1:{port}"), VehicleConfig::default()).unwrap();
     // Telemetry from pymavlink: 1070.55 hPa is 0.5 m in the CavePI convention.
@@ -168,7 +168,7 @@ fn pymavlink_vehicle_sees_our_heartbeat_sticks_commands_and_shutdown() {
 
 #[test]
 fn heartbeat_loss_is_raised_within_the_timeout() {
-    let Some(python) = python() else { return };
+    let python = python();
     let (child, port, stdout) = start_peer(&python, &["--duration-s", "3.5", "--hb-stop-s", "1.0"]);
     let link = LinkConfig { heartbeat_timeout_s: 1.0, ..LinkConfig::default() };
     let v = Vehicle::connect(&format!("udpout:127.0.0.1:{port}"), VehicleConfig { link, ..VehicleConfig::default() })
@@ -188,7 +188,7 @@ fn heartbeat_loss_is_raised_within_the_timeout() {
 
 #[test]
 fn unanswered_commands_are_retried_with_a_bound() {
-    let Some(python) = python() else { return };
+    let python = python();
     let (child, port, stdout) = start_peer(&python, &["--duration-s", "3", "--ignore-commands", "2"]);
     let link = LinkConfig { command_timeout_s: 0.3, command_tries: 3, ..LinkConfig::default() };
     let v = Vehicle::connect(&format!("udpout:127.0.0.1:{port}"), VehicleConfig { link, ..VehicleConfig::default() })
@@ -228,7 +228,7 @@ fn check_short_flight(rec: &Value) {
 
 #[test]
 fn tcp_link_to_a_pymavlink_tcpin_vehicle() {
-    let Some(python) = python() else { return };
+    let python = python();
     let (child, port, stdout) = start_peer(&python, &["--link", "tcp", "--duration-s", "5"]);
     let v = short_flight(&format!("tcpout:127.0.0.1:{port}"));
     v.shutdown().unwrap();
@@ -237,7 +237,7 @@ fn tcp_link_to_a_pymavlink_tcpin_vehicle() {
 
 #[test]
 fn serial_link_over_a_pseudo_terminal() {
-    let Some(python) = python() else { return };
+    let python = python();
     let (child, first, stdout) = start_peer_raw(&python, &["--link", "pty", "--duration-s", "5"]);
     let path = first["path"].as_str().unwrap().to_string();
     let v = short_flight(&format!("serial:{path}:115200"));
@@ -249,7 +249,7 @@ fn serial_link_over_a_pseudo_terminal() {
 
 #[test]
 fn serial_device_that_goes_away_closes_the_link() {
-    let Some(python) = python() else { return };
+    let python = python();
     let (child, first, stdout) = start_peer_raw(&python, &["--link", "pty", "--duration-s", "1"]);
     let path = first["path"].as_str().unwrap().to_string();
     let v = Vehicle::connect(&format!("serial:{path}:115200"), VehicleConfig::default()).unwrap();

@@ -8,11 +8,7 @@ use cavepi_onnx::image::resize_u8_linear;
 
 #[test]
 fn resize_matches_opencv() {
-    let Some(python) =
-        cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless")
-    else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
     let dir = cavepi_testkit::temp_dir("cv2-resize");
     // (w, h, c, dw, dh, exact): `exact` = bit-identical required, else within 1 level (the
     // module docs name where a scalar tail could differ; no case here has shown it)

@@ -24,9 +24,9 @@
 //! included, so nothing is tolerated beyond floating-point rounding of the fits and
 //! centroids; the test fails on any difference and lists them.
 //!
-//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`. No Python
-//! at all: the test prints "SKIPPED: no python" and passes; Python without cv2/numpy (or a
-//! `CAVEPI_PYTHON` that cannot be run): the test fails, saying how to install them.
+//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`. No Python,
+//! Python without cv2/numpy, or a `CAVEPI_PYTHON` that cannot be run: the test fails, saying
+//! how to install them.
 
 use cavepi_core::messages::GrayImage;
 use cavepi_core::rng::Rng;
@@ -314,11 +314,7 @@ fn pt_list(v: &Value) -> Vec<[i32; 2]> {
 
 #[test]
 fn matches_opencv_postprocess() {
-    let Some(python) =
-        cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless")
-    else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
 
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
     let dir = std::env::temp_dir().join(format!("cavepi-perception-peer-{}-{nanos}", std::process::id()));

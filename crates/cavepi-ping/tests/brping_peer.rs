@@ -38,10 +38,7 @@ fn u64_of(v: &Value, key: &str) -> u64 {
 
 #[test]
 fn brping_reads_exactly_what_the_emulator_serves() {
-    let Some(python) = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "brping", "bluerobotics-ping==0.2.5")
-    else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "brping", "bluerobotics-ping==0.2.5");
 
     let cfg = EmulatorConfig::default();
     let server = UdpEmulator::bind("127.0.0.1:0", cfg.clone()).unwrap();

@@ -48,11 +48,7 @@ fn twin_masks() -> Vec<(String, GrayImage)> {
 
 #[test]
 fn deployed_chain_matches_opencv_on_twin_masks() {
-    let Some(python) =
-        cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless")
-    else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
     let dir = cavepi_testkit::temp_dir("twin-masks");
     let masks = twin_masks();
     for (name, m) in &masks {

@@ -1,9 +1,8 @@
 //! Test support shared by the peer tests: which Python runs the peers, under one policy.
 //!
 //! The interpreter is `$CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python` (the test
-//! script creates it), else `python3`. When there is no Python at all the test prints a
-//! loud SKIPPED line and returns; when there is one but a peer module is missing the test
-//! FAILS with the install command. A peer test never passes quietly.
+//! script creates it), else `python3`. When there is no Python, or a peer module is missing,
+//! the test FAILS with the install command. A peer test never passes quietly.
 #![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};
@@ -16,11 +15,11 @@ pub fn workspace_root(manifest_dir: &str) -> PathBuf {
 }
 
 /// The interpreter that has `modules` (Python import names, comma separated, e.g.
-/// `"cv2, numpy"`), or `None` after printing SKIPPED when no Python exists at all.
+/// `"cv2, numpy"`).
 ///
-/// Panics, naming `pip_packages` in the install command, when Python exists but the
+/// Panics, naming `pip_packages` in the install command, when there is no Python, when the
 /// modules do not import, or when `$CAVEPI_PYTHON` names something that cannot run.
-pub fn peer_python(manifest_dir: &str, modules: &str, pip_packages: &str) -> Option<PathBuf> {
+pub fn peer_python(manifest_dir: &str, modules: &str, pip_packages: &str) -> PathBuf {
     let root = workspace_root(manifest_dir);
     let explicit = std::env::var_os("CAVEPI_PYTHON").map(PathBuf::from);
     let venv = root.join(".venv/bin/python");
@@ -30,7 +29,7 @@ pub fn peer_python(manifest_dir: &str, modules: &str, pip_packages: &str) -> Opt
         None => PathBuf::from("python3"),
     };
     match Command::new(&python).args(["-c", &format!("import {modules}")]).output() {
-        Ok(o) if o.status.success() => Some(python),
+        Ok(o) if o.status.success() => python,
         Ok(o) => panic!(
             "{} cannot import {modules} ({}). Install with:\n  cd {} && python3 -m venv .venv && .venv/bin/pip install {pip_packages}\n(or run `bash scripts/test.sh`, or point CAVEPI_PYTHON at an interpreter that has them)",
             python.display(),
@@ -38,10 +37,11 @@ pub fn peer_python(manifest_dir: &str, modules: &str, pip_packages: &str) -> Opt
             root.display()
         ),
         Err(e) if explicit.is_some() => panic!("CAVEPI_PYTHON={} cannot be run: {e}", python.display()),
-        Err(e) => {
-            eprintln!("\n*** SKIPPED: no python ({}: {e}); set CAVEPI_PYTHON or run scripts/test.sh ***\n", python.display());
-            None
-        }
+        Err(e) => panic!(
+            "FAIL: no Python to run the peer {modules} with ({}: {e}); run `bash scripts/test.sh` (it creates {}) or set CAVEPI_PYTHON",
+            python.display(),
+            root.join(".venv").display()
+        ),
     }
 }
 

@@ -29,11 +29,7 @@ print(cv2.__version__)
 
 #[test]
 fn yuyv_to_rgb_matches_opencv_bit_for_bit() {
-    let Some(python) =
-        cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless")
-    else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
     let dir = cavepi_testkit::temp_dir("v4l2-yuyv-peer");
     let mut rng = Rng(0x9e37_79b9_7f4a_7c15);
     // 640x480 as the cameras send it, odd heights and pair counts (OpenCV's SIMD and scalar

@@ -120,10 +120,7 @@ fn detect_writes_masks_overlays_and_one_json_line_per_frame() {
 
 #[test]
 fn detect_reads_a_video_through_ffmpeg() {
-    let Some(python) = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "imageio_ffmpeg", "imageio-ffmpeg")
-    else {
-        return;
-    };
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "imageio_ffmpeg", "imageio-ffmpeg");
     let o = Command::new(&python)
         .args(["-c", "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"])
         .output()
@@ -205,13 +202,11 @@ fn eval_seg_scores_detectors_on_image_mask_pairs() {
 
 #[test]
 fn bench_times_both_backends_beside_the_python_pipeline() {
-    let Some(python) = cavepi_testkit::peer_python(
+    let python = cavepi_testkit::peer_python(
         env!("CARGO_MANIFEST_DIR"),
         "cv2, numpy, onnxruntime",
         "numpy opencv-python-headless onnxruntime",
-    ) else {
-        return;
-    };
+    );
     let dir = cavepi_testkit::temp_dir("cli-bench");
     let frames = dir.join("frames");
     rendered(&frames, 2, false);

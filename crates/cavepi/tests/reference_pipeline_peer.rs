@@ -142,13 +142,11 @@ fn compare(
 
 #[test]
 fn deployed_chain_matches_the_reference_pipeline_on_twin_frames() {
-    let Some(python) = cavepi_testkit::peer_python(
+    let python = cavepi_testkit::peer_python(
         env!("CARGO_MANIFEST_DIR"),
         "cv2, numpy, onnxruntime",
         "numpy opencv-python-headless onnxruntime",
-    ) else {
-        return;
-    };
+    );
     let dir = cavepi_testkit::temp_dir("reference-pipeline");
     let images = dir.join("frames");
     std::fs::create_dir_all(&images).unwrap();

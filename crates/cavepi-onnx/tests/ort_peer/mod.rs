@@ -14,10 +14,7 @@ pub fn ensure() {
             return;
         }
         // Panics with the install command where Python lacks onnxruntime.
-        let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "onnxruntime", "onnxruntime==1.32.0")
-            .unwrap_or_else(|| {
-                panic!("FAIL: no Python to find the onnxruntime peer with (see tests/peers/requirements.txt)")
-            });
+        let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "onnxruntime", "onnxruntime==1.32.0");
         // Edition 2021: safe; runs once, before this process loads onnxruntime.
         std::env::set_var("CAVEPI_PYTHON", python);
     });
