@@ -8,6 +8,7 @@ mod report;
 mod run;
 mod sitl;
 mod teleop;
+mod train;
 mod tune;
 
 use anyhow::{bail, Context, Result};
@@ -81,6 +82,9 @@ enum Cmd {
     /// masks/ (0 background, 255 caveline) and meta.jsonl; poses along the line and away
     /// from it, randomised water, light and camera per image (docs/rendering.md).
     Dataset(dataset::DatasetArgs),
+    /// Train a caveline segmentation network (`lite`) on labelled folders or twin data, validate
+    /// every epoch, checkpoint, and export the best epoch as ONNX (docs/training.md).
+    Train(train::TrainArgs),
     /// Write a linear colour classifier (the redness rule r - (g + b)/2 > 60.25) as an ONNX
     /// model: a baseline with meaningful output for detect, eval-seg, bench and
     /// `sim --perception onnx:`, not a trained network.
@@ -118,6 +122,10 @@ enum WorldCmd {
 
 #[derive(clap::Args)]
 struct SimArgs {
+    /// Camera model: `simple` shading or a water preset of the physical model (clear-spring,
+    /// tank, coastal, silty-cave), replacing the world's `[optics]` (default: the world's).
+    #[arg(long, value_name = "PRESET")]
+    optics: Option<String>,
     /// Built-in world name (see `cavepi worlds`) or path to a world TOML file.
     #[arg(long, default_value = DEFAULT_WORLD)]
     world: String,
@@ -192,6 +200,9 @@ impl ConfigArgs {
 
 #[derive(clap::Args)]
 struct SnapshotArgs {
+    /// Camera model: `simple` or a water preset (as `cavepi sim --optics`).
+    #[arg(long, value_name = "PRESET")]
+    optics: Option<String>,
     /// Built-in world name or path to a world TOML file.
     #[arg(long, default_value = DEFAULT_WORLD)]
     world: String,
@@ -253,6 +264,7 @@ fn real_main() -> Result<()> {
         Cmd::Run(a) => run::run(a),
         Cmd::Teleop(a) => teleop::teleop(a),
         Cmd::Dataset(a) => dataset::dataset(a),
+        Cmd::Train(a) => train::train(a),
         Cmd::ColourModel { out, input_size } => {
             let hw = cavepi_onnx::metadata::parse_size_wh(&input_size)
                 .with_context(|| format!("--input-size {input_size}: expected WxH, e.g. 256x256"))?;
@@ -268,7 +280,10 @@ fn real_main() -> Result<()> {
 }
 
 fn sim(a: SimArgs) -> Result<()> {
-    let world = World::load(&a.world)?;
+    let mut world = World::load(&a.world)?;
+    if let Some(p) = &a.optics {
+        world = world.with_optics(p)?;
+    }
     let mut first = Vec::new();
     if let Some(d) = a.duration {
         first.push(format!("duration_s={d}"));
@@ -325,7 +340,10 @@ fn sim(a: SimArgs) -> Result<()> {
 
 fn snapshot(a: SnapshotArgs) -> Result<()> {
     use cavepi_core::frames::{Euler, Vec3};
-    let world = World::load(&a.world)?;
+    let mut world = World::load(&a.world)?;
+    if let Some(p) = &a.optics {
+        world = world.with_optics(p)?;
+    }
     let cfg = RunConfig::default();
     let s = &world.spec.vehicle;
     if let Some(v) = &a.at {

@@ -1,0 +1,176 @@
+//! ONNX export of a trained [`Lite`] for cavepi's runtime (docs/perception.md, "The model
+//! contract"): one input `input` `[1, 3, H, W]`, one output `logits` `[1, 2, H, W]`, opset 17,
+//! batch norms folded into the convolutions (the network in `model.eval()` form), and the
+//! metadata keys `cavepi.input_size`, `cavepi.normalize`, `cavepi.channel_order`,
+//! `cavepi.classes` (`background,caveline`), `cavepi.arch`, plus any extra pairs given.
+//!
+//! Operators: `Conv` (with strides, pads, dilations), `Relu`, `Add`, `Resize` (nearest,
+//! `asymmetric` coordinates, `floor`: exactly the pixel repetition of training) and the
+//! pixel shuffle as `Reshape`, `Transpose`, `Reshape`.
+//! The graph is the one [`crate::model`] runs, emitted by the same dataflow function.
+
+use prost::Message as _;
+use tract_onnx::pb;
+
+use crate::data::InputConvention;
+use crate::error::Result;
+use crate::model::{lite_graph, ConvSpec, GraphBuilder, Lite};
+
+/// Metadata key of the class names (comma-separated, by class index).
+pub const KEY_CLASSES: &str = "cavepi.classes";
+/// Metadata key of the architecture name.
+pub const KEY_ARCH: &str = "cavepi.arch";
+
+struct OnnxBuilder<'a> {
+    net: &'a Lite,
+    nodes: Vec<pb::NodeProto>,
+    inits: Vec<pb::TensorProto>,
+    n: usize,
+}
+
+fn tensor(name: &str, dims: Vec<i64>, v: &[f32]) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.into(),
+        dims,
+        data_type: 1,
+        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
+fn int64s(name: &str, v: &[i64]) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.into(),
+        dims: vec![v.len() as i64],
+        data_type: 7,
+        int64_data: v.to_vec(),
+        ..Default::default()
+    }
+}
+
+fn ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: 7, ints: v.to_vec(), ..Default::default() }
+}
+
+fn string(name: &str, v: &str) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: 3, s: v.as_bytes().to_vec(), ..Default::default() }
+}
+
+fn value_info(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
+    use pb::tensor_shape_proto::{dimension, Dimension};
+    let dim =
+        dims.iter().map(|&d| Dimension { value: Some(dimension::Value::DimValue(d)), ..Default::default() }).collect();
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: 1,
+                shape: Some(pb::TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+impl OnnxBuilder<'_> {
+    fn node(&mut self, op: &str, inputs: Vec<String>, attribute: Vec<pb::AttributeProto>) -> String {
+        self.n += 1;
+        let out = format!("{}_{}", op.to_ascii_lowercase(), self.n);
+        self.nodes.push(pb::NodeProto {
+            name: out.clone(),
+            op_type: op.into(),
+            input: inputs,
+            output: vec![out.clone()],
+            attribute,
+            ..Default::default()
+        });
+        out
+    }
+}
+
+impl GraphBuilder for OnnxBuilder<'_> {
+    type T = String;
+
+    fn conv(&mut self, s: &ConvSpec, x: &String) -> Result<String> {
+        let (w, b) = self.net.folded(s)?;
+        let (wn, bn) = (format!("{}.weight", s.name), format!("{}.bias", s.name));
+        self.inits.push(tensor(&wn, vec![s.cout as i64, s.cin as i64, s.k as i64, s.k as i64], &w));
+        self.inits.push(tensor(&bn, vec![s.cout as i64], &b));
+        let (k, st, d, p) = (s.k as i64, s.stride as i64, s.dilation as i64, s.padding() as i64);
+        let attrs = vec![
+            ints("kernel_shape", &[k, k]),
+            ints("strides", &[st, st]),
+            ints("dilations", &[d, d]),
+            ints("pads", &[p, p, p, p]),
+        ];
+        let y = self.node("Conv", vec![x.clone(), wn, bn], attrs);
+        Ok(if s.bn_relu { self.node("Relu", vec![y], vec![]) } else { y })
+    }
+
+    fn add(&mut self, a: &String, b: &String) -> Result<String> {
+        Ok(self.node("Add", vec![a.clone(), b.clone()], vec![]))
+    }
+
+    fn up2(&mut self, x: &String) -> Result<String> {
+        if !self.inits.iter().any(|t| t.name == "up2_scales") {
+            self.inits.push(tensor("up2_scales", vec![4], &[1.0, 1.0, 2.0, 2.0]));
+        }
+        let attrs = vec![
+            string("mode", "nearest"),
+            string("coordinate_transformation_mode", "asymmetric"),
+            string("nearest_mode", "floor"),
+        ];
+        Ok(self.node("Resize", vec![x.clone(), String::new(), "up2_scales".into()], attrs))
+    }
+
+    fn pixel_shuffle2(&mut self, x: &String, hw: [usize; 2]) -> Result<String> {
+        // Reshape [1, C, 2, 2, h, w] -> Transpose (0, 1, 4, 2, 5, 3) -> Reshape [1, C, 2h, 2w]
+        let (h, w) = (hw[0] as i64, hw[1] as i64);
+        let a = format!("shuffle_shape_a_{}", self.n);
+        let b = format!("shuffle_shape_b_{}", self.n);
+        self.inits.push(int64s(&a, &[1, 2, 2, 2, h, w]));
+        self.inits.push(int64s(&b, &[1, 2, 2 * h, 2 * w]));
+        let r = self.node("Reshape", vec![x.clone(), a], vec![]);
+        let t = self.node("Transpose", vec![r], vec![ints("perm", &[0, 1, 4, 2, 5, 3])]);
+        Ok(self.node("Reshape", vec![t, b], vec![]))
+    }
+}
+
+/// The ONNX bytes of `net` for inputs of `hw` (`[H, W]`) with the convention `conv`;
+/// `extra` metadata pairs are appended (e.g. training provenance).
+pub fn export_onnx(net: &Lite, hw: [usize; 2], conv: &InputConvention, extra: &[(String, String)]) -> Result<Vec<u8>> {
+    let mut b = OnnxBuilder { net, nodes: Vec::new(), inits: Vec::new(), n: 0 };
+    let out = lite_graph(&mut b, &"input".to_string(), hw)?;
+    // the graph's output is `logits`, as the contract's examples name it
+    for o in b.nodes.iter_mut().flat_map(|n| n.output.iter_mut()).filter(|o| **o == out) {
+        *o = "logits".into();
+    }
+    let (h, w) = (hw[0] as i64, hw[1] as i64);
+    let meta = |k: &str, v: String| pb::StringStringEntryProto { key: k.into(), value: v };
+    let mut metadata_props = vec![
+        meta("cavepi.input_size", format!("{w}x{h}")),
+        meta("cavepi.normalize", conv.normalize.name().into()),
+        meta("cavepi.channel_order", conv.channel_order.name().into()),
+        meta(KEY_CLASSES, "background,caveline".into()),
+        meta(KEY_ARCH, "lite".into()),
+    ];
+    metadata_props.extend(extra.iter().map(|(k, v)| meta(k, v.clone())));
+    let model = pb::ModelProto {
+        ir_version: 8,
+        producer_name: "cavepi-train".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
+        metadata_props,
+        graph: Some(pb::GraphProto {
+            name: "cavepi_lite".into(),
+            node: b.nodes,
+            initializer: b.inits,
+            input: vec![value_info("input", &[1, 3, h, w])],
+            output: vec![value_info("logits", &[1, 2, h, w])],
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    Ok(model.encode_to_vec())
+}

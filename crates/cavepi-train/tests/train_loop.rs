@@ -1,0 +1,135 @@
+//! The training loop end to end on a tiny synthetic set (seconds): it lowers the loss and
+//! raises the caveline IoU, two runs with one seed are identical bit for bit, and a run
+//! resumed from a checkpoint ends exactly where an uninterrupted run ends.
+
+use candle_core::Device;
+use cavepi_core::rng::Rng;
+use cavepi_train::loss::LossKind;
+use cavepi_train::{fit, RunFiles, SegData, TrainConfig, Trainer};
+
+/// `n` images `hw` of a 2-px reddish line at a random angle on a noisy sandy floor.
+fn lines(n: usize, hw: [usize; 2], seed: u64) -> SegData {
+    let [h, w] = hw;
+    let mut g = Rng::new(seed, 5);
+    let mut d = SegData { hw, ..Default::default() };
+    for i in 0..n {
+        let (cx, cy) = (w as f64 * (0.3 + 0.4 * g.uniform()), h as f64 * (0.3 + 0.4 * g.uniform()));
+        let (s, c) = (g.uniform() * std::f64::consts::PI).sin_cos();
+        let base = 90.0 + 60.0 * g.uniform();
+        let mut img = Vec::with_capacity(h * w * 3);
+        let mut mask = Vec::with_capacity(h * w);
+        for y in 0..h {
+            for x in 0..w {
+                let dist = ((x as f64 - cx) * s - (y as f64 - cy) * c).abs();
+                let on = dist < 1.0;
+                let px = if on { [190.0, 50.0, 45.0] } else { [base, base * 0.9, base * 0.7] };
+                for v in px {
+                    img.push((v + g.gauss(12.0)).clamp(0.0, 255.0) as u8);
+                }
+                mask.push(u8::from(on));
+            }
+        }
+        d.images.push(img);
+        d.masks.push(mask);
+        d.names.push(format!("synthetic-{i}").into());
+    }
+    d
+}
+
+fn config(epochs: usize) -> TrainConfig {
+    TrainConfig {
+        epochs,
+        batch: 4,
+        hw: [32, 32],
+        seed: 3,
+        loss: LossKind::CeDice,
+        schedule: cavepi_train::schedule::CosineAnnealing { base_lr: 1e-2, t_max: 20, eta_min: 0.0 },
+        ..TrainConfig::paper()
+    }
+}
+
+fn params(t: &Trainer) -> Vec<Vec<f32>> {
+    t.net.params.values().map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()).collect()
+}
+
+#[test]
+fn training_lowers_the_loss_and_raises_the_iou() {
+    let (train, val) = (lines(24, [32, 32], 1), lines(8, [32, 32], 2));
+    let mut t = Trainer::new(config(12), &Device::Cpu).unwrap();
+    let (l0, c0) = t.evaluate(&val).unwrap();
+    let dir = cavepi_testkit::temp_dir("train-loop");
+    let files = RunFiles { dir: dir.clone() };
+    let mut steps = 0;
+    fit(&mut t, &train, &val, &files, &mut |e| {
+        if let cavepi_train::Event::Step { .. } = e {
+            steps += 1
+        }
+    })
+    .unwrap();
+    assert_eq!(steps, 12 * 6);
+    let (l1, c1) = t.evaluate(&val).unwrap();
+    let (i0, i1) = (c0.iou()[1].unwrap_or(0.0), c1.iou()[1].unwrap_or(0.0));
+    assert!(l1 < 0.5 * l0, "validation loss {l0} -> {l1}");
+    assert!(i1 > i0 + 0.2 && i1 > 0.3, "caveline IoU {i0} -> {i1}");
+    assert!(t.history[11].train_loss < t.history[0].train_loss);
+    eprintln!("val loss {l0} -> {l1}, caveline IoU {i0} -> {i1}");
+    for f in [files.last(), files.best(), files.csv(), files.json(), files.curve()] {
+        assert!(f.is_file(), "{} missing", f.display());
+    }
+    let csv = std::fs::read_to_string(files.csv()).unwrap();
+    assert_eq!(csv.lines().count(), 13, "{csv}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn same_seed_same_weights_and_resume_continues_exactly() {
+    let (train, val) = (lines(12, [32, 32], 7), lines(4, [32, 32], 8));
+    let run = |epochs: usize, dir: &std::path::Path| {
+        let mut t = Trainer::new(config(epochs), &Device::Cpu).unwrap();
+        fit(&mut t, &train, &val, &RunFiles { dir: dir.to_path_buf() }, &mut |_| {}).unwrap();
+        t
+    };
+    let (da, db, dc) =
+        (cavepi_testkit::temp_dir("det-a"), cavepi_testkit::temp_dir("det-b"), cavepi_testkit::temp_dir("det-c"));
+    let a = run(3, &da);
+    let b = run(3, &db);
+    assert_eq!(params(&a), params(&b), "two runs with one seed differ");
+    assert_eq!(
+        a.history.iter().map(|r| r.train_loss).collect::<Vec<_>>(),
+        b.history.iter().map(|r| r.train_loss).collect::<Vec<_>>()
+    );
+    // another seed gives other weights (the test above can fail)
+    let mut other = Trainer::new(TrainConfig { seed: 4, ..config(1) }, &Device::Cpu).unwrap();
+    other.train_epoch(&train, &mut |_| {}).unwrap();
+    assert_ne!(params(&other)[0], params(&a)[0]);
+
+    // stop after 1 epoch, resume to 3
+    let first = run(1, &dc);
+    assert_eq!(first.next_epoch, 1);
+    let files = RunFiles { dir: dc.clone() };
+    let mut r = Trainer::resume(&files.last(), &Device::Cpu).unwrap();
+    assert_eq!((r.next_epoch, r.history.len(), r.opt.t), (1, 1, first.opt.t));
+    assert_eq!(params(&r), params(&first));
+    r.config.epochs = 3;
+    fit(&mut r, &train, &val, &files, &mut |_| {}).unwrap();
+    assert_eq!(params(&r), params(&a), "resumed run differs from the uninterrupted one");
+    assert_eq!(r.history.len(), 3);
+    assert_eq!(r.history[2].train_loss, a.history[2].train_loss);
+    for d in [da, db, dc] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
+fn bad_config_and_checkpoint_are_errors() {
+    assert!(Trainer::new(TrainConfig { hw: [30, 32], ..config(1) }, &Device::Cpu).is_err());
+    assert!(Trainer::new(TrainConfig { batch: 0, ..config(1) }, &Device::Cpu).is_err());
+    let dir = cavepi_testkit::temp_dir("bad-ckpt");
+    let p = dir.join("x.safetensors");
+    std::fs::write(&p, b"not a checkpoint").unwrap();
+    let e = Trainer::resume(&p, &Device::Cpu).err().unwrap().to_string();
+    assert!(e.contains("x.safetensors"), "{e}");
+    let mut t = Trainer::new(config(1), &Device::Cpu).unwrap();
+    assert!(t.train_epoch(&lines(2, [16, 16], 1), &mut |_| {}).is_err(), "size mismatch must be an error");
+    std::fs::remove_dir_all(&dir).ok();
+}

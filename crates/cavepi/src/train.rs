@@ -1,0 +1,370 @@
+//! `cavepi train`: fit a segmentation network on labelled folders or on twin data, validate
+//! every epoch, checkpoint, and export the best epoch as ONNX for the runtime
+//! (docs/training.md). The loop, the model and the export live in `cavepi-train`; this is
+//! the glue: flags, data, the progress bar and the summary.
+
+use anyhow::{bail, Context, Result};
+use cavepi_train::data::{load_folders, ChannelOrder, Normalize};
+use cavepi_train::loss::{class_weights, LossKind};
+use cavepi_train::schedule::CosineAnnealing;
+use cavepi_train::{fit, Event, RunFiles, SegData, TrainConfig, Trainer};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+pub(crate) struct TrainArgs {
+    /// Training data: folders with images/ and masks/ (mask pixels > 0 = caveline; other
+    /// layouts: docs/training.md), comma-separated.
+    #[arg(long, value_delimiter = ',', conflicts_with = "synthetic")]
+    data: Vec<PathBuf>,
+    /// Train on N images rendered by the twin (`cavepi dataset`, train split) instead, and
+    /// validate on N/10 (at least 8) of its val split. Written to RUN_DIR/data and reused.
+    #[arg(long, value_name = "N")]
+    synthetic: Option<usize>,
+    /// Worlds for --synthetic, comma-separated (default: every built-in world).
+    #[arg(long, value_delimiter = ',', requires = "synthetic")]
+    worlds: Vec<String>,
+    /// Seed of the --synthetic data (the training seed is --seed).
+    #[arg(long, default_value_t = 1)]
+    data_seed: u64,
+    /// Validation folders (default: every 10th sample of --data is held out).
+    #[arg(long, value_delimiter = ',')]
+    val: Vec<PathBuf>,
+    /// Architecture: `lite` (ours, for Raspberry Pi 5-class CPUs).
+    #[arg(long, default_value = "lite")]
+    arch: String,
+    /// Epochs in total (the paper: at most 50) [default: 50, or the checkpoint's with --resume].
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Batch size [default: 8].
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Network input: N (square) or WxH, multiples of 8 [default: 256].
+    #[arg(long)]
+    size: Option<String>,
+    /// Loss: `ce` (the paper's), `wce` (class-weighted from the data), `dice`, `ce+dice` [default: ce].
+    #[arg(long)]
+    loss: Option<String>,
+    /// Adam's initial learning rate (cosine schedule, T_max 20 epochs) [default: 0.001].
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Seed of the weights, shuffles and augmentation [default: 1].
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Input normalisation written into the model: `paper` ((2/255) p - 1, the authors' deployed
+    /// contract) or `imagenet` [default: paper].
+    #[arg(long)]
+    normalize: Option<String>,
+    /// Input colour order written into the model: `bgr` (the authors') or `rgb` [default: bgr].
+    #[arg(long)]
+    channel_order: Option<String>,
+    /// No augmentation.
+    #[arg(long)]
+    no_augment: bool,
+    /// Continue from a checkpoint (RUN_DIR/last.safetensors); its configuration is used, and
+    /// --epochs may extend it.
+    #[arg(long, value_name = "CKPT")]
+    resume: Option<PathBuf>,
+    /// The exported model.
+    #[arg(long, default_value = "model.onnx")]
+    out: PathBuf,
+    /// Checkpoints, metrics.csv / metrics.json, curve.png [default: runs/train-<seed>].
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+fn parse_size(s: &str) -> Result<[usize; 2]> {
+    let s = s.trim();
+    if let Ok(n) = s.parse::<usize>() {
+        return Ok([n, n]);
+    }
+    cavepi_onnx::metadata::parse_size_wh(s)
+        .with_context(|| format!("--size {s}: expected N or WxH, e.g. 256 or 320x256"))
+}
+
+/// `base` with the flags given applied.
+fn apply_flags(base: TrainConfig, a: &TrainArgs) -> Result<TrainConfig> {
+    let mut c = base;
+    if a.arch != "lite" {
+        bail!("--arch {}: this build trains `lite` (deeplabv3-mnv3l is not implemented yet)", a.arch);
+    }
+    if let Some(e) = a.epochs {
+        c.epochs = e;
+    }
+    if let Some(b) = a.batch {
+        c.batch = b;
+    }
+    if let Some(s) = &a.size {
+        c.hw = parse_size(s)?;
+    }
+    if let Some(l) = &a.loss {
+        c.loss = l.parse().map_err(|e| anyhow::anyhow!("--loss: {e}"))?;
+    }
+    if let Some(lr) = a.lr {
+        c.schedule = CosineAnnealing { base_lr: lr, ..CosineAnnealing::paper() };
+    }
+    if let Some(s) = a.seed {
+        c.seed = s;
+    }
+    if a.no_augment {
+        c.augment.geometric = false;
+        c.augment.photometric = false;
+    }
+    let mut input = c.input;
+    if let Some(n) = &a.normalize {
+        input.normalize = match n.as_str() {
+            "imagenet" => Normalize::ImageNet,
+            "paper" => Normalize::Paper,
+            o => bail!("--normalize {o}: expected `imagenet` or `paper`"),
+        };
+    }
+    if let Some(o) = &a.channel_order {
+        input.channel_order = match o.as_str() {
+            "rgb" => ChannelOrder::Rgb,
+            "bgr" => ChannelOrder::Bgr,
+            o => bail!("--channel-order {o}: expected `rgb` or `bgr`"),
+        };
+    }
+    c.input = input;
+    c.validate()?;
+    Ok(c)
+}
+
+/// With --resume, flags that would change the checkpoint's run are refused rather than
+/// silently ignored (repeating the original command's flags is fine; --epochs may change).
+fn check_resume_flags(ck: &TrainConfig, a: &TrainArgs) -> Result<()> {
+    let want = apply_flags(ck.clone(), a)?;
+    let same_loss = match (want.loss, ck.loss) {
+        // wce's weights come from the data: the flag names the kind only
+        (LossKind::WeightedCe(_), LossKind::WeightedCe(_)) => true,
+        (x, y) => x == y,
+    };
+    let differ: Vec<&str> = [
+        (want.batch != ck.batch, "--batch"),
+        (want.hw != ck.hw, "--size"),
+        (!same_loss, "--loss"),
+        (want.schedule != ck.schedule, "--lr"),
+        (want.seed != ck.seed, "--seed"),
+        (want.input != ck.input, "--normalize/--channel-order"),
+        (want.augment != ck.augment, "--no-augment"),
+    ]
+    .into_iter()
+    .filter_map(|(d, n)| d.then_some(n))
+    .collect();
+    if !differ.is_empty() {
+        bail!(
+            "--resume continues the checkpoint's configuration ({}); drop {} (only --epochs may change)",
+            describe(ck),
+            differ.join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// Render a split of twin data into `dir` (reused when its stamp matches).
+fn synthetic(dir: &Path, count: usize, seed: u64, split: &str, worlds: &[String], hw: [usize; 2]) -> Result<()> {
+    use clap::{Args, FromArgMatches};
+    let stamp = dir.join("synthetic.json");
+    let want =
+        serde_json::json!({ "count": count, "seed": seed, "split": split, "worlds": worlds, "size": [hw[1], hw[0]] });
+    if std::fs::read_to_string(&stamp).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        == Some(want.clone())
+    {
+        eprintln!("reusing {split} data in {}", dir.display());
+        return Ok(());
+    }
+    let mut argv = vec![
+        "dataset".to_string(),
+        "--out".into(),
+        dir.display().to_string(),
+        "--count".into(),
+        count.to_string(),
+        "--seed".into(),
+        seed.to_string(),
+        "--split".into(),
+        split.into(),
+        "--size".into(),
+        format!("{}x{}", hw[1], hw[0]),
+    ];
+    if !worlds.is_empty() {
+        argv.push("--worlds".into());
+        argv.push(worlds.join(","));
+    }
+    let m = crate::dataset::DatasetArgs::augment_args(clap::Command::new("dataset"))
+        .try_get_matches_from(argv)
+        .context("building the dataset arguments")?;
+    crate::dataset::dataset(crate::dataset::DatasetArgs::from_arg_matches(&m)?)?;
+    std::fs::write(&stamp, want.to_string()).with_context(|| format!("cannot write {}", stamp.display()))?;
+    Ok(())
+}
+
+fn describe(c: &TrainConfig) -> String {
+    format!(
+        "arch {}, {} epochs, batch {}, input {}x{}, loss {}, Adam lr {} cosine T_max {} (eta_min {}), seed {}, augment {}, \
+         normalise {} {}",
+        c.arch,
+        c.epochs,
+        c.batch,
+        c.hw[1],
+        c.hw[0],
+        c.loss,
+        c.schedule.base_lr,
+        c.schedule.t_max,
+        c.schedule.eta_min,
+        c.seed,
+        if c.augment.geometric || c.augment.photometric { "on" } else { "off" },
+        c.input.normalize.name(),
+        c.input.channel_order.name()
+    )
+}
+
+pub(crate) fn train(a: TrainArgs) -> Result<()> {
+    if a.data.is_empty() && a.synthetic.is_none() {
+        bail!("give training data: --data DIR[,DIR...] or --synthetic N");
+    }
+    if let Some(n) = a.synthetic {
+        if !(8..=1_000_000).contains(&n) {
+            bail!("--synthetic {n}: expected 8 to 1000000 images");
+        }
+    }
+    let device = cavepi_train::Device::Cpu;
+    let mut trainer = match &a.resume {
+        Some(ck) => {
+            let mut t = Trainer::resume(ck, &device)?;
+            check_resume_flags(&t.config, &a)?;
+            if let Some(e) = a.epochs {
+                t.config.epochs = e;
+            }
+            t.config.validate()?;
+            eprintln!("resuming {} at epoch {} of {}", ck.display(), t.next_epoch, t.config.epochs);
+            t
+        }
+        None => Trainer::new(apply_flags(TrainConfig::paper(), &a)?, &device)?,
+    };
+    let cfg = trainer.config.clone();
+    let run_dir = a.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{}", cfg.seed)));
+    let t_data = std::time::Instant::now();
+    let (train_data, val_data, data_desc) = match a.synthetic {
+        Some(n) => {
+            let (td, vd) = (run_dir.join("data/train"), run_dir.join("data/val"));
+            let nv = (n / 10).max(8);
+            synthetic(&td, n, a.data_seed, "train", &a.worlds, cfg.hw)?;
+            synthetic(&vd, nv, a.data_seed, "val", &a.worlds, cfg.hw)?;
+            let val = if a.val.is_empty() { load_folders(&[vd], cfg.hw)? } else { load_folders(&a.val, cfg.hw)? };
+            let worlds = if a.worlds.is_empty() { "all built-in worlds".to_string() } else { a.worlds.join(",") };
+            (load_folders(&[td], cfg.hw)?, val, format!("synthetic {n} (data seed {}, {worlds})", a.data_seed))
+        }
+        None => {
+            let all = load_folders(&a.data, cfg.hw)?;
+            let desc = a.data.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(",");
+            if a.val.is_empty() {
+                if all.len() < 2 {
+                    bail!(
+                        "{desc}: {} sample(s); give at least 2 (every 10th is held out for validation) or --val",
+                        all.len()
+                    );
+                }
+                let k = if all.len() >= 20 { 10 } else { 2 };
+                let (t, v) = all.split_every(k);
+                (t, v, format!("{desc} (every 10th held out for validation)"))
+            } else {
+                (all, load_folders(&a.val, cfg.hw)?, desc)
+            }
+        }
+    };
+    if let LossKind::WeightedCe(w) = trainer.config.loss {
+        if a.resume.is_none() && w == [1.0, 1.0] {
+            trainer.config.loss = LossKind::WeightedCe(class_weights(train_data.line_fraction()));
+        }
+    }
+    let cfg = trainer.config.clone();
+    println!("train: {}", describe(&cfg));
+    println!(
+        "data: {data_desc}: {} training, {} validation samples ({:.2} % caveline pixels), loaded in {:.1} s",
+        train_data.len(),
+        val_data.len(),
+        100.0 * train_data.line_fraction(),
+        t_data.elapsed().as_secs_f64()
+    );
+    println!(
+        "run: {} (checkpoints, metrics.csv, metrics.json, curve.png); model -> {}",
+        run_dir.display(),
+        a.out.display()
+    );
+    let files = RunFiles { dir: run_dir.clone() };
+    let t0 = std::time::Instant::now();
+    run_with_progress(&mut trainer, &train_data, &val_data, &files, a.quiet)?;
+    let train_s = t0.elapsed().as_secs_f64();
+    export_best(&trainer, &files, &a.out, &data_desc)?;
+    let best = trainer.history.iter().max_by(|x, y| x.val_miou.total_cmp(&y.val_miou));
+    if let Some(b) = best {
+        println!(
+            "best epoch {}: val mIoU {:.4} (caveline IoU {:.4}, background {:.4}); trained in {:.1} s",
+            b.epoch, b.val_miou, b.val_iou_caveline, b.val_iou_background, train_s
+        );
+    }
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+fn run_with_progress(t: &mut Trainer, train: &SegData, val: &SegData, files: &RunFiles, quiet: bool) -> Result<()> {
+    let steps = train.len().div_ceil(t.config.batch) as u64;
+    let total = (t.config.epochs.saturating_sub(t.next_epoch)) as u64 * steps;
+    let pb = if quiet { ProgressBar::hidden() } else { ProgressBar::new(total) };
+    pb.set_style(
+        ProgressStyle::with_template("{spinner} train [{elapsed_precise}] {bar:30} {pos}/{len} {msg} (eta {eta})")
+            .expect("template")
+            .progress_chars("=> "),
+    );
+    let mut last_miou = f64::NAN;
+    let mut run_loss = f64::NAN;
+    fit(t, train, val, files, &mut |e| match e {
+        Event::Step { epoch, loss, .. } => {
+            run_loss = if run_loss.is_finite() { 0.9 * run_loss + 0.1 * loss } else { loss };
+            pb.set_message(format!("epoch {epoch} loss {run_loss:.4} val mIoU {last_miou:.4}"));
+            pb.inc(1);
+        }
+        Event::Epoch(r) => {
+            last_miou = r.val_miou;
+            let line = format!(
+                "epoch {:>3}  lr {:.2e}  train loss {:.4}  val loss {:.4}  IoU line {:.4}  mIoU {:.4}  ({:.1} s)",
+                r.epoch, r.lr, r.train_loss, r.val_loss, r.val_iou_caveline, r.val_miou, r.seconds
+            );
+            // a hidden bar prints nothing: the epoch lines still go out with --quiet
+            if quiet {
+                println!("{line}");
+            } else {
+                pb.println(line);
+            }
+        }
+    })?;
+    pb.finish_and_clear();
+    Ok(())
+}
+
+/// Export the best checkpoint (or the last one if none was better) to `out`.
+fn export_best(t: &Trainer, files: &RunFiles, out: &Path, data: &str) -> Result<()> {
+    let best_path = files.best();
+    let src = if best_path.is_file() { best_path } else { files.last() };
+    let ck = cavepi_train::checkpoint::load(&src, t.net.device())?;
+    let best = ck.history.last().copied();
+    let mut extra = vec![
+        ("cavepi.train.data".to_string(), data.to_string()),
+        ("cavepi.train.config".to_string(), serde_json::to_string(&ck.config)?),
+        ("cavepi.train.checkpoint".to_string(), src.display().to_string()),
+    ];
+    if let Some(b) = best {
+        extra.push(("cavepi.train.epoch".into(), b.epoch.to_string()));
+        extra.push(("cavepi.train.val_miou".into(), format!("{:.4}", b.val_miou)));
+        extra.push(("cavepi.train.val_iou_caveline".into(), format!("{:.4}", b.val_iou_caveline)));
+    }
+    let bytes = cavepi_train::export::export_onnx(&ck.net, ck.config.hw, &ck.config.input, &extra)?;
+    if let Some(d) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    std::fs::write(out, bytes).with_context(|| format!("cannot write {}", out.display()))?;
+    Ok(())
+}

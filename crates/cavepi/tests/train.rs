@@ -1,0 +1,80 @@
+//! `cavepi train` end to end: twin data at a tiny size, export, the runtime loads the model,
+//! resume extends the run, and bad input is a clear error.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn cavepi(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cavepi")).args(args).output().expect("run cavepi")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+fn csv_rows(dir: &Path) -> usize {
+    std::fs::read_to_string(dir.join("metrics.csv")).unwrap().lines().count() - 1
+}
+
+#[test]
+fn synthetic_training_exports_a_model_the_runtime_scores_and_resume_extends_it() {
+    let d = cavepi_testkit::temp_dir("cli-train");
+    let (run, model) = (d.join("run"), d.join("m.onnx"));
+    let (run_s, model_s) = (run.to_str().unwrap(), model.to_str().unwrap());
+    let base =
+        ["train", "--synthetic", "16", "--size", "32", "--batch", "8", "--run-dir", run_s, "--out", model_s, "-q"];
+    let o = cavepi(&[&base[..], &["--epochs", "2", "--loss", "wce"]].concat());
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("train: arch lite, 2 epochs, batch 8, input 32x32, loss wce (weights"), "{t}");
+    assert!(t.contains("16 training, 8 validation samples"), "{t}");
+    assert!(model.is_file() && run.join("best.safetensors").is_file() && run.join("curve.png").is_file());
+    assert_eq!(csv_rows(&run), 2);
+
+    // the runtime reads the model and its metadata
+    let val = run.join("data/val");
+    let o = cavepi(&[
+        "eval-seg",
+        "--model",
+        model_s,
+        "--data",
+        val.to_str().unwrap(),
+        "--out",
+        d.join("eval").to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("input 32x32 (model metadata)") && t.contains("paper (model metadata)"), "{t}");
+
+    // resume to 3 epochs: the data is reused, one more row
+    let last = run.join("last.safetensors");
+    let o = cavepi(&[&base[..], &["--resume", last.to_str().unwrap(), "--epochs", "3"]].concat());
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("resuming") && t.contains("at epoch 2 of 3") && t.contains("reusing train data"), "{t}");
+    assert_eq!(csv_rows(&run), 3);
+    // a flag that would change the resumed run is refused
+    let o = cavepi(&[&base[..], &["--resume", last.to_str().unwrap(), "--loss", "dice"]].concat());
+    assert!(!o.status.success() && text(&o).contains("drop --loss"), "{}", text(&o));
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn bad_input_is_a_clear_error() {
+    let d = cavepi_testkit::temp_dir("cli-train-bad");
+    let cases: [(&[&str], &str); 5] = [
+        (&["train"], "give training data"),
+        (&["train", "--synthetic", "16", "--size", "30"], "multiple of 8"),
+        (&["train", "--synthetic", "16", "--arch", "resnet"], "--arch resnet"),
+        (&["train", "--data", "/nonexistent/cavepi-data"], "/nonexistent/cavepi-data"),
+        (&["train", "--synthetic", "16", "--loss", "focal"], "expected ce, wce, dice or ce+dice"),
+    ];
+    for (args, want) in cases {
+        let run = d.join("run");
+        let o = cavepi(&[args, &["--run-dir", run.to_str().unwrap(), "-q"]].concat());
+        let t = text(&o);
+        assert!(!o.status.success(), "{args:?} succeeded: {t}");
+        assert!(t.contains(want), "{args:?}: {t}");
+    }
+    std::fs::remove_dir_all(&d).ok();
+}
