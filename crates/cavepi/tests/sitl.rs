@@ -2,48 +2,17 @@
 //! the wire and the autonomy against it (docs/sitl.md). Real time, about 45 s of wall time for
 //! the mission test and 20 s for the fault test (they run in parallel).
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_cavepi");
+mod common;
 
-/// The endpoints `cavepi sitl` printed.
-struct Sitl {
-    child: Child,
-    mavlink: String,
-    sonar: String,
-    camera: String,
-}
+use common::{Sitl, BIN};
 
 fn start_sitl(out: &Path, extra: &[&str]) -> Sitl {
-    let mut child = Command::new(BIN)
-        .args(["sitl", "--quiet", "--mavlink-bind", "127.0.0.1:0", "--sonar-bind", "127.0.0.1:0"])
-        .args(["--camera-bind", "127.0.0.1:0", "--out"])
-        .arg(out)
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start cavepi sitl");
-    let mut stdout = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    stdout.read_line(&mut line).unwrap();
-    assert!(line.starts_with("SITL READY"), "sitl said: {line:?}");
-    let field = |k: &str| {
-        line.split_whitespace()
-            .find_map(|w| w.strip_prefix(k))
-            .unwrap_or_else(|| panic!("no {k} in {line:?}"))
-            .to_string()
-    };
-    let (mavlink, sonar, camera) = (field("mavlink="), field("sonar="), field("camera="));
-    // keep draining stdout so the child never blocks on a full pipe
-    std::thread::spawn(move || {
-        let mut rest = String::new();
-        let _ = stdout.read_to_string(&mut rest);
-    });
-    Sitl { child, mavlink, sonar, camera }
+    common::start_sitl(out, extra, Stdio::piped())
 }
 
 fn start_run(s: &Sitl, out: &Path, extra: &[&str]) -> Child {

@@ -4,46 +4,17 @@
 //! sitl` in another process) is shut down and `run` exits 4 with a clear message, no panic.
 //! About 12 s of wall time each.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const BIN: &str = env!("CARGO_BIN_EXE_cavepi");
+mod common;
 
-struct Sitl {
-    child: Child,
-    mavlink: String,
-    sonar: String,
-}
+use common::{Sitl, BIN};
 
 fn start_sitl(out: &Path) -> Sitl {
-    let mut child = Command::new(BIN)
-        .args(["sitl", "--quiet", "--mavlink-bind", "127.0.0.1:0", "--sonar-bind", "127.0.0.1:0"])
-        .args(["--camera-bind", "127.0.0.1:0", "--out"])
-        .arg(out)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("start cavepi sitl");
-    let mut stdout = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    stdout.read_line(&mut line).unwrap();
-    assert!(line.starts_with("SITL READY"), "sitl said: {line:?}");
-    let field = |k: &str| line.split_whitespace().find_map(|w| w.strip_prefix(k)).unwrap().to_string();
-    let (mavlink, sonar) = (field("mavlink="), field("sonar="));
-    std::thread::spawn(move || {
-        let mut rest = String::new();
-        let _ = stdout.read_to_string(&mut rest);
-    });
-    Sitl { child, mavlink, sonar }
-}
-
-impl Drop for Sitl {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+    common::start_sitl(out, &[], Stdio::null())
 }
 
 /// Runs `cavepi run` against a fresh twin with `camera` as the down camera; returns the exit

@@ -1,0 +1,56 @@
+//! What the tests that drive `cavepi run` against `cavepi sitl` share: starting the twin as a
+//! vehicle on ephemeral ports and reading the endpoints it printed.
+#![allow(dead_code)] // each test binary uses its own part
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+/// The `cavepi` binary under test.
+pub const BIN: &str = env!("CARGO_BIN_EXE_cavepi");
+
+/// A running `cavepi sitl` and the endpoints it printed; killed when dropped.
+pub struct Sitl {
+    pub child: Child,
+    pub mavlink: String,
+    pub sonar: String,
+    pub camera: String,
+}
+
+/// Starts `cavepi sitl --out out` plus `extra` on ephemeral ports and waits for its
+/// `SITL READY` line; its stderr goes to `stderr` (piped to read it, or null).
+pub fn start_sitl(out: &Path, extra: &[&str], stderr: Stdio) -> Sitl {
+    let mut child = Command::new(BIN)
+        .args(["sitl", "--quiet", "--mavlink-bind", "127.0.0.1:0", "--sonar-bind", "127.0.0.1:0"])
+        .args(["--camera-bind", "127.0.0.1:0", "--out"])
+        .arg(out)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(stderr)
+        .spawn()
+        .expect("start cavepi sitl");
+    let mut stdout = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    stdout.read_line(&mut line).unwrap();
+    assert!(line.starts_with("SITL READY"), "sitl said: {line:?}");
+    let field = |k: &str| {
+        line.split_whitespace()
+            .find_map(|w| w.strip_prefix(k))
+            .unwrap_or_else(|| panic!("no {k} in {line:?}"))
+            .to_string()
+    };
+    let (mavlink, sonar, camera) = (field("mavlink="), field("sonar="), field("camera="));
+    // keep draining stdout so the child never blocks on a full pipe
+    std::thread::spawn(move || {
+        let mut rest = String::new();
+        let _ = stdout.read_to_string(&mut rest);
+    });
+    Sitl { child, mavlink, sonar, camera }
+}
+
+impl Drop for Sitl {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
