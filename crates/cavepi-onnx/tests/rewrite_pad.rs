@@ -10,7 +10,6 @@ use std::path::Path;
 use cavepi_onnx::rewrite::read_model_proto;
 use cavepi_onnx::rewrite_pad::{pad_depthwise_borders, MAX_INTERIOR_FRACTION};
 use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
-use tract_onnx::pb::{self, attribute_proto::AttributeType};
 
 mod rewrite_common;
 use rewrite_common::*;
@@ -72,111 +71,6 @@ fn full_model_padding_is_exact() {
 
 // ---- synthetic models: input -> 1x1 conv (3 -> C) -> the convolution under test ----
 
-#[derive(Clone)]
-struct ConvSpec {
-    hw: [usize; 2],
-    channels: usize,
-    kernel: [usize; 2],
-    dilations: Vec<i64>,
-    pads: Vec<i64>,
-    strides: Vec<i64>,
-    group: i64,
-    auto_pad: Option<&'static str>,
-    bias: bool,
-    weight_is_graph_input: bool,
-    opset: i64,
-}
-
-impl ConvSpec {
-    /// A "same" depthwise convolution on 2 channels (the model's 2-class output).
-    fn same(hw: [usize; 2], kernel: [usize; 2], d: [i64; 2]) -> Self {
-        let p = [d[0] * (kernel[0] as i64 - 1) / 2, d[1] * (kernel[1] as i64 - 1) / 2];
-        ConvSpec {
-            hw,
-            channels: 2,
-            kernel,
-            dilations: d.to_vec(),
-            pads: vec![p[0], p[1], p[0], p[1]],
-            strides: vec![1, 1],
-            group: 2,
-            auto_pad: None,
-            bias: true,
-            weight_is_graph_input: false,
-            opset: 17,
-        }
-    }
-}
-
-/// `input 1x3xHxW -> Conv 1x1 (3 -> C) -> Conv under test (C -> 2) -> output`.
-fn model(spec: &ConvSpec) -> pb::ModelProto {
-    let [h, w] = spec.hw;
-    let c = spec.channels;
-    let cin = c / spec.group as usize;
-    let mut init = vec![f32_tensor("w0", &[c, 3, 1, 1], 1), f32_tensor("b0", &[c], 2)];
-    let wt = f32_tensor("w1", &[2, cin, spec.kernel[0], spec.kernel[1]], 3);
-    let mut inputs = vec![value_info("input", &[1, 3, h, w])];
-    if spec.weight_is_graph_input {
-        inputs.push(value_info("w1", &[2, cin, spec.kernel[0], spec.kernel[1]]));
-    }
-    init.push(wt);
-    let mut conv_inputs = vec!["x0".to_string(), "w1".to_string()];
-    if spec.bias {
-        init.push(f32_tensor("b1", &[2], 4));
-        conv_inputs.push("b1".into());
-    }
-    let mut attribute = vec![
-        attr_ints("kernel_shape", &[spec.kernel[0] as i64, spec.kernel[1] as i64]),
-        attr_ints("dilations", &spec.dilations),
-        attr_ints("pads", &spec.pads),
-        attr_ints("strides", &spec.strides),
-        pb::AttributeProto {
-            name: "group".into(),
-            r#type: AttributeType::Int as i32,
-            i: spec.group,
-            ..Default::default()
-        },
-    ];
-    if let Some(p) = spec.auto_pad {
-        attribute.push(pb::AttributeProto {
-            name: "auto_pad".into(),
-            r#type: AttributeType::String as i32,
-            s: p.as_bytes().to_vec(),
-            ..Default::default()
-        });
-    }
-    let nodes = vec![
-        pb::NodeProto {
-            name: "pre".into(),
-            op_type: "Conv".into(),
-            input: vec!["input".into(), "w0".into(), "b0".into()],
-            output: vec!["x0".into()],
-            attribute: vec![attr_ints("kernel_shape", &[1, 1])],
-            ..Default::default()
-        },
-        pb::NodeProto {
-            name: "dilated".into(),
-            op_type: "Conv".into(),
-            input: conv_inputs,
-            output: vec!["output".into()],
-            attribute,
-            ..Default::default()
-        },
-    ];
-    pb::ModelProto {
-        ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
-        graph: Some(pb::GraphProto {
-            name: "g".into(),
-            node: nodes,
-            initializer: init,
-            input: inputs,
-            output: vec![value_info("output", &[1, 2, h, w])],
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
-
 /// The padding fires on `spec` and gives the unpadded logits, on 1 and 2 threads.
 fn assert_padded_exact(spec: &ConvSpec) {
     let proto = model(spec);
@@ -220,30 +114,30 @@ fn assert_not_padded(spec: &ConvSpec) {
 #[test]
 fn fires_and_is_exact_on_mostly_border_depthwise_convs() {
     // The backbone's case: 5x5, dilation 2, on 16x16 (interior 1/4).
-    assert_padded_exact(&ConvSpec::same([16, 16], [5, 5], [2, 2]));
+    assert_padded_exact(&ConvSpec::same_depthwise([16, 16], [5, 5], [2, 2]));
     // No bias; a rectangular map; different dilations per axis.
-    let mut s = ConvSpec::same([16, 12], [3, 5], [4, 2]);
+    let mut s = ConvSpec::same_depthwise([16, 12], [3, 5], [4, 2]);
     s.bias = false;
     assert_padded_exact(&s);
     // Asymmetric pads that still keep the size (3 + 5 = 2 * 4).
-    let mut s = ConvSpec::same([16, 16], [5, 5], [2, 2]);
+    let mut s = ConvSpec::same_depthwise([16, 16], [5, 5], [2, 2]);
     s.pads = vec![3, 4, 5, 4];
     assert_padded_exact(&s);
     // 3x3, dilation 2, on 8x8 (interior (4/8)^2).
-    assert_padded_exact(&ConvSpec::same([8, 8], [3, 3], [2, 2]));
+    assert_padded_exact(&ConvSpec::same_depthwise([8, 8], [3, 3], [2, 2]));
 }
 
 #[test]
 fn does_not_fire_outside_its_preconditions() {
-    let base = ConvSpec::same([16, 16], [5, 5], [2, 2]);
+    let base = ConvSpec::same_depthwise([16, 16], [5, 5], [2, 2]);
     // Mostly interior: 3x3 "same" on 16x16 (interior (14/16)^2 = 0.77).
-    assert_not_padded(&ConvSpec::same([16, 16], [3, 3], [1, 1]));
+    assert_not_padded(&ConvSpec::same_depthwise([16, 16], [3, 3], [1, 1]));
     // Not depthwise: group 1.
     let mut s = base.clone();
     s.group = 1;
     assert_not_padded(&s);
     // No padding at all (a 1x1 output-size-keeping depthwise).
-    assert_not_padded(&ConvSpec::same([16, 16], [1, 1], [1, 1]));
+    assert_not_padded(&ConvSpec::same_depthwise([16, 16], [1, 1], [1, 1]));
     // auto_pad set.
     let mut s = base.clone();
     s.auto_pad = Some("SAME_UPPER");

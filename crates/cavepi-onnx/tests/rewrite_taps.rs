@@ -11,7 +11,6 @@ use cavepi_onnx::rewrite::read_model_proto;
 
 use cavepi_onnx::rewrite_taps::{split_dilated_taps, MAX_PIXELS};
 use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
-use tract_onnx::pb::{self, attribute_proto::AttributeType};
 
 mod rewrite_common;
 use rewrite_common::*;
@@ -88,111 +87,6 @@ fn full_model_tap_split_is_exact() {
 }
 
 // ---- synthetic one-convolution models ----
-
-/// The test convolution's parameters.
-#[derive(Clone)]
-struct ConvSpec {
-    hw: [usize; 2],
-    channels: usize,
-    kernel: [usize; 2],
-    dilations: Vec<i64>,
-    pads: Vec<i64>,
-    strides: Vec<i64>,
-    group: i64,
-    auto_pad: Option<&'static str>,
-    bias: bool,
-    weight_is_graph_input: bool,
-    opset: i64,
-}
-
-impl ConvSpec {
-    fn same(hw: [usize; 2], kernel: [usize; 2], d: [i64; 2]) -> Self {
-        let p = [d[0] * (kernel[0] as i64 - 1) / 2, d[1] * (kernel[1] as i64 - 1) / 2];
-        ConvSpec {
-            hw,
-            channels: 4,
-            kernel,
-            dilations: d.to_vec(),
-            pads: vec![p[0], p[1], p[0], p[1]],
-            strides: vec![1, 1],
-            group: 1,
-            auto_pad: None,
-            bias: true,
-            weight_is_graph_input: false,
-            opset: 17,
-        }
-    }
-}
-
-/// `input 1x3xHxW -> Conv 1x1 (3 -> C) -> Conv under test (C -> 2) -> output`.
-fn model(spec: &ConvSpec) -> pb::ModelProto {
-    let [h, w] = spec.hw;
-    let c = spec.channels;
-    let cin = c / spec.group as usize;
-    let mut init = vec![f32_tensor("w0", &[c, 3, 1, 1], 1), f32_tensor("b0", &[c], 2)];
-    let wt = f32_tensor("w1", &[2, cin, spec.kernel[0], spec.kernel[1]], 3);
-    let mut inputs = vec![value_info("input", &[1, 3, h, w])];
-    if spec.weight_is_graph_input {
-        inputs.push(value_info("w1", &[2, cin, spec.kernel[0], spec.kernel[1]]));
-    }
-    init.push(wt);
-    let mut conv_inputs = vec!["x0".to_string(), "w1".to_string()];
-    if spec.bias {
-        init.push(f32_tensor("b1", &[2], 4));
-        conv_inputs.push("b1".into());
-    }
-    let mut attribute = vec![
-        attr_ints("kernel_shape", &[spec.kernel[0] as i64, spec.kernel[1] as i64]),
-        attr_ints("dilations", &spec.dilations),
-        attr_ints("pads", &spec.pads),
-        attr_ints("strides", &spec.strides),
-        pb::AttributeProto {
-            name: "group".into(),
-            r#type: AttributeType::Int as i32,
-            i: spec.group,
-            ..Default::default()
-        },
-    ];
-    if let Some(p) = spec.auto_pad {
-        attribute.push(pb::AttributeProto {
-            name: "auto_pad".into(),
-            r#type: AttributeType::String as i32,
-            s: p.as_bytes().to_vec(),
-            ..Default::default()
-        });
-    }
-    let nodes = vec![
-        pb::NodeProto {
-            name: "pre".into(),
-            op_type: "Conv".into(),
-            input: vec!["input".into(), "w0".into(), "b0".into()],
-            output: vec!["x0".into()],
-            attribute: vec![attr_ints("kernel_shape", &[1, 1])],
-            ..Default::default()
-        },
-        pb::NodeProto {
-            name: "dilated".into(),
-            op_type: "Conv".into(),
-            input: conv_inputs,
-            output: vec!["output".into()],
-            attribute,
-            ..Default::default()
-        },
-    ];
-    pb::ModelProto {
-        ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
-        graph: Some(pb::GraphProto {
-            name: "g".into(),
-            node: nodes,
-            initializer: init,
-            input: inputs,
-            output: vec![value_info("output", &[1, 2, h, w])],
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
-}
 
 /// The per-tap split fires on `spec` in `taps` taps and gives the unsplit logits (to
 /// rounding), on 1 and 2 threads.
