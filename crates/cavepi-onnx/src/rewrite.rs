@@ -194,15 +194,24 @@ pub fn rewrite_saturated_dilations(
             dilations: [dil[0] as usize, dil[1] as usize],
         });
     }
-    // Drop the replaced full kernels nobody reads any more (not if a subgraph could).
+    swap_initializers(graph, &replaced_weights, new_inits);
+    Ok(done)
+}
+
+/// After a rewrite: drops the `replaced` initializers that no node reads any more (not when a
+/// subgraph could read them), then adds the rewrite's `new_inits`.
+pub(crate) fn swap_initializers(
+    graph: &mut pb::GraphProto,
+    replaced: &HashSet<String>,
+    new_inits: Vec<pb::TensorProto>,
+) {
     let has_subgraphs = graph.node.iter().any(|n| n.attribute.iter().any(|a| a.g.is_some() || !a.graphs.is_empty()));
     if !has_subgraphs {
         let used: HashSet<&str> = graph.node.iter().flat_map(|n| n.input.iter().map(|s| s.as_str())).collect();
-        let unused: HashSet<String> = replaced_weights.iter().filter(|w| !used.contains(w.as_str())).cloned().collect();
+        let unused: HashSet<String> = replaced.iter().filter(|w| !used.contains(w.as_str())).cloned().collect();
         graph.initializer.retain(|t| !unused.contains(&t.name));
     }
     graph.initializer.extend(new_inits);
-    Ok(done)
 }
 
 /// Decode an ONNX file into its protobuf.

@@ -226,13 +226,7 @@ pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], pat
         });
     }
     graph.node = new_nodes;
-    let has_subgraphs = graph.node.iter().any(|n| n.attribute.iter().any(|a| a.g.is_some() || !a.graphs.is_empty()));
-    if !has_subgraphs {
-        let used: HashSet<&str> = graph.node.iter().flat_map(|n| n.input.iter().map(|s| s.as_str())).collect();
-        let unused: HashSet<String> = replaced_weights.iter().filter(|w| !used.contains(w.as_str())).cloned().collect();
-        graph.initializer.retain(|t| !unused.contains(&t.name));
-    }
-    graph.initializer.extend(new_inits);
+    crate::rewrite::swap_initializers(graph, &replaced_weights, new_inits);
     Ok(done)
 }
 
