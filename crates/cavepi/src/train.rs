@@ -6,7 +6,6 @@
 use anyhow::{bail, Context, Result};
 use cavepi_train::data::{load_folders, ChannelOrder, Normalize};
 use cavepi_train::loss::{class_weights, LossKind};
-use cavepi_train::schedule::CosineAnnealing;
 use cavepi_train::{fit, Event, RunFiles, SegData, TrainConfig, Trainer};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -21,6 +20,10 @@ pub(crate) struct TrainArgs {
     /// validate on N/10 (at least 8) of its val split. Written to RUN_DIR/data and reused.
     #[arg(long, value_name = "N")]
     synthetic: Option<usize>,
+    /// With --synthetic, also train on M images of the twin's `challenge` split (dark, turbid,
+    /// distractors) rendered with the same data seed; score on a challenge split of another seed.
+    #[arg(long, value_name = "M", requires = "synthetic")]
+    synthetic_challenge: Option<usize>,
     /// Worlds for --synthetic, comma-separated (default: every built-in world).
     #[arg(long, value_delimiter = ',', requires = "synthetic")]
     worlds: Vec<String>,
@@ -48,6 +51,10 @@ pub(crate) struct TrainArgs {
     /// Adam's initial learning rate (cosine schedule, T_max 20 epochs) [default: 0.001].
     #[arg(long)]
     lr: Option<f64>,
+    /// Half period of the cosine schedule in epochs (the paper: 20; a run shorter than 20 epochs
+    /// that should end annealed sets it to --epochs) [default: 20].
+    #[arg(long)]
+    t_max: Option<usize>,
     /// Seed of the weights, shuffles and augmentation [default: 1].
     #[arg(long)]
     seed: Option<u64>,
@@ -104,7 +111,13 @@ fn apply_flags(base: TrainConfig, a: &TrainArgs) -> Result<TrainConfig> {
         c.loss = l.parse().map_err(|e| anyhow::anyhow!("--loss: {e}"))?;
     }
     if let Some(lr) = a.lr {
-        c.schedule = CosineAnnealing { base_lr: lr, ..CosineAnnealing::paper() };
+        c.schedule.base_lr = lr;
+    }
+    if let Some(t) = a.t_max {
+        if t == 0 {
+            bail!("--t-max 0: expected a half period of at least 1 epoch");
+        }
+        c.schedule.t_max = t;
     }
     if let Some(s) = a.seed {
         c.seed = s;
@@ -146,7 +159,7 @@ fn check_resume_flags(ck: &TrainConfig, a: &TrainArgs) -> Result<()> {
         (want.batch != ck.batch, "--batch"),
         (want.hw != ck.hw, "--size"),
         (!same_loss, "--loss"),
-        (want.schedule != ck.schedule, "--lr"),
+        (want.schedule != ck.schedule, "--lr/--t-max"),
         (want.seed != ck.seed, "--seed"),
         (want.input != ck.input, "--normalize/--channel-order"),
         (want.augment != ck.augment, "--no-augment"),
@@ -253,9 +266,17 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
             let nv = (n / 10).max(8);
             synthetic(&td, n, a.data_seed, "train", &a.worlds, cfg.hw)?;
             synthetic(&vd, nv, a.data_seed, "val", &a.worlds, cfg.hw)?;
+            let mut train_dirs = vec![td];
+            let mut desc = format!("synthetic {n}");
+            if let Some(m) = a.synthetic_challenge.filter(|&m| m > 0) {
+                let cd = run_dir.join("data/challenge");
+                synthetic(&cd, m, a.data_seed, "challenge", &a.worlds, cfg.hw)?;
+                train_dirs.push(cd);
+                desc = format!("{desc} + challenge {m}");
+            }
             let val = if a.val.is_empty() { load_folders(&[vd], cfg.hw)? } else { load_folders(&a.val, cfg.hw)? };
             let worlds = if a.worlds.is_empty() { "all built-in worlds".to_string() } else { a.worlds.join(",") };
-            (load_folders(&[td], cfg.hw)?, val, format!("synthetic {n} (data seed {}, {worlds})", a.data_seed))
+            (load_folders(&train_dirs, cfg.hw)?, val, format!("{desc} (data seed {}, {worlds})", a.data_seed))
         }
         None => {
             let all = load_folders(&a.data, cfg.hw)?;
