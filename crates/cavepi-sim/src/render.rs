@@ -706,9 +706,23 @@ fn floor_base(p: &Vec3, floor_rgb: [u8; 3], tile_m: f64) -> [u8; 3] {
 /// [`render_physical`] instead (its lights placed as if `pose` were the down camera at its
 /// default mount, [`BodyView::from_down_camera`]; `sh` is then unused).
 pub fn render(world: &World, cam: &Pinhole, pose: &CameraPose, sh: &Shading, noise_seed: Option<u64>) -> Render {
+    render_moving(world, cam, pose, sh, None, noise_seed)
+}
+
+/// [`render`] of a camera that moves at `motion` during the exposure: with a world's
+/// `[optics]` and `blur_subframes` > 1 the frame is motion-blurred (the closed loop passes the
+/// vehicle's velocity and rates); the simple shading has no exposure and ignores `motion`.
+pub fn render_moving(
+    world: &World,
+    cam: &Pinhole,
+    pose: &CameraPose,
+    sh: &Shading,
+    motion: Option<&Motion>,
+    noise_seed: Option<u64>,
+) -> Render {
     use rayon::prelude::*;
     if let Some(optics) = &world.optics {
-        return render_physical(world, cam, &BodyView::from_down_camera(pose), optics, None, noise_seed);
+        return render_physical(world, cam, &BodyView::from_down_camera(pose), optics, motion, noise_seed);
     }
     let w = cam.width_px as usize;
     let o = pose.pos_ned_m;

@@ -18,7 +18,7 @@
 use crate::contact::ContactParams;
 use crate::dynamics::{RigidBodyState, Vehicle};
 use crate::flight_controller::{FcParams, FlightController};
-use crate::render::{render, CameraPose, Shading};
+use crate::render::{render_moving, CameraPose, Motion, Shading};
 use crate::sensors::{self, SensorParams};
 use crate::thruster::ThrusterBank;
 use crate::vehicle::VehicleParams;
@@ -510,7 +510,10 @@ pub fn run_with(
                 pos_ned_m: pos + r_nb * cam_pos_body,
                 rot_opt_to_ned: r_nb * cavepi_core::frames::rot_down_optical_to_body(),
             };
-            let frame = render(world, &cam, &pose, &shading, Some(rng_cam.next_u64()));
+            // the vehicle's motion during the exposure (blurs only with `[optics] blur_subframes` > 1)
+            let v_body = Vec3::new(st.nu[0], st.nu[1], st.nu[2]);
+            let motion = Motion { vel_ned_mps: (r_nb * v_body).into(), rates_body_rps: [st.nu[3], st.nu[4], st.nu[5]] };
+            let frame = render_moving(world, &cam, &pose, &shading, Some(&motion), Some(rng_cam.next_u64()));
             let mut mask = match segmentation.as_deref_mut() {
                 None => cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope),
                 Some(s) => {

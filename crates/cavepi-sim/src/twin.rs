@@ -23,7 +23,7 @@
 
 use crate::dynamics::{RigidBodyState, Vehicle};
 use crate::flight_controller::FlightController;
-use crate::render::{render, CameraPose, Render, Shading};
+use crate::render::{render_moving, CameraPose, Motion, Render, Shading};
 use crate::runner::{ConfigError, RunConfig};
 use crate::sensors;
 use crate::thruster::ThrusterBank;
@@ -60,6 +60,8 @@ pub struct CameraSnapshot {
     pub attitude: Euler,
     /// Seed of this frame's pixel noise.
     pub noise_seed: u64,
+    /// The vehicle's motion at capture (blurs the frame where the world's optics ask for it).
+    pub motion: Motion,
 }
 
 impl CameraSnapshot {
@@ -73,7 +75,7 @@ impl CameraSnapshot {
         let body = Vec3::from(self.body_ned_m);
         let pose = CameraPose { pos_ned_m: body + r_nb * Vec3::from(cam.pos_body_m), rot_opt_to_ned: r_nb * rot };
         let shading = Shading { noise_sd: cam.noise_sd, ..Shading::default() };
-        render(world, &cam.pinhole(), &pose, &shading, Some(self.noise_seed))
+        render_moving(world, &cam.pinhole(), &pose, &shading, Some(&self.motion), Some(self.noise_seed))
     }
 }
 
@@ -311,6 +313,12 @@ impl Twin {
             body_ned_m: [self.st.eta[0], self.st.eta[1], self.st.eta[2]],
             attitude: self.attitude(),
             noise_seed: self.rng_cam.next_u64(),
+            motion: Motion {
+                vel_ned_mps: (self.attitude().rot_body_to_ned()
+                    * Vec3::new(self.st.nu[0], self.st.nu[1], self.st.nu[2]))
+                .into(),
+                rates_body_rps: [self.st.nu[3], self.st.nu[4], self.st.nu[5]],
+            },
         }
     }
 
