@@ -8,7 +8,9 @@ use cavepi_sim::sensors::CameraParams;
 use cavepi_sim::world::World;
 
 fn main() {
-    frames_per_second();
+    if std::env::args().nth(1).as_deref() != Some("--scene-only") {
+        frames_per_second();
+    }
     scene_worlds();
 }
 
@@ -17,14 +19,23 @@ fn main() {
 fn scene_worlds() {
     for name in ["tank-rectangle", "spring-current", "cave-grotto"] {
         let world = World::load(name).unwrap();
+        // the physical worlds also without shadows, to show what the shadow maps cost
+        let mut variants = vec![("its own renderer", world.clone())];
+        if let Some(o) = &world.optics {
+            let mut flat = world.clone();
+            flat.optics = Some(cavepi_sim::optics::Optics { shadows: false, ..o.clone() });
+            variants.push(("no shadows", flat));
+        }
         for (w, h) in [(640, 480), (256, 256)] {
             let cam = CameraParams { width_px: w, height_px: h, ..CameraParams::default() };
             let n = if w > 300 { 20 } else { 80 };
-            let t0 = std::time::Instant::now();
-            for k in 0..n {
-                cavepi_sim::render::render_on_line(&world, &cam, k as f64 / n as f64, 0.05, 0.1, Some(k));
+            for (what, world) in &variants {
+                let t0 = std::time::Instant::now();
+                for k in 0..n {
+                    cavepi_sim::render::render_on_line(world, &cam, k as f64 / n as f64, 0.05, 0.1, Some(k));
+                }
+                println!("{name} {w}x{h}: {:.1} fps ({what})", n as f64 / t0.elapsed().as_secs_f64());
             }
-            println!("{name} {w}x{h}: {:.1} fps (its own renderer)", n as f64 / t0.elapsed().as_secs_f64());
         }
     }
 }

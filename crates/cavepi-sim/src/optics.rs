@@ -123,6 +123,9 @@ pub struct OpticsSpec {
     /// Marine snow particle radius, m.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub snow_radius_m: Option<f64>,
+    /// Whether the rope, strands and markers cast the lights' shadows (default true).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shadows: Option<bool>,
 }
 
 /// The resolved model: every parameter set.
@@ -162,6 +165,13 @@ pub struct Optics {
     pub snow_per_m3: f64,
     /// Marine snow radius, m.
     pub snow_radius_m: f64,
+    /// Shadows of the rope, strands and markers in the lights (shadow maps, docs/rendering.md).
+    #[serde(default = "default_shadows")]
+    pub shadows: bool,
+}
+
+fn default_shadows() -> bool {
+    true
 }
 
 /// A water preset: name, one line, and its model.
@@ -193,6 +203,7 @@ fn base(water: &str, beta_d: [f64; 3], beta_b: [f64; 3], b_inf: [f64; 3], kd: [f
         blur_subframes: 1,
         snow_per_m3: 0.0,
         snow_radius_m: 0.002,
+        shadows: true,
     }
 }
 
@@ -279,6 +290,7 @@ impl OpticsSpec {
         set!(blur_subframes);
         set!(snow_per_m3);
         set!(snow_radius_m);
+        set!(shadows);
         o.validate()?;
         Ok(o)
     }
@@ -426,6 +438,12 @@ pub struct Lit {
 const MIN_LIGHT_DIST_M: f64 = 0.05;
 
 impl Lit {
+    /// The lights that are on, in NED: (position, unit axis, cone half-angle in rad), in the
+    /// order [`Lit::surface_shadowed`] numbers them.
+    pub fn lamps(&self) -> Vec<(Vec3, Vec3, f64)> {
+        self.lights.iter().map(|l| (l.pos, l.dir, l.cos_half.clamp(-1.0, 1.0).acos())).collect()
+    }
+
     /// Irradiance per channel at `p` on a surface with unit normal `n` (NED); `n = None`
     /// for a particle (no cosine term).
     pub fn irradiance(&self, p: &Vec3, n: Option<&Vec3>) -> [f64; 3] {
@@ -462,6 +480,18 @@ impl Lit {
     /// Radiance at the camera from a surface of albedo `rho` (0..1) at `p` (normal `n`) seen
     /// at range `r_m`, without the spotlight backscatter (added per pixel from [`ScatterTable`]).
     pub fn surface(&self, rho: [f64; 3], p: &Vec3, n: &Vec3, r_m: f64) -> [f64; 3] {
+        self.surface_shadowed(rho, p, n, r_m, &|_, _| 1.0)
+    }
+
+    /// [`Lit::surface`] where the fraction `lit_by(j, p)` (0 to 1) of light `j` reaches `p` (shadows).
+    pub fn surface_shadowed(
+        &self,
+        rho: [f64; 3],
+        p: &Vec3,
+        n: &Vec3,
+        r_m: f64,
+        lit_by: &dyn Fn(usize, &Vec3) -> f64,
+    ) -> [f64; 3] {
         // the irradiance of [`Lit::irradiance`] with each path's attenuation folded into one
         // exponential with the way back to the camera: exp(-(K_d z + beta_D r)) for daylight,
         // exp(-beta_D (d + r)) for a lamp at distance d
@@ -474,7 +504,7 @@ impl Lit {
                 *lc += o.daylight * f * (-(o.kd_per_m[c] * z + o.beta_d_per_m[c] * r_m)).exp();
             }
         }
-        for lamp in &self.lights {
+        for (j, lamp) in self.lights.iter().enumerate() {
             let v = p - lamp.pos;
             let d = v.norm().max(MIN_LIGHT_DIST_M);
             let u = v / d;
@@ -486,7 +516,11 @@ impl Lit {
             if i <= 0.0 {
                 continue;
             }
-            let k = i * cos_in / (d * d);
+            let vis = lit_by(j, p);
+            if vis <= 0.0 {
+                continue;
+            }
+            let k = vis * i * cos_in / (d * d);
             for (c, lc) in l.iter_mut().enumerate() {
                 *lc += k * (-(o.beta_d_per_m[c] * (d + r_m))).exp();
             }

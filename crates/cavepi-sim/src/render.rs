@@ -861,6 +861,76 @@ const SNOW_MAX: usize = 20_000;
 /// Seed stream of the particles (rows use streams 0 .. height).
 const SNOW_STREAM: u64 = 0x736e_6f77_0000_0000;
 
+/// Largest side of a light's shadow map, px.
+const SHADOW_MAP_MAX_PX: u32 = 1024;
+/// Shadow-map texels per camera pixel, in angle (1.5: a shadow edge is finer than a pixel).
+const SHADOW_TEXELS_PER_PX: f64 = 1.5;
+/// The widest cone a shadow map covers (half-angle); a wider light is lit beyond it unshadowed.
+const SHADOW_MAX_HALF_DEG: f64 = 75.0;
+
+/// What one light sees of the rope, the strands and the markers: the range to the nearest of
+/// them along each ray of a pinhole on the light's axis that covers its cone. A point is in
+/// that light's shadow when something is nearer the light along its ray (Williams' shadow map;
+/// the floor, walls and ceiling cast none, so the rope's shadow is on the bed as a second,
+/// dark line beside it). Only the terrain receives them.
+struct ShadowMap {
+    cam: Pinhole,
+    pose: CameraPose,
+    side: usize,
+    range_m: Vec<f32>,
+}
+
+impl ShadowMap {
+    /// The map of a light at `pos` (NED) along `axis` with cone half-angle `half_rad`, at a
+    /// resolution matched to the viewing camera `view_cam`'s.
+    fn new(world: &World, view_cam: &Pinhole, pos: Vec3, axis: Vec3, half_rad: f64) -> Self {
+        use rayon::prelude::*;
+        let half = half_rad.min(SHADOW_MAX_HALF_DEG.to_radians());
+        let px_rad = 2.0 * (0.5 * view_cam.width_px as f64 / view_cam.fx_px).atan() / view_cam.width_px as f64;
+        let side = ((SHADOW_TEXELS_PER_PX * 2.0 * half / px_rad).ceil() as u32).clamp(64, SHADOW_MAP_MAX_PX);
+        let cam = Pinhole::from_hfov(side, side, 2.0 * half);
+        // optical z on the axis; x and y complete a right-handed frame
+        let z = axis.normalize();
+        let helper = if z.x.abs() < 0.9 { Vec3::x() } else { Vec3::y() };
+        let x = helper.cross(&z).normalize();
+        let y = z.cross(&x);
+        let pose = CameraPose { pos_ned_m: pos, rot_opt_to_ned: Mat3::from_columns(&[x, y, z]) };
+        let (boxes, objs) = (rope_boxes(world, &cam, &pose), object_boxes(world, &cam, &pose));
+        let n = side as usize;
+        let mut range_m = vec![f32::INFINITY; n * n];
+        if !boxes.is_empty() || !objs.is_empty() {
+            range_m.par_chunks_mut(n).enumerate().for_each(|(v, row)| {
+                let rope = rope_row(world, &cam, &pose, &boxes, v);
+                let obj = object_row(world, &cam, &pose, &objs, v);
+                for (u, r) in row.iter_mut().enumerate() {
+                    *r = rope[u].min(obj[u].0) as f32;
+                }
+            });
+        }
+        ShadowMap { cam, pose, side: n, range_m }
+    }
+
+    /// How much of the light reaches `p` (NED), 0 to 1: the four nearest shadow-map texels'
+    /// tests, weighted bilinearly (percentage-closer filtering, so shadow edges are not
+    /// staircases). A test allows 1 cm plus one and a half texels of depth, so a surface does
+    /// not shadow itself.
+    fn lit(&self, p: &Vec3) -> f64 {
+        let q = self.pose.rot_opt_to_ned.transpose() * (p - self.pose.pos_ned_m);
+        let Some((u, v)) = self.cam.project(&q) else { return 1.0 };
+        let n = self.side;
+        let (x, y) = (u - 0.5, v - 0.5);
+        if !(0.0..(n - 1) as f64).contains(&x) || !(0.0..(n - 1) as f64).contains(&y) {
+            return 1.0;
+        }
+        let (i, j) = (x as usize, y as usize);
+        let (fx, fy) = (x - i as f64, y - j as f64);
+        let reach = q.norm() - (0.01 + 1.5 * q.z / self.cam.fx_px);
+        let test = |i: usize, j: usize| if (self.range_m[j * n + i] as f64) >= reach { 1.0 } else { 0.0 };
+        (1.0 - fy) * ((1.0 - fx) * test(i, j) + fx * test(i + 1, j))
+            + fy * ((1.0 - fx) * test(i, j + 1) + fx * test(i + 1, j + 1))
+    }
+}
+
 /// One exposure's radiance (scene units), range to the primary hit and the rope mask.
 struct Radiance {
     rgb: Vec<[f32; 3]>,
@@ -878,6 +948,12 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
     let pose = view.camera_pose();
     let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
     let lit = optics.lit(&view.body_pos_ned_m, &view.r_nb, &o);
+    let shadows: Vec<ShadowMap> = if optics.shadows {
+        lit.lamps().into_iter().map(|(p, axis, half)| ShadowMap::new(world, cam, p, axis, half)).collect()
+    } else {
+        Vec::new()
+    };
+    let lit_by = |j: usize, p: &Vec3| shadows.get(j).map_or(1.0, |m| m.lit(p));
     let step = w.max(h).div_ceil(SCATTER_CELLS).max(2);
     let scatter = crate::optics::ScatterTable::new(&lit, w, h, step, |u, v| (r * cam.ray(u, v)).normalize());
     let boxes = rope_boxes(world, cam, &pose);
@@ -916,7 +992,13 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
                             }
                             _ => facing(sf.normal),
                         };
-                        (lit.surface(albedo(sf.rgb), &p, &n, t), t)
+                        // the terrain receives shadows; the thin objects that cast them do not
+                        // (a shadow map cannot resolve a rope's own terminator)
+                        let l = match hit {
+                            Hit::Rope(_) | Hit::Object(_) => lit.surface(albedo(sf.rgb), &p, &n, t),
+                            _ => lit.surface_shadowed(albedo(sf.rgb), &p, &n, t, &lit_by),
+                        };
+                        (l, t)
                     }
                 };
                 let s = scatter.lookup(uc, vc, t_scatter);

@@ -271,3 +271,64 @@ fn world_optics_table_switches_the_model() {
     let via_render = render(&phys, &cam.pinhole(), &pose, &Shading::default(), Some(3));
     assert_eq!(via_render.image.data, b.image.data);
 }
+
+/// A rope 0.7 m above the floor and one lamp 0.3 m east of the camera: the rope's shadow lies
+/// on the floor where the lamp-rope-floor line puts it, dark, and nothing else changes
+/// (`shadows = false` gives the same image outside that band, and the same mask).
+#[test]
+fn the_rope_shadows_the_floor_where_the_geometry_says() {
+    let text = "name = \"t\"\n[water]\ndepth_m = 1.5\n[floor]\nkind = \"flat\"\ncolor_rgb = [150, 140, 120]\n\
+        [caveline]\npoints_m = [[-30.0, 0.0, 0.8], [30.0, 0.0, 0.8]]\ndiameter_m = 0.04\n[vehicle]\n\
+        start_m = [0.0, 0.0, 0.2]\n[mission]\ntarget_depth_m = 0.2\nduration_s = 10.0\n";
+    let w = World::new(WorldSpec::from_toml(text, "test").unwrap());
+    let mount = CameraParams::default();
+    let lamp_body = [mount.pos_body_m[0], mount.pos_body_m[1] + 0.3, mount.pos_body_m[2]];
+    let on = Optics {
+        daylight: 0.0,
+        lights_on: true,
+        lights: vec![Spotlight {
+            pos_body_m: lamp_body,
+            dir_body: [0.0, 0.0, 1.0],
+            half_angle_deg: 70.0,
+            falloff_exp: 0.0,
+            intensity: 1.0,
+        }],
+        ..clear()
+    };
+    let off = Optics { shadows: false, ..on.clone() };
+    let cam = Pinhole::from_hfov(160, 120, 1.396);
+    let view = view_at(0.0, 0.0, 0.1);
+    let (a, b) =
+        (render_physical(&w, &cam, &view, &on, None, None), render_physical(&w, &cam, &view, &off, None, None));
+    assert_eq!(a.rope_mask.data, b.rope_mask.data);
+    let c = view.camera_pose().pos_ned_m;
+    let lamp = c + Vec3::new(0.0, 0.3, 0.0);
+    // where the lamp's ray past the rope's axis meets the floor: e = 0.3 - 0.3 (1.5 - z_l) / (0.8 - z_l)
+    let k = (1.5 - lamp.z) / (0.8 - lamp.z);
+    let shadow_e = 0.3 - 0.3 * k;
+    let half_width = 0.02 * k;
+    let (mut dark, mut same) = (0, 0);
+    for v in 0..120 {
+        for u in 0..160 {
+            if a.rope_mask.get(u, v) > 0 {
+                continue;
+            }
+            let d = view.camera_pose().rot_opt_to_ned * cam.ray(u as f64 + 0.5, v as f64 + 0.5);
+            let p = c + d * ((1.5 - c.z) / d.z);
+            let (pa, pb) = (px(&a.image, u as usize, v as usize), px(&b.image, u as usize, v as usize));
+            let off_axis = (p.y - shadow_e).abs();
+            if off_axis < 0.5 * half_width {
+                assert!(
+                    pa[0] as f64 <= 0.2 * pb[0] as f64 + 1.0,
+                    "pixel {u},{v} (e {:.3}) should be in shadow: {pa:?} vs {pb:?}",
+                    p.y
+                );
+                dark += 1;
+            } else if off_axis > 2.5 * half_width {
+                assert_eq!(pa, pb, "pixel {u},{v} (e {:.3}) is outside the shadow", p.y);
+                same += 1;
+            }
+        }
+    }
+    assert!(dark > 100 && same > 10_000, "dark {dark}, same {same}");
+}

@@ -38,10 +38,11 @@ points_m = [[0.2, 0.2], [1.0, 1.0, 2.0], [1.8, 1.9]]\ndiameter_m = 0.01\n[vehicl
 [mission]\ntarget_depth_m = 1.0\nduration_s = 10.0\n";
 
 /// Worlds written before `[scene]` existed render bit for bit as they did (hashes taken
-/// from the renderer before scene content was added).
+/// from the renderer before scene content was added; the physical ones with the shadows that
+/// came later switched off).
 #[test]
 fn worlds_without_scene_render_as_before() {
-    let phys = |t: &str| format!("{t}\n[optics]\nwater = \"silty-cave\"\nsnow_per_m3 = 300.0\n");
+    let phys = |t: &str| format!("{t}\n[optics]\nwater = \"silty-cave\"\nsnow_per_m3 = 300.0\nshadows = false\n");
     let got = [
         frames_hash(&load(TANK_V1)),
         frames_hash(&load(SLOPES_V1)),
