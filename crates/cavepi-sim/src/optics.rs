@@ -126,6 +126,9 @@ pub struct OpticsSpec {
     /// Whether the rope, strands and markers cast the lights' shadows (default true).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shadows: Option<bool>,
+    /// Radial lens distortion `[k1, k2]` (Brown), on normalised image coordinates (default none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distortion_k: Option<[f64; 2]>,
 }
 
 /// The resolved model: every parameter set.
@@ -168,6 +171,10 @@ pub struct Optics {
     /// Shadows of the rope, strands and markers in the lights (shadow maps, docs/rendering.md).
     #[serde(default = "default_shadows")]
     pub shadows: bool,
+    /// Radial lens distortion `[k1, k2]`: a ray at normalised pinhole coordinates x_u lands
+    /// at x_d = x_u (1 + k1 r^2 + k2 r^4), r = |x_u| (k1 < 0: barrel). `[0, 0]`: a pinhole.
+    #[serde(default)]
+    pub distortion_k: [f64; 2],
 }
 
 fn default_shadows() -> bool {
@@ -204,6 +211,7 @@ fn base(water: &str, beta_d: [f64; 3], beta_b: [f64; 3], b_inf: [f64; 3], kd: [f
         snow_per_m3: 0.0,
         snow_radius_m: 0.002,
         shadows: true,
+        distortion_k: [0.0; 2],
     }
 }
 
@@ -291,6 +299,7 @@ impl OpticsSpec {
         set!(snow_per_m3);
         set!(snow_radius_m);
         set!(shadows);
+        set!(distortion_k);
         o.validate()?;
         Ok(o)
     }
@@ -333,6 +342,9 @@ impl Optics {
         }
         if !(1..=32).contains(&self.blur_subframes) {
             return bad("blur_subframes", "must be in 1..=32");
+        }
+        if !self.distortion_k.iter().all(|k| k.is_finite() && k.abs() <= 0.5) {
+            return bad("distortion_k", &format!("each of k1, k2 must be in [-0.5, 0.5], got {:?}", self.distortion_k));
         }
         if self.lights.len() > 8 {
             return bad("lights", "at most 8 lights");
@@ -661,6 +673,35 @@ pub fn sensor_dn(o: &Optics, radiance: f64, cos_axis: f64, z_shot: f64, z_read: 
     let e_noisy = e + e.sqrt() * z_shot + o.read_noise_e * z_read;
     let dn = 255.0 * o.gain * e_noisy / o.full_well_e;
     (dn.clamp(0.0, 255.0) + 0.5) as u8
+}
+
+/// Where a normalised pinhole coordinate lands under radial distortion `k` (Brown's model).
+pub fn distort(k: [f64; 2], x_u: [f64; 2]) -> [f64; 2] {
+    let r2 = x_u[0] * x_u[0] + x_u[1] * x_u[1];
+    let f = 1.0 + k[0] * r2 + k[1] * r2 * r2;
+    [x_u[0] * f, x_u[1] * f]
+}
+
+/// The pinhole coordinate that [`distort`] sends to `x_d` (fixed-point iteration; the
+/// distortions `validate` admits converge over a camera's field of view). `None` where the
+/// iteration does not settle (outside the lens's valid field).
+pub fn undistort(k: [f64; 2], x_d: [f64; 2]) -> Option<[f64; 2]> {
+    let mut x = x_d;
+    for _ in 0..50 {
+        let r2 = x[0] * x[0] + x[1] * x[1];
+        let f = 1.0 + k[0] * r2 + k[1] * r2 * r2;
+        if !(f > 0.05) {
+            return None;
+        }
+        let next = [x_d[0] / f, x_d[1] / f];
+        let step = (next[0] - x[0]).abs() + (next[1] - x[1]).abs();
+        x = next;
+        if step < 1e-12 {
+            return Some(x);
+        }
+    }
+    let back = distort(k, x);
+    ((back[0] - x_d[0]).abs() + (back[1] - x_d[1]).abs() < 1e-9).then_some(x)
 }
 
 #[cfg(test)]

@@ -1097,6 +1097,11 @@ pub fn render_physical(
 ) -> Render {
     use rayon::prelude::*;
     let w = cam.width_px as usize;
+    // with lens distortion the scene is rendered through a pinhole wide enough for the lens's
+    // field and resampled at the end; without, `pin` is `cam`
+    let lens = (optics.distortion_k != [0.0; 2]).then(|| Lens::new(cam, optics.distortion_k));
+    let pin = lens.as_ref().map_or(*cam, |l| l.pinhole);
+    let cam = &pin;
     let snow: Vec<(Vec3, [f64; 3])> = match noise_seed {
         Some(s) if optics.snow_per_m3 > 0.0 => {
             let pose = view.camera_pose();
@@ -1134,6 +1139,13 @@ pub fn render_physical(
         let inv = 1.0 / n_sub as f32;
         rgb.iter_mut().for_each(|p| p.iter_mut().for_each(|x| *x *= inv));
     }
+    let (rgb, mask, classes, cam) = match &lens {
+        Some(l) => {
+            let (rgb, mask, classes) = l.resample(&rgb, &mask, &classes);
+            (rgb, mask, classes, &l.camera)
+        }
+        None => (rgb, mask, classes, cam),
+    };
     // the sensor: vignetting, exposure, gain, shot and read noise, quantisation
     let mut image = RgbImage::new(cam.width_px, cam.height_px);
     let table = normal_table();
@@ -1159,6 +1171,80 @@ pub fn render_physical(
         }
     });
     Render { image, rope_mask: mask, class_mask: classes }
+}
+
+/// A distorting lens: the camera as asked for, the wider pinhole the scene is rendered
+/// through, and where each output pixel's ray falls in that pinhole image.
+struct Lens {
+    camera: Pinhole,
+    pinhole: Pinhole,
+    /// Per output pixel, its pinhole-image position (px), `None` outside the lens's field.
+    source_px: Vec<Option<(f64, f64)>>,
+}
+
+impl Lens {
+    fn new(camera: &Pinhole, k: [f64; 2]) -> Lens {
+        let (w, h) = (camera.width_px as usize, camera.height_px as usize);
+        let norm = |u: f64, v: f64| [(u - camera.cx_px) / camera.fx_px, (v - camera.cy_px) / camera.fy_px];
+        let undist: Vec<Option<[f64; 2]>> = (0..h)
+            .flat_map(|v| (0..w).map(move |u| (u, v)))
+            .map(|(u, v)| crate::optics::undistort(k, norm(u as f64 + 0.5, v as f64 + 0.5)))
+            .collect();
+        // the pinhole covers every undistorted ray (barrel: wider than the camera), one pixel
+        // margin for bilinear sampling; same focal length, so a pixel keeps its size at the centre
+        let (mut xmax, mut ymax) = (0f64, 0f64);
+        for x in undist.iter().flatten() {
+            (xmax, ymax) = (xmax.max(x[0].abs()), ymax.max(x[1].abs()));
+        }
+        let half_w = (xmax * camera.fx_px + 2.0).max(camera.cx_px).min(4.0 * w as f64);
+        let half_h = (ymax * camera.fy_px + 2.0).max(camera.cy_px).min(4.0 * h as f64);
+        let (pw, ph) = ((2.0 * half_w).ceil() as u32, (2.0 * half_h).ceil() as u32);
+        let pinhole = Pinhole {
+            width_px: pw,
+            height_px: ph,
+            fx_px: camera.fx_px,
+            fy_px: camera.fy_px,
+            cx_px: 0.5 * pw as f64,
+            cy_px: 0.5 * ph as f64,
+        };
+        let source_px = undist
+            .into_iter()
+            .map(|x| x.map(|x| (pinhole.cx_px + pinhole.fx_px * x[0], pinhole.cy_px + pinhole.fy_px * x[1])))
+            .collect();
+        Lens { camera: *camera, pinhole, source_px }
+    }
+
+    /// The pinhole radiance and masks seen through the lens: radiance bilinear, masks from
+    /// the nearest pinhole pixel; outside the lens's field black and background.
+    fn resample(
+        &self,
+        rgb: &[[f32; 3]],
+        mask: &GrayImage,
+        classes: &GrayImage,
+    ) -> (Vec<[f32; 3]>, GrayImage, GrayImage) {
+        let (pw, ph) = (self.pinhole.width_px as usize, self.pinhole.height_px as usize);
+        let mut out = vec![[0f32; 3]; self.source_px.len()];
+        let mut m = GrayImage::new(self.camera.width_px, self.camera.height_px);
+        let mut c = GrayImage::new(self.camera.width_px, self.camera.height_px);
+        for (i, src) in self.source_px.iter().enumerate() {
+            let Some((x, y)) = *src else { continue };
+            let (xi, yi) = (x - 0.5, y - 0.5);
+            if !(xi >= 0.0 && yi >= 0.0 && xi < (pw - 1) as f64 && yi < (ph - 1) as f64) {
+                continue;
+            }
+            let (i0, j0) = (xi as usize, yi as usize);
+            let (fx, fy) = ((xi - i0 as f64) as f32, (yi - j0 as f64) as f32);
+            let at = |i: usize, j: usize| rgb[j * pw + i];
+            let (a, b, cc, d) = (at(i0, j0), at(i0 + 1, j0), at(i0, j0 + 1), at(i0 + 1, j0 + 1));
+            for ch in 0..3 {
+                out[i][ch] = (1.0 - fy) * ((1.0 - fx) * a[ch] + fx * b[ch]) + fy * ((1.0 - fx) * cc[ch] + fx * d[ch]);
+            }
+            let (nu, nv) = ((x as usize).min(pw - 1), (y as usize).min(ph - 1));
+            m.data[i] = mask.data[nv * pw + nu];
+            c.data[i] = classes.data[nv * pw + nu];
+        }
+        (out, m, c)
+    }
 }
 
 /// The outward normal of a capsule chain at a point on it (from the nearest segment).

@@ -332,3 +332,48 @@ fn the_rope_shadows_the_floor_where_the_geometry_says() {
     }
     assert!(dark > 100 && same > 10_000, "dark {dark}, same {same}");
 }
+
+/// Radial distortion: each output pixel shows what the undistorted ray through it hits (the
+/// mask against a brute-force primary-ray test of that ray), a straight rope off-centre bends,
+/// and `distort` and `undistort` invert each other.
+#[test]
+fn lens_distortion_maps_each_pixel_to_its_undistorted_ray() {
+    use cavepi_sim::optics::{distort, undistort};
+    let k = [-0.22, 0.04];
+    for x in [[0.0, 0.0], [0.3, -0.2], [0.8, 0.6], [-0.9, 0.1]] {
+        let back = distort(k, undistort(k, x).unwrap());
+        assert!((back[0] - x[0]).abs() < 1e-9 && (back[1] - x[1]).abs() < 1e-9);
+    }
+    let w = world(1.5, "");
+    let cam = Pinhole::from_hfov(160, 120, 1.396);
+    let view = view_at(0.0, 0.45, 0.4); // the rope runs north, left of the image centre
+    let lensed = Optics { distortion_k: k, ..preset("tank").unwrap() };
+    let out = render_physical(&w, &cam, &view, &lensed, None, None);
+    let pose = view.camera_pose();
+    let (mut agree, mut rope) = (0, 0);
+    for v in 0..120u32 {
+        for u in 0..160u32 {
+            let x = [(u as f64 + 0.5 - cam.cx_px) / cam.fx_px, (v as f64 + 0.5 - cam.cy_px) / cam.fy_px];
+            let xu = undistort(k, x).unwrap();
+            let d = (pose.rot_opt_to_ned * Vec3::new(xu[0], xu[1], 1.0)).normalize();
+            let truth = cavepi_sim::render::first_hit_class(&w, &pose.pos_ned_m, &d) == 1;
+            let got = out.rope_mask.get(u, v) > 0;
+            agree += (truth == got) as usize;
+            rope += got as usize;
+        }
+    }
+    assert!(rope > 300, "rope pixels {rope}");
+    // nearest-pixel sampling of the pinhole render: disagreement only along the rope's edges
+    assert!(agree as f64 >= 0.99 * 19_200.0, "{agree} of 19200 pixels agree with their undistorted rays");
+    // barrel distortion bends the straight rope (it crosses the image along u, the vehicle's
+    // forward axis): the image edges are pulled in towards the centre more than the middle
+    let off_centre = |u: u32| {
+        let vs: Vec<u32> = (0..120).filter(|&v| out.rope_mask.get(u, v) > 0).collect();
+        assert!(!vs.is_empty(), "the rope crosses column {u}");
+        (vs.iter().sum::<u32>() as f64 / vs.len() as f64 - cam.cy_px).abs()
+    };
+    let (left, mid, right) = (off_centre(3), off_centre(80), off_centre(156));
+    assert!(mid > left + 2.0 && mid > right + 2.0, "rope off the centre row: left {left}, middle {mid}, right {right}");
+    let pinhole = render_physical(&w, &cam, &view, &preset("tank").unwrap(), None, None);
+    assert_ne!(pinhole.rope_mask.data, out.rope_mask.data);
+}
