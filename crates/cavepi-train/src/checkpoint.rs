@@ -5,7 +5,9 @@
 //! (`cavepi-train checkpoint 1`), `arch`, `next_epoch` (the first epoch a resumed run trains),
 //! `adam_t` (Adam's step count), `best_miou`, `config` (the [`TrainConfig`] as JSON) and
 //! `history` (every epoch's record so far, JSON). Parameter names are PyTorch's state-dict
-//! names (`stem.conv.weight`, `stem.bn.running_mean`, ...), so the weights can be read there.
+//! names (`lite`: `stem.conv.weight`, `stem.bn.running_mean`, ...; `deeplabv3-mnv3l`:
+//! torchvision's, `backbone.0.0.weight`, ...), so the weights can be read there. `arch` is
+//! `lite` or `deeplabv3-mnv3l` (its width in `config`).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -13,7 +15,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 
 use crate::error::{Error, Result};
-use crate::model::Lite;
+use crate::net::Net;
 use crate::optim::Adam;
 use crate::trainer::{EpochRecord, TrainConfig};
 
@@ -22,7 +24,7 @@ const FORMAT: &str = "cavepi-train checkpoint 1";
 /// What a checkpoint restores.
 pub struct Checkpoint {
     /// The network.
-    pub net: Lite,
+    pub net: Net,
     /// The optimiser.
     pub opt: Adam,
     /// The training configuration it was written with.
@@ -38,7 +40,7 @@ pub struct Checkpoint {
 /// Write a checkpoint.
 pub fn save(
     path: &Path,
-    net: &Lite,
+    net: &Net,
     opt: &Adam,
     config: &TrainConfig,
     next_epoch: usize,
@@ -46,8 +48,8 @@ pub fn save(
     history: &[EpochRecord],
 ) -> Result<()> {
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
-    tensors.extend(net.params.iter().map(|(k, v)| (format!("param/{k}"), v.as_tensor().clone())));
-    tensors.extend(net.buffers.iter().map(|(k, v)| (format!("buffer/{k}"), v.clone())));
+    tensors.extend(net.params().iter().map(|(k, v)| (format!("param/{k}"), v.as_tensor().clone())));
+    tensors.extend(net.buffers().iter().map(|(k, v)| (format!("buffer/{k}"), v.clone())));
     tensors.extend(opt.m.iter().map(|(k, v)| (format!("adam.m/{k}"), v.clone())));
     tensors.extend(opt.v.iter().map(|(k, v)| (format!("adam.v/{k}"), v.clone())));
     let meta: HashMap<String, String> = [
@@ -85,12 +87,12 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
     let next_epoch = num("next_epoch")? as usize;
     let adam_t = num("adam_t")? as u64;
     let best_miou = num("best_miou")?;
-    if config.arch != "lite" {
-        return Err(bad(format!("architecture {:?}: this build trains `lite`", config.arch)));
+    if get("arch")? != &config.arch {
+        return Err(bad(format!("metadata arch {:?} but config arch {:?}", get("arch")?, config.arch)));
     }
     let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| bad(e.to_string()))?;
-    let mut net = Lite::new(config.seed, device)?;
-    let mut opt = Adam::new(&net.params)?;
+    let mut net = Net::new(&config.arch, config.deeplab, config.seed, device).map_err(|e| bad(e.to_string()))?;
+    let mut opt = Adam::new(net.params())?;
     let take = |prefix: &str, name: &str, like: &Tensor| -> Result<Tensor> {
         let key = format!("{prefix}/{name}");
         let t = tensors.get(&key).ok_or_else(|| bad(format!("missing tensor {key}")))?;
@@ -99,16 +101,20 @@ pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
         }
         Ok(t.clone())
     };
-    for (k, v) in &net.params {
+    for (k, v) in net.params() {
         v.set(&take("param", k, v.as_tensor())?)?;
         opt.m.insert(k.clone(), take("adam.m", k, v.as_tensor())?);
         opt.v.insert(k.clone(), take("adam.v", k, v.as_tensor())?);
     }
-    let names: Vec<String> = net.buffers.keys().cloned().collect();
+    let names: Vec<String> = net.buffers().keys().cloned().collect();
     for k in names {
-        let t = take("buffer", &k, &net.buffers[&k])?;
-        net.buffers.insert(k, t);
+        let t = take("buffer", &k, &net.buffers()[&k])?;
+        net.buffers_mut().insert(k, t);
     }
     opt.t = adam_t;
+    if let Net::DeepLab(d) = &mut net {
+        // one training-mode forward per Adam step: the dropout masks continue where they stopped
+        d.train_forwards = adam_t;
+    }
     Ok(Checkpoint { net, opt, config, next_epoch, best_miou, history })
 }

@@ -8,13 +8,22 @@
 //! `asymmetric` coordinates, `floor`: exactly the pixel repetition of training) and the
 //! pixel shuffle as `Reshape`, `Transpose`, `Reshape`.
 //! The graph is the one [`crate::model`] runs, emitted by the same dataflow function.
+//!
+//! `deeplabv3-mnv3l` ([`crate::deeplab`]) is exported the same way (`cavepi.arch` =
+//! `deeplabv3-mnv3l`), with `Conv` (also grouped, `group` = channels for the depthwise ones),
+//! `Relu`, `HardSwish`, `HardSigmoid` (alpha 1/6, beta 0.5), `GlobalAveragePool`, `Mul`, `Add`,
+//! `Concat` and `Resize` (linear, `half_pixel`: PyTorch's bilinear with align_corners=False; the
+//! ASPP pooling branch back to the feature map and the logits to the input size);
+//! dropout is absent (eval mode).
 
 use prost::Message as _;
 use tract_onnx::pb;
 
 use crate::data::InputConvention;
+use crate::deeplab::{deeplab_graph, Act, DeepLab, DlBuilder, DlConv};
 use crate::error::Result;
 use crate::model::{lite_graph, ConvSpec, GraphBuilder, Lite};
+use crate::net::NetRef;
 
 /// Metadata key of the class names (comma-separated, by class index).
 pub const KEY_CLASSES: &str = "cavepi.classes";
@@ -73,19 +82,30 @@ fn value_info(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
     }
 }
 
+/// Append node `op` to `nodes`, numbered by the counter `n`, with one output named after it.
+fn push_node(
+    nodes: &mut Vec<pb::NodeProto>,
+    n: &mut usize,
+    op: &str,
+    inputs: Vec<String>,
+    attribute: Vec<pb::AttributeProto>,
+) -> String {
+    *n += 1;
+    let out = format!("{}_{}", op.to_ascii_lowercase(), n);
+    nodes.push(pb::NodeProto {
+        name: out.clone(),
+        op_type: op.into(),
+        input: inputs,
+        output: vec![out.clone()],
+        attribute,
+        ..Default::default()
+    });
+    out
+}
+
 impl OnnxBuilder<'_> {
     fn node(&mut self, op: &str, inputs: Vec<String>, attribute: Vec<pb::AttributeProto>) -> String {
-        self.n += 1;
-        let out = format!("{}_{}", op.to_ascii_lowercase(), self.n);
-        self.nodes.push(pb::NodeProto {
-            name: out.clone(),
-            op_type: op.into(),
-            input: inputs,
-            output: vec![out.clone()],
-            attribute,
-            ..Default::default()
-        });
-        out
+        push_node(&mut self.nodes, &mut self.n, op, inputs, attribute)
     }
 }
 
@@ -137,13 +157,118 @@ impl GraphBuilder for OnnxBuilder<'_> {
     }
 }
 
-/// The ONNX bytes of `net` for inputs of `hw` (`[H, W]`) with the convention `conv`;
-/// `extra` metadata pairs are appended (e.g. training provenance).
-pub fn export_onnx(net: &Lite, hw: [usize; 2], conv: &InputConvention, extra: &[(String, String)]) -> Result<Vec<u8>> {
-    let mut b = OnnxBuilder { net, nodes: Vec::new(), inits: Vec::new(), n: 0 };
-    let out = lite_graph(&mut b, &"input".to_string(), hw)?;
+struct DlOnnxBuilder<'a> {
+    net: &'a DeepLab,
+    nodes: Vec<pb::NodeProto>,
+    inits: Vec<pb::TensorProto>,
+    n: usize,
+}
+
+impl DlOnnxBuilder<'_> {
+    fn node(&mut self, op: &str, inputs: Vec<String>, attribute: Vec<pb::AttributeProto>) -> String {
+        push_node(&mut self.nodes, &mut self.n, op, inputs, attribute)
+    }
+}
+
+fn float(name: &str, v: f32) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: 1, f: v, ..Default::default() }
+}
+
+fn int(name: &str, v: i64) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: 2, i: v, ..Default::default() }
+}
+
+impl DlBuilder for DlOnnxBuilder<'_> {
+    type T = String;
+
+    fn conv(&mut self, c: &DlConv, x: &String) -> Result<String> {
+        let (w, b) = self.net.folded(c)?;
+        let (wn, bn) = (format!("{}.weight", c.conv), format!("{}.bias", c.conv));
+        self.inits.push(tensor(&wn, c.weight_shape().iter().map(|&d| d as i64).collect(), &w));
+        self.inits.push(tensor(&bn, vec![c.cout as i64], &b));
+        let (k, st, d, p) = (c.k as i64, c.stride as i64, c.dilation as i64, c.padding() as i64);
+        let attrs = vec![
+            ints("kernel_shape", &[k, k]),
+            ints("strides", &[st, st]),
+            ints("dilations", &[d, d]),
+            ints("pads", &[p, p, p, p]),
+            int("group", c.groups as i64),
+        ];
+        let y = self.node("Conv", vec![x.clone(), wn, bn], attrs);
+        Ok(match c.act {
+            Act::None => y,
+            Act::Relu => self.node("Relu", vec![y], vec![]),
+            Act::Hardswish => self.node("HardSwish", vec![y], vec![]),
+            Act::Hardsigmoid => self.node("HardSigmoid", vec![y], vec![float("alpha", 1.0 / 6.0), float("beta", 0.5)]),
+        })
+    }
+
+    fn add(&mut self, a: &String, b: &String) -> Result<String> {
+        Ok(self.node("Add", vec![a.clone(), b.clone()], vec![]))
+    }
+
+    fn scale(&mut self, x: &String, s: &String) -> Result<String> {
+        Ok(self.node("Mul", vec![s.clone(), x.clone()], vec![]))
+    }
+
+    fn global_avg_pool(&mut self, x: &String) -> Result<String> {
+        Ok(self.node("GlobalAveragePool", vec![x.clone()], vec![]))
+    }
+
+    fn broadcast_hw(&mut self, x: &String, c: usize, hw: [usize; 2]) -> Result<String> {
+        // as torchvision exports it: a linear Resize of the 1 x 1 map (tract 0.23.10 fails to
+        // optimise an `Expand` feeding the concatenation)
+        self.resize_bilinear(x, c, [1, 1], hw)
+    }
+
+    fn concat(&mut self, xs: &[String]) -> Result<String> {
+        Ok(self.node("Concat", xs.to_vec(), vec![int("axis", 1)]))
+    }
+
+    fn dropout(&mut self, x: &String) -> Result<String> {
+        Ok(x.clone())
+    }
+
+    fn resize_bilinear(&mut self, x: &String, c: usize, _from: [usize; 2], to: [usize; 2]) -> Result<String> {
+        let sizes = format!("resize_sizes_{}", self.n);
+        self.inits.push(int64s(&sizes, &[1, c as i64, to[0] as i64, to[1] as i64]));
+        let attrs = vec![string("mode", "linear"), string("coordinate_transformation_mode", "half_pixel")];
+        Ok(self.node("Resize", vec![x.clone(), String::new(), String::new(), sizes], attrs))
+    }
+}
+
+/// The ONNX bytes of `net` (a [`Lite`], a [`DeepLab`] or a [`crate::Net`]) for inputs of `hw`
+/// (`[H, W]`) with the convention `conv`; `extra` metadata pairs are appended (e.g. training
+/// provenance).
+pub fn export_onnx<'a>(
+    net: impl Into<NetRef<'a>>,
+    hw: [usize; 2],
+    conv: &InputConvention,
+    extra: &[(String, String)],
+) -> Result<Vec<u8>> {
+    let input = "input".to_string();
+    let (mut nodes, initializer, out, arch, graph_name) = match net.into() {
+        NetRef::Lite(net) => {
+            let mut b = OnnxBuilder { net, nodes: Vec::new(), inits: Vec::new(), n: 0 };
+            let out = lite_graph(&mut b, &input, hw)?;
+            (b.nodes, b.inits, out, crate::net::LITE, "cavepi_lite")
+        }
+        NetRef::DeepLab(net) => {
+            let [h, w] = hw;
+            let m = crate::deeplab::SIZE_MULTIPLE;
+            if h == 0 || w == 0 || !h.is_multiple_of(m) || !w.is_multiple_of(m) {
+                return Err(crate::error::Error::Config(format!(
+                    "{}: export size {w}x{h}, each side must be a multiple of {m}",
+                    crate::deeplab::ARCH
+                )));
+            }
+            let mut b = DlOnnxBuilder { net, nodes: Vec::new(), inits: Vec::new(), n: 0 };
+            let out = deeplab_graph(&mut b, &net.layout, &input, hw)?;
+            (b.nodes, b.inits, out, crate::deeplab::ARCH, "cavepi_deeplabv3_mnv3l")
+        }
+    };
     // the graph's output is `logits`, as the contract's examples name it
-    for o in b.nodes.iter_mut().flat_map(|n| n.output.iter_mut()).filter(|o| **o == out) {
+    for o in nodes.iter_mut().flat_map(|n| n.output.iter_mut()).filter(|o| **o == out) {
         *o = "logits".into();
     }
     let (h, w) = (hw[0] as i64, hw[1] as i64);
@@ -153,7 +278,7 @@ pub fn export_onnx(net: &Lite, hw: [usize; 2], conv: &InputConvention, extra: &[
         meta("cavepi.normalize", conv.normalize.name().into()),
         meta("cavepi.channel_order", conv.channel_order.name().into()),
         meta(KEY_CLASSES, "background,caveline".into()),
-        meta(KEY_ARCH, "lite".into()),
+        meta(KEY_ARCH, arch.into()),
     ];
     metadata_props.extend(extra.iter().map(|(k, v)| meta(k, v.clone())));
     let model = pb::ModelProto {
@@ -163,9 +288,9 @@ pub fn export_onnx(net: &Lite, hw: [usize; 2], conv: &InputConvention, extra: &[
         opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
         metadata_props,
         graph: Some(pb::GraphProto {
-            name: "cavepi_lite".into(),
-            node: b.nodes,
-            initializer: b.inits,
+            name: graph_name.into(),
+            node: nodes,
+            initializer,
             input: vec![value_info("input", &[1, 3, h, w])],
             output: vec![value_info("logits", &[1, 2, h, w])],
             ..Default::default()

@@ -18,22 +18,26 @@ use serde::{Deserialize, Serialize};
 use crate::augment::Augment;
 use crate::checkpoint;
 use crate::data::{InputConvention, SegData};
+use crate::deeplab::DeepLabConfig;
 use crate::error::{Error, Result};
 use crate::loss::{loss, Confusion, LossKind};
-use crate::model::{Lite, SIZE_MULTIPLE};
+use crate::net::{size_multiple, Net};
 use crate::optim::Adam;
 use crate::schedule::CosineAnnealing;
 
 /// Everything that decides a training run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
-    /// Architecture (`lite`).
+    /// Architecture: `lite` or `deeplabv3-mnv3l`.
     pub arch: String,
+    /// `deeplabv3-mnv3l`'s width and ASPP channels (absent: torchvision's, 1.0 and 256; unused by `lite`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deeplab: Option<DeepLabConfig>,
     /// Epochs to train in total (the paper: at most 50).
     pub epochs: usize,
     /// Batch size.
     pub batch: usize,
-    /// Network input `[H, W]`, multiples of 8.
+    /// Network input `[H, W]`, multiples of 8 (`lite`) or 16 (`deeplabv3-mnv3l`).
     pub hw: [usize; 2],
     /// Seed of the weights, the shuffles and the augmentation.
     pub seed: u64,
@@ -53,6 +57,7 @@ impl TrainConfig {
     pub fn paper() -> Self {
         Self {
             arch: "lite".into(),
+            deeplab: None,
             epochs: 50,
             batch: 8,
             hw: [256, 256],
@@ -66,9 +71,7 @@ impl TrainConfig {
 
     /// Refuse values training cannot run with.
     pub fn validate(&self) -> Result<()> {
-        if self.arch != "lite" {
-            return Err(Error::Config(format!("arch {:?}: this build trains `lite`", self.arch)));
-        }
+        let multiple = size_multiple(&self.arch)?;
         if self.epochs == 0 || self.epochs > 1000 {
             return Err(Error::Config(format!("epochs {}: expected 1 to 1000", self.epochs)));
         }
@@ -76,15 +79,16 @@ impl TrainConfig {
             return Err(Error::Config(format!("batch {}: expected 1 to 512", self.batch)));
         }
         let [h, w] = self.hw;
-        if h < SIZE_MULTIPLE
-            || w < SIZE_MULTIPLE
-            || !h.is_multiple_of(SIZE_MULTIPLE)
-            || !w.is_multiple_of(SIZE_MULTIPLE)
+        if h < multiple
+            || w < multiple
+            || !h.is_multiple_of(multiple)
+            || !w.is_multiple_of(multiple)
             || h > 2048
             || w > 2048
         {
             return Err(Error::Config(format!(
-                "size {w}x{h}: each side must be a multiple of {SIZE_MULTIPLE}, 8 to 2048"
+                "size {w}x{h}: for {} each side must be a multiple of {multiple}, {multiple} to 2048",
+                self.arch
             )));
         }
         if !(self.schedule.base_lr > 0.0 && self.schedule.base_lr.is_finite()) {
@@ -138,7 +142,7 @@ pub struct Trainer {
     /// The configuration.
     pub config: TrainConfig,
     /// The network.
-    pub net: Lite,
+    pub net: Net,
     /// The optimiser.
     pub opt: Adam,
     /// The next epoch to train.
@@ -164,8 +168,21 @@ impl Trainer {
     /// A fresh run.
     pub fn new(config: TrainConfig, device: &Device) -> Result<Self> {
         config.validate()?;
-        let net = Lite::new(config.seed, device)?;
-        let opt = Adam::new(&net.params)?;
+        let net = Net::new(&config.arch, config.deeplab, config.seed, device)?;
+        Self::with_net(config, net)
+    }
+
+    /// A fresh run from given weights (e.g. [`crate::deeplab::DeepLab::from_safetensors`] of a
+    /// torchvision model, to fine-tune); `net` must be of `config.arch`.
+    pub fn with_net(mut config: TrainConfig, net: Net) -> Result<Self> {
+        config.validate()?;
+        if net.arch() != config.arch {
+            return Err(Error::Config(format!("a {} network for an {} run", net.arch(), config.arch)));
+        }
+        if let Net::DeepLab(d) = &net {
+            config.deeplab = Some(d.config);
+        }
+        let opt = Adam::new(net.params())?;
         Ok(Self { config, net, opt, next_epoch: 0, best_miou: -1.0, history: Vec::new() })
     }
 
@@ -209,7 +226,7 @@ impl Trainer {
             let logits = self.net.forward(&x, true)?;
             let l = loss(self.config.loss, &logits, &t)?;
             let grads = l.backward()?;
-            self.opt.step(&self.net.params, &grads, lr)?;
+            self.opt.step(self.net.params(), &grads, lr)?;
             let lv = l.to_scalar::<f32>()? as f64;
             if !lv.is_finite() {
                 return Err(Error::Config(format!("the loss diverged at epoch {epoch} batch {} ({lv})", s + 1)));

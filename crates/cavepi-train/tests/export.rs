@@ -1,9 +1,8 @@
 //! The export round trip: candle's forward, cavepi's tract runtime and onnxruntime (the Python
 //! peer) agree on the exported `lite` within max abs 1e-4 on random inputs, and the runtime
-//! reads the metadata. A missing onnxruntime fails the test (testkit policy), it never skips
-//! quietly unless there is no Python at all.
+//! reads the metadata. A missing Python or onnxruntime fails the test (testkit policy).
 
-use std::process::Command;
+mod common;
 
 use candle_core::{Device, Tensor};
 use cavepi_onnx::metadata::{resolve, ModelInfo, Requested};
@@ -79,29 +78,7 @@ fn agree(hw: [usize; 2]) {
 
     let py = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "onnxruntime, numpy", "onnxruntime numpy");
     for (i, x) in inputs.iter().enumerate() {
-        let xin = dir.join(format!("x{i}.f32"));
-        let yout = dir.join(format!("y{i}.f32"));
-        std::fs::write(&xin, x.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
-        let script = format!(
-            "import numpy as np, onnxruntime as ort\n\
-             s = ort.InferenceSession({m:?}, providers=['CPUExecutionProvider'])\n\
-             x = np.fromfile({x:?}, dtype='<f4').reshape(1, 3, {h}, {w})\n\
-             y = s.run(['logits'], {{'input': x}})[0]\n\
-             assert y.shape == (1, 2, {h}, {w}), y.shape\n\
-             y.astype('<f4').tofile({y:?})\n",
-            m = path.to_str().unwrap(),
-            x = xin.to_str().unwrap(),
-            y = yout.to_str().unwrap(),
-            h = hw[0],
-            w = hw[1]
-        );
-        let o = Command::new(&py).args(["-c", &script]).output().unwrap();
-        assert!(o.status.success(), "onnxruntime peer failed: {}", String::from_utf8_lossy(&o.stderr));
-        let y: Vec<f32> = std::fs::read(&yout)
-            .unwrap()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
+        let y = common::onnxruntime_logits(&py, &path, x, hw, &dir, &i.to_string());
         let d = max_abs(&candle_out[i], &y);
         assert!(d <= TOL, "candle vs onnxruntime: max abs {d}");
         eprintln!("input {i}: candle vs onnxruntime max abs {d:e}");

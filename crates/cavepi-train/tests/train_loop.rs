@@ -2,39 +2,11 @@
 //! raises the caveline IoU, two runs with one seed are identical bit for bit, and a run
 //! resumed from a checkpoint ends exactly where an uninterrupted run ends.
 
-use candle_core::Device;
-use cavepi_core::rng::Rng;
-use cavepi_train::loss::LossKind;
-use cavepi_train::{fit, RunFiles, SegData, TrainConfig, Trainer};
+mod common;
 
-/// `n` images `hw` of a 2-px reddish line at a random angle on a noisy sandy floor.
-fn lines(n: usize, hw: [usize; 2], seed: u64) -> SegData {
-    let [h, w] = hw;
-    let mut g = Rng::new(seed, 5);
-    let mut d = SegData { hw, ..Default::default() };
-    for i in 0..n {
-        let (cx, cy) = (w as f64 * (0.3 + 0.4 * g.uniform()), h as f64 * (0.3 + 0.4 * g.uniform()));
-        let (s, c) = (g.uniform() * std::f64::consts::PI).sin_cos();
-        let base = 90.0 + 60.0 * g.uniform();
-        let mut img = Vec::with_capacity(h * w * 3);
-        let mut mask = Vec::with_capacity(h * w);
-        for y in 0..h {
-            for x in 0..w {
-                let dist = ((x as f64 - cx) * s - (y as f64 - cy) * c).abs();
-                let on = dist < 1.0;
-                let px = if on { [190.0, 50.0, 45.0] } else { [base, base * 0.9, base * 0.7] };
-                for v in px {
-                    img.push((v + g.gauss(12.0)).clamp(0.0, 255.0) as u8);
-                }
-                mask.push(u8::from(on));
-            }
-        }
-        d.images.push(img);
-        d.masks.push(mask);
-        d.names.push(format!("synthetic-{i}").into());
-    }
-    d
-}
+use candle_core::Device;
+use cavepi_train::loss::LossKind;
+use cavepi_train::{fit, RunFiles, TrainConfig, Trainer};
 
 fn config(epochs: usize) -> TrainConfig {
     TrainConfig {
@@ -49,12 +21,12 @@ fn config(epochs: usize) -> TrainConfig {
 }
 
 fn params(t: &Trainer) -> Vec<Vec<f32>> {
-    t.net.params.values().map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()).collect()
+    t.net.params().values().map(|v| v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()).collect()
 }
 
 #[test]
 fn training_lowers_the_loss_and_raises_the_iou() {
-    let (train, val) = (lines(24, [32, 32], 1), lines(8, [32, 32], 2));
+    let (train, val) = (common::lines(24, [32, 32], 1, 1.0), common::lines(8, [32, 32], 2, 1.0));
     let mut t = Trainer::new(config(12), &Device::Cpu).unwrap();
     let (l0, c0) = t.evaluate(&val).unwrap();
     let dir = cavepi_testkit::temp_dir("train-loop");
@@ -83,7 +55,7 @@ fn training_lowers_the_loss_and_raises_the_iou() {
 
 #[test]
 fn same_seed_same_weights_and_resume_continues_exactly() {
-    let (train, val) = (lines(12, [32, 32], 7), lines(4, [32, 32], 8));
+    let (train, val) = (common::lines(12, [32, 32], 7, 1.0), common::lines(4, [32, 32], 8, 1.0));
     let run = |epochs: usize, dir: &std::path::Path| {
         let mut t = Trainer::new(config(epochs), &Device::Cpu).unwrap();
         fit(&mut t, &train, &val, &RunFiles { dir: dir.to_path_buf() }, &mut |_| {}).unwrap();
@@ -130,6 +102,6 @@ fn bad_config_and_checkpoint_are_errors() {
     let e = Trainer::resume(&p, &Device::Cpu).err().unwrap().to_string();
     assert!(e.contains("x.safetensors"), "{e}");
     let mut t = Trainer::new(config(1), &Device::Cpu).unwrap();
-    assert!(t.train_epoch(&lines(2, [16, 16], 1), &mut |_| {}).is_err(), "size mismatch must be an error");
+    assert!(t.train_epoch(&common::lines(2, [16, 16], 1, 1.0), &mut |_| {}).is_err(), "size mismatch must be an error");
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -33,7 +33,9 @@ pub(crate) struct TrainArgs {
     /// Validation folders (default: every 10th sample of --data is held out).
     #[arg(long, value_delimiter = ',')]
     val: Vec<PathBuf>,
-    /// Architecture: `lite` (ours, for Raspberry Pi 5-class CPUs).
+    /// Architecture: `lite` (ours, for Raspberry Pi 5-class CPUs; sizes multiples of 8) or
+    /// `deeplabv3-mnv3l` (the paper's: torchvision's DeepLabV3 on MobileNetV3-Large, 11.0 M
+    /// parameters; sizes multiples of 16).
     #[arg(long, default_value = "lite")]
     arch: String,
     /// Epochs in total (the paper: at most 50) [default: 50, or the checkpoint's with --resume].
@@ -68,6 +70,12 @@ pub(crate) struct TrainArgs {
     /// No augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Start from the weights of a checkpoint (a run's best.safetensors, or `default`: the
+    /// shipped model's, models/lite-default.safetensors) with a fresh optimiser and schedule:
+    /// fine-tuning. Its architecture, input size and input convention are kept unless the flags
+    /// say otherwise.
+    #[arg(long, value_name = "CKPT", conflicts_with = "resume")]
+    init: Option<PathBuf>,
     /// Continue from a checkpoint (RUN_DIR/last.safetensors); its configuration is used, and
     /// --epochs may extend it.
     #[arg(long, value_name = "CKPT")]
@@ -95,9 +103,10 @@ fn parse_size(s: &str) -> Result<[usize; 2]> {
 /// `base` with the flags given applied.
 fn apply_flags(base: TrainConfig, a: &TrainArgs) -> Result<TrainConfig> {
     let mut c = base;
-    if a.arch != "lite" {
-        bail!("--arch {}: this build trains `lite` (deeplabv3-mnv3l is not implemented yet)", a.arch);
+    if !cavepi_train::net::ARCHS.contains(&a.arch.as_str()) {
+        bail!("--arch {}: expected one of {}", a.arch, cavepi_train::net::ARCHS.join(", "));
     }
+    c.arch = a.arch.clone();
     if let Some(e) = a.epochs {
         c.epochs = e;
     }
@@ -214,6 +223,44 @@ fn synthetic(dir: &Path, count: usize, seed: u64, split: &str, worlds: &[String]
     Ok(())
 }
 
+/// A fine-tuning run from `path`: one of our checkpoints (its architecture, size and input
+/// convention are the defaults), or for `--arch deeplabv3-mnv3l` torchvision weights, as a
+/// state dict in safetensors or an ONNX export with folded batch norms.
+fn init_trainer(path: &Path, a: &TrainArgs, device: &cavepi_train::Device) -> Result<Trainer> {
+    use cavepi_train::deeplab::DeepLab;
+    use cavepi_train::net::Net;
+    let is_onnx = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("onnx"));
+    if a.arch == cavepi_train::deeplab::ARCH && is_onnx {
+        let net = DeepLab::from_onnx(path, device).with_context(|| format!("--init {}", path.display()))?;
+        eprintln!("initialised from torchvision ONNX weights {}", path.display());
+        return Ok(Trainer::with_net(apply_flags(TrainConfig::paper(), a)?, Net::DeepLab(Box::new(net)))?);
+    }
+    let ck = match cavepi_train::checkpoint::load(path, device) {
+        Ok(ck) => ck,
+        Err(e) if a.arch == cavepi_train::deeplab::ARCH => {
+            let net = DeepLab::from_safetensors(path, device).with_context(|| {
+                format!("--init {}: neither a cavepi checkpoint ({e}) nor a torchvision state dict", path.display())
+            })?;
+            eprintln!("initialised from the torchvision state dict {}", path.display());
+            return Ok(Trainer::with_net(apply_flags(TrainConfig::paper(), a)?, Net::DeepLab(Box::new(net)))?);
+        }
+        Err(e) => return Err(e).with_context(|| format!("--init {}", path.display())),
+    };
+    let base = TrainConfig {
+        arch: ck.config.arch.clone(),
+        hw: ck.config.hw,
+        input: ck.config.input,
+        deeplab: ck.config.deeplab,
+        ..TrainConfig::paper()
+    };
+    let cfg = apply_flags(base, a)?;
+    if cfg.arch != ck.config.arch {
+        bail!("--init {}: a {} network, but --arch {}", path.display(), ck.config.arch, cfg.arch);
+    }
+    eprintln!("initialised from {} (after epoch {} of its run)", path.display(), ck.next_epoch);
+    Ok(Trainer::with_net(cfg, ck.net)?)
+}
+
 fn describe(c: &TrainConfig) -> String {
     format!(
         "arch {}, {} epochs, batch {}, input {}x{}, loss {}, Adam lr {} cosine T_max {} (eta_min {}), seed {}, augment {}, \
@@ -255,7 +302,17 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
             eprintln!("resuming {} at epoch {} of {}", ck.display(), t.next_epoch, t.config.epochs);
             t
         }
-        None => Trainer::new(apply_flags(TrainConfig::paper(), &a)?, &device)?,
+        None => match &a.init {
+            Some(init) => {
+                let path = if init == Path::new("default") {
+                    crate::perception::shipped_file("lite-default.safetensors")?
+                } else {
+                    init.clone()
+                };
+                init_trainer(&path, &a, &device)?
+            }
+            None => Trainer::new(apply_flags(TrainConfig::paper(), &a)?, &device)?,
+        },
     };
     let cfg = trainer.config.clone();
     let run_dir = a.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{}", cfg.seed)));

@@ -56,6 +56,43 @@ fn synthetic_training_exports_a_model_the_runtime_scores_and_resume_extends_it()
     // a flag that would change the resumed run is refused
     let o = cavepi(&[&base[..], &["--resume", last.to_str().unwrap(), "--loss", "dice"]].concat());
     assert!(!o.status.success() && text(&o).contains("drop --loss"), "{}", text(&o));
+
+    // fine-tuning: --init starts a new run (new directory, epoch 0) from the trained weights
+    // and keeps their input size without --size; its first epoch starts where they ended
+    let (run2, model2) = (d.join("run2"), d.join("m2.onnx"));
+    let best = run.join("best.safetensors");
+    let o = cavepi(&[
+        "train",
+        "--init",
+        best.to_str().unwrap(),
+        "--data",
+        run.join("data/train").to_str().unwrap(),
+        "--val",
+        val.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--lr",
+        "1e-5",
+        "--run-dir",
+        run2.to_str().unwrap(),
+        "--out",
+        model2.to_str().unwrap(),
+        "-q",
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("initialised from") && t.contains("input 32x32"), "{t}");
+    assert_eq!(csv_rows(&run2), 1);
+    let miou = |dir: &Path| -> Vec<f64> {
+        let j: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+        j.as_array().unwrap().iter().map(|r| r["val_miou"].as_f64().unwrap()).collect()
+    };
+    let (before, after) = (miou(&run), miou(&run2));
+    let best_before = before.iter().cloned().fold(f64::MIN, f64::max);
+    assert!((after[0] - best_before).abs() < 0.05, "fine-tune epoch 0 {} vs the trained {}", after[0], best_before);
+    let o = cavepi(&["train", "--init", d.join("missing.safetensors").to_str().unwrap(), "--synthetic", "16"]);
+    assert!(!o.status.success() && text(&o).contains("--init") && !text(&o).contains("panicked"), "{}", text(&o));
     std::fs::remove_dir_all(&d).ok();
 }
 
