@@ -52,7 +52,8 @@ enum Cmd {
         #[command(flatten)]
         args: tune::TuneArgs,
     },
-    /// Render one down- or front-camera frame of a world and its true rope mask as PNG.
+    /// Render one down- or front-camera frame of a world, its true rope mask and its class-id
+    /// mask as PNG.
     Snapshot(SnapshotArgs),
     /// Fly line followers side by side (default: the paper's and ours) over worlds,
     /// cross-currents, perception latencies and seeds; a table of tracking error, line
@@ -146,8 +147,9 @@ struct SimArgs {
     /// Output folder (default: runs/<world>-<seed>/).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Down-camera segmentation: `classical` (the twin's colour detector) or `onnx:M.onnx`
-    /// (a network in the loop, run with --backend and --threads).
+    /// Down-camera segmentation: `classical` (the twin's colour detector), `onnx:M.onnx`
+    /// (a network in the loop, run with --backend and --threads) or `onnx:default` (the shipped
+    /// `lite` model, models/lite-default.onnx).
     #[arg(long, default_value = "classical")]
     perception: String,
     /// Inference backend for `--perception onnx:`: `tract` or `onnxruntime`.
@@ -325,7 +327,7 @@ fn sim(a: SimArgs) -> Result<()> {
             }
             Some(det)
         }
-        other => bail!("--perception {other}: expected `classical` or `onnx:PATH`"),
+        other => bail!("--perception {other}: expected `classical`, `onnx:PATH` or `onnx:default`"),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     match &net {
@@ -375,6 +377,13 @@ fn snapshot(a: SnapshotArgs) -> Result<()> {
     let stem = a.out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "snapshot".into());
     let mask_path = a.out.with_file_name(format!("{stem}-mask.png"));
     cavepi_eval::images::save_gray(&mask_path, &frame.rope_mask)?;
-    println!("wrote {} and {}", a.out.display(), mask_path.display());
+    let class_path = a.out.with_file_name(format!("{stem}-classes.png"));
+    cavepi_eval::images::save_gray(&class_path, &frame.class_mask)?;
+    println!(
+        "wrote {}, {} and {} (class ids: docs/rendering.md)",
+        a.out.display(),
+        mask_path.display(),
+        class_path.display()
+    );
     Ok(())
 }

@@ -21,7 +21,8 @@ use std::time::Instant;
 /// How masks are made: a network (`--model`) or the twin's classical colour detector.
 #[derive(clap::Args, Clone)]
 pub(crate) struct ModelArgs {
-    /// An ONNX segmentation model (1x3xHxW in, 1x2xHxW logits out).
+    /// An ONNX segmentation model (1x3xHxW in, 1x2xHxW logits out), or `default`: the shipped
+    /// `lite` model trained on twin data (models/lite-default.onnx, docs/training.md).
     #[arg(long, conflicts_with = "classical")]
     pub model: Option<PathBuf>,
     /// Use the twin's classical rope detector (redness threshold) instead of a network.
@@ -82,8 +83,41 @@ impl ModelArgs {
     }
 }
 
-/// Load `path` on `backend` with the resolved input settings.
+/// The name that stands for the shipped learned model (`--model default`, `onnx:default`).
+pub(crate) const DEFAULT_MODEL: &str = "default";
+/// The shipped model's file, relative to the repository root (docs/training.md, "The shipped model").
+pub(crate) const DEFAULT_MODEL_FILE: &str = "models/lite-default.onnx";
+
+/// `default` as the shipped model's path (see [`shipped_file`]); any other path is returned
+/// as it is.
+pub(crate) fn resolve_model(path: &Path) -> Result<PathBuf> {
+    if path != Path::new(DEFAULT_MODEL) {
+        return Ok(path.to_path_buf());
+    }
+    shipped_file(Path::new(DEFAULT_MODEL_FILE).file_name().and_then(|f| f.to_str()).expect("a file name"))
+}
+
+/// A file of the shipped model (`lite-default.onnx`, `lite-default.safetensors`):
+/// `$CAVEPI_MODELS/NAME` if that variable is set, else the repository's `models/NAME` (found
+/// from this source tree, so it works from a clone at any working directory).
+pub(crate) fn shipped_file(name: &str) -> Result<PathBuf> {
+    let candidate = match std::env::var_os("CAVEPI_MODELS") {
+        Some(dir) => PathBuf::from(dir).join(name),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models").join(name),
+    };
+    if !candidate.is_file() {
+        bail!(
+            "`default`: the shipped model file {} is missing (a clone of the repository has it; or set \
+             CAVEPI_MODELS to the folder holding {name})",
+            candidate.display()
+        );
+    }
+    Ok(candidate.canonicalize().unwrap_or(candidate))
+}
+
+/// Load `path` (or `default`) on `backend` with the resolved input settings.
 pub(crate) fn load_network(path: &Path, backend: Backend, threads: Option<usize>, req: &Requested) -> Result<Detector> {
+    let path = &resolve_model(path)?;
     let info = ModelInfo::read(path)?;
     let resolved = metadata::resolve(&info, req)?;
     let mut cfg = SegmenterConfig { threads, ..Default::default() };

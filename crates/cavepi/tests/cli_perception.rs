@@ -327,3 +327,39 @@ fn bad_models_and_inputs_fail_cleanly() {
     assert!(e.contains("trunc.onnx"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The shipped model (models/lite-default.onnx) works from a clone by name: `detect --model
+/// default` finds the line, `eval-seg` scores it well above chance on fresh twin frames, and
+/// `sim --perception onnx:default` follows the line; a folder without it is a clear error.
+#[test]
+fn the_shipped_model_works_by_name() {
+    let dir = cavepi_testkit::temp_dir("cli-default-model");
+    let data = dir.join("data");
+    rendered(&data, 4, true);
+    let out = dir.join("eval");
+    ok(&cavepi(None, &["eval-seg", "--model", "default", "--data", s(&data), "--out", s(&out), "-q"]));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("eval-seg.json")).unwrap()).unwrap();
+    let iou = j["iou_caveline"].as_f64().unwrap();
+    assert!(iou > 0.5, "the shipped model's caveline IoU on tank frames: {iou}");
+    let det = dir.join("detect");
+    ok(&cavepi(None, &["detect", "--model", "default", s(&data.join("images")), "--out", s(&det), "--no-images"]));
+    let frames = lines(&det.join("detections.jsonl"));
+    assert_eq!(frames.len(), 4);
+    assert!(frames.iter().all(|f| f["line_seen"] == true), "{frames:?}");
+    let sim = dir.join("sim");
+    ok(&cavepi(
+        None,
+        &["sim", "--perception", "onnx:default", "--duration", "45", "--no-plots", "-q", "--out", s(&sim)],
+    ));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(sim.join("summary.json")).unwrap()).unwrap();
+    assert!(summary["perception"].as_str().unwrap().contains("lite-default.onnx"), "{}", summary["perception"]);
+    assert!(summary["progress_m"].as_f64().unwrap() > 1.0, "it follows the line: {summary}");
+    // CAVEPI_MODELS pointing elsewhere: the error names the file it looked for
+    let mut c = Command::new(env!("CARGO_BIN_EXE_cavepi"));
+    c.env("CAVEPI_MODELS", &dir).args(["detect", "--model", "default", s(&data.join("images"))]);
+    let err = fails(&c.output().unwrap());
+    assert!(err.contains("lite-default.onnx") && err.contains("CAVEPI_MODELS"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
