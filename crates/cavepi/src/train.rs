@@ -359,6 +359,11 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         }
     }
     let cfg = trainer.config.clone();
+    // the model's provenance names the weights a fine-tuning run started from
+    let data_desc = match &a.init {
+        Some(p) => format!("{data_desc}; initialised from {}", p.display()),
+        None => data_desc,
+    };
     println!("train: {}", describe(&cfg));
     println!(
         "data: {data_desc}: {} training, {} validation samples ({:.2} % caveline pixels), loaded in {:.1} s",
