@@ -492,17 +492,17 @@ impl Lit {
     /// Radiance at the camera from a surface of albedo `rho` (0..1) at `p` (normal `n`) seen
     /// at range `r_m`, without the spotlight backscatter (added per pixel from [`ScatterTable`]).
     pub fn surface(&self, rho: [f64; 3], p: &Vec3, n: &Vec3, r_m: f64) -> [f64; 3] {
-        self.surface_shadowed(rho, p, n, r_m, &|_, _| 1.0)
+        self.surface_shadowed(rho, p, n, r_m, |_, _| 1.0)
     }
 
     /// [`Lit::surface`] where the fraction `lit_by(j, p)` (0 to 1) of light `j` reaches `p` (shadows).
-    pub fn surface_shadowed(
+    pub fn surface_shadowed<F: Fn(usize, &Vec3) -> f64>(
         &self,
         rho: [f64; 3],
         p: &Vec3,
         n: &Vec3,
         r_m: f64,
-        lit_by: &dyn Fn(usize, &Vec3) -> f64,
+        lit_by: F,
     ) -> [f64; 3] {
         // the irradiance of [`Lit::irradiance`] with each path's attenuation folded into one
         // exponential with the way back to the camera: exp(-(K_d z + beta_D r)) for daylight,

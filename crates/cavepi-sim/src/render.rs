@@ -876,7 +876,6 @@ const SHADOW_MAX_HALF_DEG: f64 = 75.0;
 struct ShadowMap {
     cam: Pinhole,
     pose: CameraPose,
-    side: usize,
     range_m: Vec<f32>,
 }
 
@@ -907,7 +906,7 @@ impl ShadowMap {
                 }
             });
         }
-        ShadowMap { cam, pose, side: n, range_m }
+        ShadowMap { cam, pose, range_m }
     }
 
     /// How much of the light reaches `p` (NED), 0 to 1: the four nearest shadow-map texels'
@@ -917,7 +916,7 @@ impl ShadowMap {
     fn lit(&self, p: &Vec3) -> f64 {
         let q = self.pose.rot_opt_to_ned.transpose() * (p - self.pose.pos_ned_m);
         let Some((u, v)) = self.cam.project(&q) else { return 1.0 };
-        let n = self.side;
+        let n = self.cam.width_px as usize;
         let (x, y) = (u - 0.5, v - 0.5);
         if !(0.0..(n - 1) as f64).contains(&x) || !(0.0..(n - 1) as f64).contains(&y) {
             return 1.0;
@@ -996,7 +995,7 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
                         // (a shadow map cannot resolve a rope's own terminator)
                         let l = match hit {
                             Hit::Rope(_) | Hit::Object(_) => lit.surface(albedo(sf.rgb), &p, &n, t),
-                            _ => lit.surface_shadowed(albedo(sf.rgb), &p, &n, t, &lit_by),
+                            _ => lit.surface_shadowed(albedo(sf.rgb), &p, &n, t, lit_by),
                         };
                         (l, t)
                     }

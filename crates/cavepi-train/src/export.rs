@@ -82,6 +82,17 @@ fn value_info(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
     }
 }
 
+/// A square `Conv`'s kernel, stride, dilation and symmetric padding attributes.
+fn conv_attrs(k: usize, stride: usize, dilation: usize, pad: usize) -> Vec<pb::AttributeProto> {
+    let [k, st, d, p] = [k, stride, dilation, pad].map(|v| v as i64);
+    vec![
+        ints("kernel_shape", &[k, k]),
+        ints("strides", &[st, st]),
+        ints("dilations", &[d, d]),
+        ints("pads", &[p, p, p, p]),
+    ]
+}
+
 /// Append node `op` to `nodes`, numbered by the counter `n`, with one output named after it.
 fn push_node(
     nodes: &mut Vec<pb::NodeProto>,
@@ -117,13 +128,7 @@ impl GraphBuilder for OnnxBuilder<'_> {
         let (wn, bn) = (format!("{}.weight", s.name), format!("{}.bias", s.name));
         self.inits.push(tensor(&wn, vec![s.cout as i64, s.cin as i64, s.k as i64, s.k as i64], &w));
         self.inits.push(tensor(&bn, vec![s.cout as i64], &b));
-        let (k, st, d, p) = (s.k as i64, s.stride as i64, s.dilation as i64, s.padding() as i64);
-        let attrs = vec![
-            ints("kernel_shape", &[k, k]),
-            ints("strides", &[st, st]),
-            ints("dilations", &[d, d]),
-            ints("pads", &[p, p, p, p]),
-        ];
+        let attrs = conv_attrs(s.k, s.stride, s.dilation, s.padding());
         let y = self.node("Conv", vec![x.clone(), wn, bn], attrs);
         Ok(if s.bn_relu { self.node("Relu", vec![y], vec![]) } else { y })
     }
@@ -186,14 +191,8 @@ impl DlBuilder for DlOnnxBuilder<'_> {
         let (wn, bn) = (format!("{}.weight", c.conv), format!("{}.bias", c.conv));
         self.inits.push(tensor(&wn, c.weight_shape().iter().map(|&d| d as i64).collect(), &w));
         self.inits.push(tensor(&bn, vec![c.cout as i64], &b));
-        let (k, st, d, p) = (c.k as i64, c.stride as i64, c.dilation as i64, c.padding() as i64);
-        let attrs = vec![
-            ints("kernel_shape", &[k, k]),
-            ints("strides", &[st, st]),
-            ints("dilations", &[d, d]),
-            ints("pads", &[p, p, p, p]),
-            int("group", c.groups as i64),
-        ];
+        let mut attrs = conv_attrs(c.k, c.stride, c.dilation, c.padding());
+        attrs.push(int("group", c.groups as i64));
         let y = self.node("Conv", vec![x.clone(), wn, bn], attrs);
         Ok(match c.act {
             Act::None => y,

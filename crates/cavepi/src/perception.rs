@@ -85,8 +85,10 @@ impl ModelArgs {
 
 /// The name that stands for the shipped learned model (`--model default`, `onnx:default`).
 pub(crate) const DEFAULT_MODEL: &str = "default";
-/// The shipped model's file, relative to the repository root (docs/training.md, "The shipped model").
-pub(crate) const DEFAULT_MODEL_FILE: &str = "models/lite-default.onnx";
+/// The shipped model's files in the repository's `models/` (docs/training.md, "The shipped
+/// model"): the ONNX model and its checkpoint (for `train --init default`).
+pub(crate) const DEFAULT_MODEL_ONNX: &str = "lite-default.onnx";
+pub(crate) const DEFAULT_MODEL_CHECKPOINT: &str = "lite-default.safetensors";
 
 /// `default` as the shipped model's path (see [`shipped_file`]); any other path is returned
 /// as it is.
@@ -94,7 +96,7 @@ pub(crate) fn resolve_model(path: &Path) -> Result<PathBuf> {
     if path != Path::new(DEFAULT_MODEL) {
         return Ok(path.to_path_buf());
     }
-    shipped_file(Path::new(DEFAULT_MODEL_FILE).file_name().and_then(|f| f.to_str()).expect("a file name"))
+    shipped_file(DEFAULT_MODEL_ONNX)
 }
 
 /// A file of the shipped model (`lite-default.onnx`, `lite-default.safetensors`):

@@ -304,8 +304,8 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         }
         None => match &a.init {
             Some(init) => {
-                let path = if init == Path::new("default") {
-                    crate::perception::shipped_file("lite-default.safetensors")?
+                let path = if init == Path::new(crate::perception::DEFAULT_MODEL) {
+                    crate::perception::shipped_file(crate::perception::DEFAULT_MODEL_CHECKPOINT)?
                 } else {
                     init.clone()
                 };
