@@ -513,7 +513,7 @@ impl Lit {
             let f = 0.5 * (1.0 - n.z);
             let z = p.z.max(0.0);
             for (c, lc) in l.iter_mut().enumerate() {
-                *lc += o.daylight * f * (-(o.kd_per_m[c] * z + o.beta_d_per_m[c] * r_m)).exp();
+                *lc += o.daylight * f * exp_f32(-(o.kd_per_m[c] * z + o.beta_d_per_m[c] * r_m));
             }
         }
         for (j, lamp) in self.lights.iter().enumerate() {
@@ -534,7 +534,7 @@ impl Lit {
             }
             let k = vis * i * cos_in / (d * d);
             for (c, lc) in l.iter_mut().enumerate() {
-                *lc += k * (-(o.beta_d_per_m[c] * (d + r_m))).exp();
+                *lc += k * exp_f32(-(o.beta_d_per_m[c] * (d + r_m)));
             }
         }
         std::array::from_fn(|c| rho[c] * l[c] + self.veil(c, r_m))
@@ -547,7 +547,7 @@ impl Lit {
         if r_m.is_infinite() {
             return std::array::from_fn(|c| self.veil(c, r_m));
         }
-        std::array::from_fn(|c| l0[c] * (-(o.beta_d_per_m[c] * r_m)).exp() + self.veil(c, r_m))
+        std::array::from_fn(|c| l0[c] * exp_f32(-(o.beta_d_per_m[c] * r_m)) + self.veil(c, r_m))
     }
 
     /// Ambient backscatter of channel `c` over range `r_m`: B_inf A (1 - exp(-beta_B r)).
@@ -555,7 +555,7 @@ impl Lit {
         if r_m.is_infinite() {
             return self.ambient_veil[c];
         }
-        self.ambient_veil[c] * (1.0 - (-(self.optics.beta_b_per_m[c] * r_m)).exp())
+        self.ambient_veil[c] * (1.0 - exp_f32(-(self.optics.beta_b_per_m[c] * r_m)))
     }
 
     /// Spotlight in-scatter density along a unit ray at distance `t` from the camera, per
@@ -661,6 +661,14 @@ impl ScatterTable {
             (top + (bot - top) * ay) as f64
         })
     }
+}
+
+/// e^x in single precision, for the per-pixel attenuations: its relative error (about 1e-7)
+/// is far below the sensor's 8 bits, and it takes about half the time of the double one on
+/// the renderer's hot path (docs/benchmarks.md).
+#[inline]
+fn exp_f32(x: f64) -> f64 {
+    (x as f32).exp() as f64
 }
 
 /// The sensor: radiance (scene units) of one channel at a pixel whose ray makes `cos_axis`

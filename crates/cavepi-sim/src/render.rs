@@ -62,11 +62,13 @@ enum Hit {
     Floor,
     Wall(usize),
     Surface,
-    Rope([f64; 3]),
+    /// The rope at a point (NED) on its segment of the given index.
+    Rope([f64; 3], u32),
     /// Overhead rock.
     Ceiling,
-    /// A scene object: a strand (index below the number of strands) or a marker after them.
-    Object(u32),
+    /// A scene object: a strand (index below the number of strands) or a marker after them,
+    /// and for a strand the segment hit.
+    Object(u32, u32),
 }
 
 /// What a primary hit looks like: albedo (0..255 per channel), class id and the surface
@@ -88,9 +90,10 @@ fn wall_distance(world: &World, n: f64, e: f64) -> f64 {
         let (dn, de) = (w.b[0] - w.a[0], w.b[1] - w.a[1]);
         let l2 = dn * dn + de * de;
         let t = (((n - w.a[0]) * dn + (e - w.a[1]) * de) / l2).clamp(0.0, 1.0);
-        best = best.min((n - w.a[0] - t * dn).hypot(e - w.a[1] - t * de));
+        let (x, y) = (n - w.a[0] - t * dn, e - w.a[1] - t * de);
+        best = best.min(x * x + y * y);
     }
-    best
+    best.sqrt()
 }
 
 /// The look of the primary hit `hit` at `p` (not for [`Hit::None`] and [`Hit::Surface`]).
@@ -132,21 +135,21 @@ fn surface(world: &World, hit: Hit, p: &Vec3) -> Surf {
                 }
             }
         }
-        Hit::Rope(q) => Surf {
+        Hit::Rope(q, seg) => Surf {
             rgb: rgb_f(world.caveline.color_rgb),
             class_id: class::CAVELINE,
-            normal: rope_normal(&world.caveline, &Vec3::new(q[0], q[1], q[2])),
+            normal: segment_normal(&world.caveline, seg, &Vec3::new(q[0], q[1], q[2])),
         },
         Hit::Ceiling => {
             let rgb = scene.map_or([90.0; 3], |sc| sc.ceiling_look(p.x, p.y));
             Surf { rgb, class_id: class::CEILING, normal: Vec3::new(0.0, 0.0, 1.0) }
         }
-        Hit::Object(k) => {
+        Hit::Object(k, seg) => {
             let sc = scene.expect("objects come from a scene");
             let k = k as usize;
             if k < sc.strands.len() {
                 let st = &sc.strands[k];
-                Surf { rgb: rgb_f(st.line.color_rgb), class_id: st.class_id, normal: rope_normal(&st.line, p) }
+                Surf { rgb: rgb_f(st.line.color_rgb), class_id: st.class_id, normal: segment_normal(&st.line, seg, p) }
             } else {
                 let m = &sc.markers[k - sc.strands.len()];
                 Surf { rgb: rgb_f(m.color_rgb), class_id: m.class_id, normal: Vec3::new(0.0, 0.0, -1.0) }
@@ -221,7 +224,8 @@ fn ray_floor(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
 fn ray_heightmap(origin: [f64; 2], cell: f64, depths: &[Vec<f64>], o: &Vec3, d: &Vec3) -> Option<f64> {
     let (rows, cols) = (depths.len() as i64, depths[0].len() as i64);
     // region along an axis: -1 before the first node, n - 1 past the last, else the cell
-    let region = |x: f64, x0: f64, n: i64| (((x - x0) / cell).floor().clamp(-1.0, (n - 1) as f64)) as i64;
+    let region =
+        |x: f64, x0: f64, n: i64| (crate::scene::floor_fast((x - x0) / cell).clamp(-1.0, (n - 1) as f64)) as i64;
     let (mut i, mut j) = (region(o.x, origin[0], rows), region(o.y, origin[1], cols));
     let exit = |k: i64, n: i64, x0: f64, ox: f64, dx: f64| {
         if dx > 0.0 && k < n - 1 {
@@ -386,22 +390,72 @@ fn ray_slopes(axis: crate::world::Axis, profile: &[[f64; 2]], o: &Vec3, d: &Vec3
 }
 
 fn ray_walls(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, usize)> {
+    ray_walls_within(world, o, d, f64::INFINITY, None)
+}
+
+/// [`ray_walls`] for hits nearer than `t_max`. `reach`: the planes by their horizontal
+/// distance from `o`, nearest first ([`wall_reach`]); the planes farther than `t_max` or than
+/// a hit already found are not solved, since a unit ray travels at least as far as it moves
+/// horizontally.
+fn ray_walls_within(
+    world: &World,
+    o: &Vec3,
+    d: &Vec3,
+    t_max: f64,
+    reach: Option<&[(f64, usize)]>,
+) -> Option<(f64, usize)> {
+    let planes = &world.walls.planes;
     let mut best: Option<(f64, usize)> = None;
-    for (i, w) in world.walls.planes.iter().enumerate() {
+    let mut bound = t_max;
+    let mut test = |i: usize, bound: &mut f64| {
+        let w = &planes[i];
         let (wn, we) = (w.b[0] - w.a[0], w.b[1] - w.a[1]);
         // solve o.xy + t d.xy = a + s (b - a)
         let det = d.x * (-we) - d.y * (-wn);
         if det.abs() < 1e-12 {
-            continue;
+            return;
         }
         let (rx, ry) = (w.a[0] - o.x, w.a[1] - o.y);
         let t = (rx * (-we) - ry * (-wn)) / det;
-        let s = (d.x * ry - d.y * rx) / det;
-        if t > 1e-9 && (0.0..=1.0).contains(&s) && best.is_none_or(|(bt, _)| t < bt) {
-            best = Some((t, i));
+        if !(t > 1e-9 && t < *bound) {
+            return;
         }
+        let s = (d.x * ry - d.y * rx) / det;
+        if (0.0..=1.0).contains(&s) {
+            best = Some((t, i));
+            *bound = t;
+        }
+    };
+    match reach {
+        Some(order) => {
+            for &(r, i) in order {
+                if r > bound + 1e-9 {
+                    break;
+                }
+                test(i, &mut bound);
+            }
+        }
+        None => (0..planes.len()).for_each(|i| test(i, &mut bound)),
     }
     best
+}
+
+/// The wall planes by their horizontal distance from `o`, nearest first: (distance, index),
+/// for [`ray_walls_within`].
+fn wall_reach(world: &World, o: &Vec3) -> Vec<(f64, usize)> {
+    let mut order: Vec<(f64, usize)> = world
+        .walls
+        .planes
+        .iter()
+        .enumerate()
+        .map(|(i, w)| {
+            let (dn, de) = (w.b[0] - w.a[0], w.b[1] - w.a[1]);
+            let t = (((o.x - w.a[0]) * dn + (o.y - w.a[1]) * de) / (dn * dn + de * de)).clamp(0.0, 1.0);
+            ((o.x - w.a[0] - t * dn).hypot(o.y - w.a[1] - t * de), i)
+        })
+        .collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    order
 }
 
 fn shade(base: [f64; 3], lambert: f64, range_m: f64, world: &World, sh: &Shading) -> [f64; 3] {
@@ -428,7 +482,7 @@ pub fn first_hit(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
             best = Some(best.map_or(t, |x: f64| x.min(t)));
         }
     }
-    if let Some((t, _)) = first_object(world, o, d) {
+    if let Some((t, ..)) = first_object(world, o, d) {
         best = Some(best.map_or(t, |x: f64| x.min(t)));
     }
     if let Some(t) = ray_ceiling(world, o, d) {
@@ -440,38 +494,41 @@ pub fn first_hit(world: &World, o: &Vec3, d: &Vec3) -> Option<f64> {
 /// The class of the first surface along a unit ray (a reference for the class mask: every
 /// object tested, no bounding boxes); the water and the surface are background.
 pub fn first_hit_class(world: &World, o: &Vec3, d: &Vec3) -> u8 {
-    let mut rope_t = f64::INFINITY;
+    let mut rope = (f64::INFINITY, 0);
     let line = &world.caveline;
     for i in 0..line.n_segments() {
         let (a, b) = line.segment(i);
         if let Some(t) = ray_capsule(o, d, &Vec3::new(a[0], a[1], a[2]), &Vec3::new(b[0], b[1], b[2]), line.radius_m) {
-            rope_t = rope_t.min(t);
+            if t < rope.0 {
+                rope = (t, i as u32);
+            }
         }
     }
-    let obj = first_object(world, o, d).unwrap_or((f64::INFINITY, u32::MAX));
-    let (hit, t) = primary(world, o, d, rope_t, obj);
+    let obj = first_object(world, o, d).unwrap_or((f64::INFINITY, u32::MAX, 0));
+    let (hit, t) = primary(world, o, d, rope, obj, None);
     surface(world, hit, &(o + d * t)).class_id
 }
 
-/// The nearest scene object along a unit ray, every object tested: (range, object index).
-fn first_object(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, u32)> {
+/// The nearest scene object along a unit ray, every object tested: (range, object index,
+/// segment).
+fn first_object(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, u32, u32)> {
     let sc = world.scene.as_ref()?;
-    let mut best: Option<(f64, u32)> = None;
+    let mut best: Option<(f64, u32, u32)> = None;
     for (k, st) in sc.strands.iter().enumerate() {
         for i in 0..st.line.n_segments() {
             let (a, b) = st.line.segment(i);
             let (a, b) = (Vec3::new(a[0], a[1], a[2]), Vec3::new(b[0], b[1], b[2]));
             if let Some(t) = ray_capsule(o, d, &a, &b, st.line.radius_m) {
-                if best.is_none_or(|(bt, _)| t < bt) {
-                    best = Some((t, k as u32));
+                if best.is_none_or(|(bt, ..)| t < bt) {
+                    best = Some((t, k as u32, i as u32));
                 }
             }
         }
     }
     for (k, m) in sc.markers.iter().enumerate() {
         if let Some(t) = ray_marker(m, o, d) {
-            if best.is_none_or(|(bt, _)| t < bt) {
-                best = Some((t, (sc.strands.len() + k) as u32));
+            if best.is_none_or(|(bt, ..)| t < bt) {
+                best = Some((t, (sc.strands.len() + k) as u32, 0));
             }
         }
     }
@@ -511,6 +568,8 @@ struct RopeBox {
     v1: usize,
     /// Scene objects: the object (strand or marker) index.
     tag: u32,
+    /// The capsule's segment of its line (0 for a marker).
+    seg: u32,
 }
 
 /// A table of standard normal samples: pixel noise draws an index per sample from the
@@ -561,7 +620,7 @@ fn object_boxes(world: &World, cam: &Pinhole, pose: &CameraPose) -> Vec<RopeBox>
             )
         };
         if u0 < u1 && v0 < v1 {
-            boxes.push(RopeBox { a: c, b: c, u0, u1, v0, v1, tag });
+            boxes.push(RopeBox { a: c, b: c, u0, u1, v0, v1, tag, seg: 0 });
         }
     }
     boxes
@@ -598,23 +657,24 @@ fn capsule_boxes(line: &crate::world::Caveline, cam: &Pinhole, pose: &CameraPose
         let u1 = ((ua.max(ub) + margin).ceil().max(0.0) as usize).min(w);
         let v1 = ((va.max(vb) + margin).ceil().max(0.0) as usize).min(h);
         if u0 < u1 && v0 < v1 {
-            boxes.push(RopeBox { a, b, u0, u1, v0, v1, tag });
+            boxes.push(RopeBox { a, b, u0, u1, v0, v1, tag, seg: i as u32 });
         }
     }
     boxes
 }
 
-/// Range to the rope along each pixel ray of row `v` (infinity where it misses).
-fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<f64> {
+/// Range to the rope along each pixel ray of row `v` (infinity where it misses) and the
+/// segment hit.
+fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<(f64, u32)> {
     let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
     let rad = world.caveline.radius_m;
-    let mut rope_t = vec![f64::INFINITY; cam.width_px as usize];
+    let mut rope_t = vec![(f64::INFINITY, 0); cam.width_px as usize];
     for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
         for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
             let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
             if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
-                if t < *slot {
-                    *slot = t;
+                if t < slot.0 {
+                    *slot = (t, bx.seg);
                 }
             }
         }
@@ -622,10 +682,10 @@ fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], 
     rope_t
 }
 
-/// Range and object index of the nearest scene object along each pixel ray of row `v`
-/// (infinity and `u32::MAX` where it misses).
-fn object_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<(f64, u32)> {
-    let mut out = vec![(f64::INFINITY, u32::MAX); cam.width_px as usize];
+/// Range, object index and segment of the nearest scene object along each pixel ray of row
+/// `v` (infinity and `u32::MAX` where it misses).
+fn object_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<(f64, u32, u32)> {
+    let mut out = vec![(f64::INFINITY, u32::MAX, 0); cam.width_px as usize];
     let Some(sc) = world.scene.as_ref() else { return out };
     let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
     let ns = sc.strands.len();
@@ -640,7 +700,7 @@ fn object_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox]
             };
             if let Some(t) = t {
                 if t < slot.0 {
-                    *slot = (t, bx.tag);
+                    *slot = (t, bx.tag, bx.seg);
                 }
             }
         }
@@ -650,7 +710,15 @@ fn object_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox]
 
 /// The nearest of floor, walls, water surface (or ceiling), rope (at `rope_t`) and scene
 /// objects (at `obj.0`) along the unit ray `d`.
-fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64, obj: (f64, u32)) -> (Hit, f64) {
+/// `wall_reach_m`: [`wall_reach`] of `o`, when many rays from `o` are traced.
+fn primary(
+    world: &World,
+    o: &Vec3,
+    d: &Vec3,
+    rope: (f64, u32),
+    obj: (f64, u32, u32),
+    wall_reach_m: Option<&[(f64, usize)]>,
+) -> (Hit, f64) {
     let mut best_t = MAX_RANGE_M;
     let mut hit = Hit::None;
     if let Some(t) = ray_floor(world, o, d) {
@@ -659,7 +727,7 @@ fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64, obj: (f64, u32)) -> (
             hit = Hit::Floor;
         }
     }
-    if let Some((t, i)) = ray_walls(world, o, d) {
+    if let Some((t, i)) = ray_walls_within(world, o, d, best_t, wall_reach_m) {
         if t < best_t {
             best_t = t;
             hit = Hit::Wall(i);
@@ -677,14 +745,14 @@ fn primary(world: &World, o: &Vec3, d: &Vec3, rope_t: f64, obj: (f64, u32)) -> (
             hit = Hit::Surface;
         }
     }
-    if rope_t <= best_t {
-        best_t = rope_t;
+    if rope.0 <= best_t {
+        best_t = rope.0;
         let p = o + d * best_t;
-        hit = Hit::Rope([p.x, p.y, p.z]);
+        hit = Hit::Rope([p.x, p.y, p.z], rope.1);
     }
     if obj.0 < best_t {
         best_t = obj.0;
-        hit = Hit::Object(obj.1);
+        hit = Hit::Object(obj.1, obj.2);
     }
     (hit, best_t)
 }
@@ -729,6 +797,7 @@ pub fn render_moving(
     let r = pose.rot_opt_to_ned;
     // 1. each rope capsule's bounding box in the image (its part in front of the lens)
     let boxes = rope_boxes(world, cam, pose);
+    let reach = wall_reach(world, &pose.pos_ned_m);
     // 2. every row: nearest of rope, floor, walls and surface, then shading and noise
     let objs = object_boxes(world, cam, pose);
     let mut image = RgbImage::new(cam.width_px, cam.height_px);
@@ -748,7 +817,7 @@ pub fn render_moving(
             let obj = object_row(world, cam, pose, &objs, v);
             for u in 0..w {
                 let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-                let (hit, best_t) = primary(world, &o, &d, rope_t[u], obj[u]);
+                let (hit, best_t) = primary(world, &o, &d, rope_t[u], obj[u], Some(&reach));
                 let p = o + d * best_t;
                 let rgb = match hit {
                     Hit::None => {
@@ -763,7 +832,7 @@ pub fn render_moving(
                         let lam = match hit {
                             Hit::Floor => -(d.x * n.x + d.y * n.y + d.z * n.z),
                             Hit::Wall(_) => (d.x * n.x + d.y * n.y).abs(),
-                            Hit::Rope(_) => {
+                            Hit::Rope(..) => {
                                 mask_row[u] = 255;
                                 -d.dot(&n)
                             }
@@ -864,7 +933,7 @@ const SNOW_STREAM: u64 = 0x736e_6f77_0000_0000;
 /// Largest side of a light's shadow map, px.
 const SHADOW_MAP_MAX_PX: u32 = 1024;
 /// Shadow-map texels per camera pixel, in angle (1.5: a shadow edge is finer than a pixel).
-const SHADOW_TEXELS_PER_PX: f64 = 1.5;
+const SHADOW_TEXELS_PER_PX: f64 = 1.0;
 /// The widest cone a shadow map covers (half-angle); a wider light is lit beyond it unshadowed.
 const SHADOW_MAX_HALF_DEG: f64 = 75.0;
 
@@ -876,8 +945,19 @@ const SHADOW_MAX_HALF_DEG: f64 = 75.0;
 struct ShadowMap {
     cam: Pinhole,
     pose: CameraPose,
+    /// The window of the map that holds casters: first column and row, width and height (px);
+    /// outside it nothing is near the light.
+    win: [usize; 4],
+    /// Range to the nearest caster per texel of the window, row-major (empty: no caster).
     range_m: Vec<f32>,
+    /// Per tile of [`SHADOW_TILE_PX`]^2 texels of the window, the least range of its texels
+    /// and of the next column and row (the four texels a lookup filters may cross a tile's
+    /// edge): a point nearer the light than that is lit without reading the texels.
+    tile_min_m: Vec<f32>,
 }
+
+/// Side of a shadow map's tiles, texels.
+const SHADOW_TILE_PX: usize = 8;
 
 impl ShadowMap {
     /// The map of a light at `pos` (NED) along `axis` with cone half-angle `half_rad`, at a
@@ -895,18 +975,34 @@ impl ShadowMap {
         let y = z.cross(&x);
         let pose = CameraPose { pos_ned_m: pos, rot_opt_to_ned: Mat3::from_columns(&[x, y, z]) };
         let (boxes, objs) = (rope_boxes(world, &cam, &pose), object_boxes(world, &cam, &pose));
-        let n = side as usize;
-        let mut range_m = vec![f32::INFINITY; n * n];
-        if !boxes.is_empty() || !objs.is_empty() {
-            range_m.par_chunks_mut(n).enumerate().for_each(|(v, row)| {
-                let rope = rope_row(world, &cam, &pose, &boxes, v);
-                let obj = object_row(world, &cam, &pose, &objs, v);
-                for (u, r) in row.iter_mut().enumerate() {
-                    *r = rope[u].min(obj[u].0) as f32;
+        let all = || boxes.iter().chain(&objs);
+        let (u0, v0) = (all().map(|b| b.u0).min().unwrap_or(0), all().map(|b| b.v0).min().unwrap_or(0));
+        let (u1, v1) = (all().map(|b| b.u1).max().unwrap_or(0), all().map(|b| b.v1).max().unwrap_or(0));
+        let (w, h) = (u1.saturating_sub(u0), v1.saturating_sub(v0));
+        let t = SHADOW_TILE_PX;
+        let tw = w.div_ceil(t);
+        let mut range_m = vec![f32::INFINITY; w * h];
+        // per row, the least range of each tile's columns and the next one
+        let mut row_min = vec![f32::INFINITY; tw * h];
+        if w > 0 {
+            range_m.par_chunks_mut(w).zip(row_min.par_chunks_mut(tw)).enumerate().for_each(|(j, (row, mins))| {
+                let rope = rope_row(world, &cam, &pose, &boxes, v0 + j);
+                let obj = object_row(world, &cam, &pose, &objs, v0 + j);
+                for (i, r) in row.iter_mut().enumerate() {
+                    *r = rope[u0 + i].0.min(obj[u0 + i].0) as f32;
+                }
+                for (ti, m) in mins.iter_mut().enumerate() {
+                    *m = row[ti * t..(ti * t + t + 1).min(w)].iter().fold(f32::INFINITY, |a, &b| a.min(b));
                 }
             });
         }
-        ShadowMap { cam, pose, range_m }
+        let th = h.div_ceil(t);
+        let mut tile_min_m = vec![f32::INFINITY; tw * th];
+        for (k, m) in tile_min_m.iter_mut().enumerate() {
+            let (ti, tj) = (k % tw, k / tw);
+            *m = (tj * t..(tj * t + t + 1).min(h)).map(|j| row_min[j * tw + ti]).fold(f32::INFINITY, f32::min);
+        }
+        ShadowMap { cam, pose, win: [u0, v0, w, h], range_m, tile_min_m }
     }
 
     /// How much of the light reaches `p` (NED), 0 to 1: the four nearest shadow-map texels'
@@ -914,6 +1010,9 @@ impl ShadowMap {
     /// staircases). A test allows 1 cm plus one and a half texels of depth, so a surface does
     /// not shadow itself.
     fn lit(&self, p: &Vec3) -> f64 {
+        if self.range_m.is_empty() {
+            return 1.0;
+        }
         let q = self.pose.rot_opt_to_ned.transpose() * (p - self.pose.pos_ned_m);
         let Some((u, v)) = self.cam.project(&q) else { return 1.0 };
         let n = self.cam.width_px as usize;
@@ -922,9 +1021,27 @@ impl ShadowMap {
             return 1.0;
         }
         let (i, j) = (x as usize, y as usize);
-        let (fx, fy) = (x - i as f64, y - j as f64);
+        let [u0, v0, w, h] = self.win;
+        // the four texels lie outside the window: nothing there
+        if i + 1 < u0 || j + 1 < v0 || i >= u0 + w || j >= v0 + h {
+            return 1.0;
+        }
         let reach = q.norm() - (0.01 + 1.5 * q.z / self.cam.fx_px);
-        let test = |i: usize, j: usize| if (self.range_m[j * n + i] as f64) >= reach { 1.0 } else { 0.0 };
+        if i >= u0 && j >= v0 {
+            let t = SHADOW_TILE_PX;
+            if self.tile_min_m[((j - v0) / t) * w.div_ceil(t) + (i - u0) / t] as f64 >= reach {
+                return 1.0;
+            }
+        }
+        let (fx, fy) = (x - i as f64, y - j as f64);
+        let test = |i: usize, j: usize| {
+            let inside = (u0..u0 + w).contains(&i) && (v0..v0 + h).contains(&j);
+            if !inside || (self.range_m[(j - v0) * w + i - u0] as f64) >= reach {
+                1.0
+            } else {
+                0.0
+            }
+        };
         (1.0 - fy) * ((1.0 - fx) * test(i, j) + fx * test(i + 1, j))
             + fy * ((1.0 - fx) * test(i, j + 1) + fx * test(i + 1, j + 1))
     }
@@ -956,6 +1073,7 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
     let step = w.max(h).div_ceil(SCATTER_CELLS).max(2);
     let scatter = crate::optics::ScatterTable::new(&lit, w, h, step, |u, v| (r * cam.ray(u, v)).normalize());
     let boxes = rope_boxes(world, cam, &pose);
+    let reach = wall_reach(world, &pose.pos_ned_m);
     let objs = object_boxes(world, cam, &pose);
     let albedo = |c: [f64; 3]| [c[0] / 255.0, c[1] / 255.0, c[2] / 255.0];
     let sky = [0.8 * optics.daylight, 0.9 * optics.daylight, 0.95 * optics.daylight];
@@ -974,7 +1092,7 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
             for u in 0..w {
                 let (uc, vc) = (u as f64 + 0.5, v as f64 + 0.5);
                 let d = (r * cam.ray(uc, vc)).normalize();
-                let (hit, t) = primary(world, &o, &d, rope_t[u], obj[u]);
+                let (hit, t) = primary(world, &o, &d, rope_t[u], obj[u], Some(&reach));
                 let p = o + d * t;
                 // a surface's normal, turned towards the camera
                 let facing = |n: Vec3| if n.dot(&d) > 0.0 { -n } else { n };
@@ -985,7 +1103,7 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
                         let sf = surface(world, hit, &p);
                         class_row[u] = sf.class_id;
                         let n = match hit {
-                            Hit::Rope(_) => {
+                            Hit::Rope(..) => {
                                 mask_row[u] = 255;
                                 sf.normal
                             }
@@ -994,7 +1112,7 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
                         // the terrain receives shadows; the thin objects that cast them do not
                         // (a shadow map cannot resolve a rope's own terminator)
                         let l = match hit {
-                            Hit::Rope(_) | Hit::Object(_) => lit.surface(albedo(sf.rgb), &p, &n, t),
+                            Hit::Rope(..) | Hit::Object(..) => lit.surface(albedo(sf.rgb), &p, &n, t),
                             _ => lit.surface_shadowed(albedo(sf.rgb), &p, &n, t, lit_by),
                         };
                         (l, t)
@@ -1031,12 +1149,16 @@ fn snow_particles(cam: &Pinhole, pose: &CameraPose, optics: &crate::optics::Opti
 /// nothing nearer on its pixel.
 /// `snow`: each particle with the irradiance on it (computed once per exposure).
 fn draw_snow(
-    rad: &mut Radiance,
+    rgb: &mut [[f32; 3]],
+    range_m: &[f32],
     cam: &Pinhole,
     view: &BodyView,
     optics: &crate::optics::Optics,
     snow: &[(Vec3, [f64; 3])],
+    layers: usize,
 ) {
+    // the opacity of one of `layers` coincident copies whose stack has the particle's opacity
+    let opacity = if layers == 1 { SNOW_OPACITY } else { 1.0 - (1.0 - SNOW_OPACITY).powf(1.0 / layers as f64) };
     let (w, h) = (cam.width_px as usize, cam.height_px as usize);
     let pose = view.camera_pose();
     let lit = optics.lit(&view.body_pos_ned_m, &view.r_nb, &pose.pos_ned_m);
@@ -1053,17 +1175,14 @@ fn draw_snow(
         let lp: [f64; 3] =
             std::array::from_fn(|c| 0.5 * 0.8 * e[c] * (-optics.beta_d_per_m[c] * dist).exp() + lit.veil(c, dist));
         // sub-pixel particles spread their area over the pixel they fall on
-        let (peak, reach) = if r_px < 0.5 {
-            (SNOW_OPACITY * (std::f64::consts::PI * r_px * r_px).min(1.0), 0.0)
-        } else {
-            (SNOW_OPACITY, r_px)
-        };
+        let (peak, reach) =
+            if r_px < 0.5 { (opacity * (std::f64::consts::PI * r_px * r_px).min(1.0), 0.0) } else { (opacity, r_px) };
         let (u0, u1) = ((uc - reach - 0.5).floor().max(0.0) as usize, ((uc + reach + 0.5).ceil() as usize).min(w));
         let (v0, v1) = ((vc - reach - 0.5).floor().max(0.0) as usize, ((vc + reach + 0.5).ceil() as usize).min(h));
         for v in v0..v1 {
             for u in u0..u1 {
                 let k = v * w + u;
-                if (rad.range_m[k] as f64) < dist {
+                if (range_m[k] as f64) < dist {
                     continue;
                 }
                 let dd = (u as f64 + 0.5 - uc).hypot(v as f64 + 0.5 - vc);
@@ -1071,12 +1190,73 @@ fn draw_snow(
                 if a <= 0.0 {
                     continue;
                 }
-                for (x, l) in rad.rgb[k].iter_mut().zip(&lp) {
+                for (x, l) in rgb[k].iter_mut().zip(&lp) {
                     *x = ((1.0 - a) * *x as f64 + a * l) as f32;
                 }
             }
         }
     }
+}
+
+/// Motion blur from one rendered instant (a velocity-buffer blur: Rosado, "Motion blur as a
+/// post-processing effect", GPU Gems 3, ch. 27, 2007). Each pixel's scene point (its ray out
+/// to the range of its primary hit; a direction for open water) is projected into the camera
+/// at every instant of `views`; the point seen through the pixel at an instant is taken to be
+/// the one the pixel's own displacement, reversed, lands on in the middle frame `view`, and the
+/// pixel is the mean of the radiance there (bilinear). Exact for the static scene where the
+/// displacement varies smoothly; at a depth edge (the rope over the floor) it uses the nearer
+/// side's displacement, a fraction of a pixel off at the twin's speeds. Lighting is carried
+/// with the scene although the lamps move with the camera: the lit ellipse is smooth, so
+/// blurring it changes little.
+fn blur_along_motion(rad: &Radiance, cam: &Pinhole, view: &BodyView, views: &[BodyView]) -> Vec<[f32; 3]> {
+    use rayon::prelude::*;
+    let (w, h) = (cam.width_px as usize, cam.height_px as usize);
+    let pose = view.camera_pose();
+    // a point at range t along the middle frame's optical ray x (unit) is at c_k + t M_k x in
+    // instant k's optical frame
+    let to_instant: Vec<(Vec3, Mat3)> = views
+        .iter()
+        .map(|v| {
+            let pk = v.camera_pose();
+            let back = pk.rot_opt_to_ned.transpose();
+            (back * (pose.pos_ned_m - pk.pos_ned_m), back * pose.rot_opt_to_ned)
+        })
+        .collect();
+    let src = &rad.rgb;
+    // bilinear radiance at pixel coordinates (x, y), clamped to the frame
+    let sample = |x: f64, y: f64| -> [f32; 3] {
+        let (x, y) = ((x - 0.5).clamp(0.0, (w - 1) as f64), (y - 0.5).clamp(0.0, (h - 1) as f64));
+        let (i, j) = ((x as usize).min(w.saturating_sub(2)), (y as usize).min(h.saturating_sub(2)));
+        let (fx, fy) = ((x - i as f64) as f32, (y - j as f64) as f32);
+        let (i1, j1) = ((i + 1).min(w - 1), (j + 1).min(h - 1));
+        let (a, b, c, d) = (src[j * w + i], src[j * w + i1], src[j1 * w + i], src[j1 * w + i1]);
+        std::array::from_fn(|k| {
+            let top = a[k] + (b[k] - a[k]) * fx;
+            let bot = c[k] + (d[k] - c[k]) * fx;
+            top + (bot - top) * fy
+        })
+    };
+    let inv = 1.0 / views.len() as f32;
+    let mut out = vec![[0f32; 3]; w * h];
+    out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        for (u, px) in row.iter_mut().enumerate() {
+            let (uc, vc) = (u as f64 + 0.5, v as f64 + 0.5);
+            let x = cam.ray(uc, vc).normalize();
+            let t = rad.range_m[v * w + u] as f64;
+            let mut acc = [0f32; 3];
+            for (c, m) in &to_instant {
+                let q = if t.is_finite() { c + m * (x * t) } else { m * x };
+                let (su, sv) = match cam.project(&q) {
+                    Some((xk, yk)) => (2.0 * uc - xk, 2.0 * vc - yk),
+                    None => (uc, vc),
+                };
+                let s = sample(su, sv);
+                (0..3).for_each(|c| acc[c] += s[c]);
+            }
+            *px = acc.map(|a| a * inv);
+        }
+    });
+    out
 }
 
 /// Renders one frame with the physical underwater model (docs/rendering.md): per-channel
@@ -1110,34 +1290,27 @@ pub fn render_physical(
         _ => Vec::new(),
     };
     let n_sub = motion.map_or(1, |_| optics.blur_subframes.max(1) as usize);
-    let mut acc: Option<Vec<[f32; 3]>> = None;
-    let mut mask = None;
-    for k in 0..n_sub {
-        // sub-frame times spread over the exposure, centred on the view's instant
-        let tau_s = optics.exposure_time_s * ((k as f64 + 0.5) / n_sub as f64 - 0.5);
-        let vk = match motion {
-            Some(m) if n_sub > 1 => view.moved(m, tau_s),
-            _ => *view,
-        };
-        let mut rad = radiance(world, cam, &vk, optics);
-        draw_snow(&mut rad, cam, &vk, optics, &snow);
-        if 2 * k + 1 == n_sub {
-            mask = Some((rad.mask, rad.classes));
+    let mut rad = radiance(world, cam, view, optics);
+    let rgb = match motion {
+        Some(m) if n_sub > 1 => {
+            let views: Vec<BodyView> = (0..n_sub)
+                .map(|k| view.moved(m, optics.exposure_time_s * ((k as f64 + 0.5) / n_sub as f64 - 0.5)))
+                .collect();
+            let mut rgb = blur_along_motion(&rad, cam, view, &views);
+            // each particle is drawn at every instant, at the opacity that n_sub layers of it
+            // in one place add up to (so a still particle looks as without blur)
+            for vk in &views {
+                draw_snow(&mut rgb, &rad.range_m, cam, vk, optics, &snow, n_sub);
+            }
+            rgb
         }
-        match acc.as_mut() {
-            None => acc = Some(rad.rgb),
-            Some(a) => a.iter_mut().zip(&rad.rgb).for_each(|(a, b)| (0..3).for_each(|c| a[c] += b[c])),
+        _ => {
+            let mut rgb = std::mem::take(&mut rad.rgb);
+            draw_snow(&mut rgb, &rad.range_m, cam, view, optics, &snow, 1);
+            rgb
         }
-    }
-    let (mask, classes) = mask.unwrap_or_else(|| {
-        let rad = radiance(world, cam, view, optics);
-        (rad.mask, rad.classes)
-    });
-    let mut rgb = acc.expect("at least one sub-frame");
-    if n_sub > 1 {
-        let inv = 1.0 / n_sub as f32;
-        rgb.iter_mut().for_each(|p| p.iter_mut().for_each(|x| *x *= inv));
-    }
+    };
+    let (mask, classes) = (rad.mask, rad.classes);
     let (rgb, mask, classes, cam) = match &lens {
         Some(l) => {
             let (rgb, mask, classes) = l.resample(&rgb, &mask, &classes);
@@ -1246,21 +1419,15 @@ impl Lens {
     }
 }
 
-/// The outward normal of a capsule chain at a point on it (from the nearest segment).
-fn rope_normal(line: &crate::world::Caveline, q: &Vec3) -> Vec3 {
-    let mut best = (f64::INFINITY, Vec3::z());
-    for i in 0..line.n_segments() {
-        let (a, b) = line.segment(i);
-        let (a, b) = (Vec3::new(a[0], a[1], a[2]), Vec3::new(b[0], b[1], b[2]));
-        let ab = b - a;
-        let t = ((q - a).dot(&ab) / ab.dot(&ab).max(1e-12)).clamp(0.0, 1.0);
-        let c = a + ab * t;
-        let dist = (q - c).norm();
-        if dist < best.0 {
-            best = (dist, (q - c) / dist.max(1e-12));
-        }
-    }
-    best.1
+/// The outward normal of a capsule chain at a point `q` on its segment `i`.
+fn segment_normal(line: &crate::world::Caveline, i: u32, q: &Vec3) -> Vec3 {
+    let (a, b) = line.segment(i as usize);
+    let (a, b) = (Vec3::new(a[0], a[1], a[2]), Vec3::new(b[0], b[1], b[2]));
+    let ab = b - a;
+    let t = ((q - a).dot(&ab) / ab.dot(&ab).max(1e-12)).clamp(0.0, 1.0);
+    let c = a + ab * t;
+    let dist = (q - c).norm();
+    (q - c) / dist.max(1e-12)
 }
 
 /// The down camera's frame with the vehicle's body origin at `body_ned_m` and attitude `att`
@@ -1323,6 +1490,60 @@ mod tests {
             pos_ned_m: Vec3::new(n, e, d),
             rot_opt_to_ned: r * cavepi_core::frames::rot_down_optical_to_body(),
         }
+    }
+
+    /// The velocity-buffer blur from one instant matches rendering every instant of the
+    /// exposure and averaging them (the definition of motion blur): on a fast turn and glide
+    /// over the rope during a long (0.2 s) exposure it is far nearer that reference than the
+    /// still frame is.
+    #[test]
+    fn motion_blur_matches_the_mean_of_the_exposures_instants() {
+        let mut world = World::load("spring-current").unwrap();
+        let mut optics = world.optics.take().expect("spring-current has [optics]");
+        optics.snow_per_m3 = 0.0;
+        let cam = Pinhole::from_hfov(128, 96, 1.396);
+        let p = world.caveline.point_at(2.0);
+        let view = BodyView::down(
+            &crate::sensors::CameraParams::default(),
+            Vec3::new(p[0], p[1], world.spec.mission.target_depth_m),
+            cavepi_core::frames::Euler::new(0.05, -0.03, 0.3),
+        );
+        let m = Motion { vel_ned_mps: [0.5, 0.2, 0.05], rates_body_rps: [0.1, -0.1, 0.8] };
+        let n = 16;
+        let views: Vec<BodyView> = (0..n).map(|k| view.moved(&m, 0.2 * ((k as f64 + 0.5) / n as f64 - 0.5))).collect();
+        let mut reference = vec![[0f64; 3]; 128 * 96];
+        for vk in &views {
+            for (a, b) in reference.iter_mut().zip(radiance(&world, &cam, vk, &optics).rgb) {
+                (0..3).for_each(|c| a[c] += b[c] as f64 / n as f64);
+            }
+        }
+        let still = radiance(&world, &cam, &view, &optics);
+        let blurred = blur_along_motion(&still, &cam, &view, &views);
+        // compared after a 3 x 3 box filter: each instant point-samples the bed's texture, so
+        // the two differ at the pixel scale by aliasing whatever the motion
+        let (w, h) = (128usize, 96usize);
+        let boxed = |x: &dyn Fn(usize) -> [f64; 3]| -> Vec<[f64; 3]> {
+            let mut out = vec![[0f64; 3]; w * h];
+            for v in 1..h - 1 {
+                for u in 1..w - 1 {
+                    for (dv, du) in (0..3).flat_map(|a| (0..3).map(move |b| (a, b))) {
+                        let p = x((v + dv - 1) * w + u + du - 1);
+                        (0..3).for_each(|c| out[v * w + u][c] += p[c] / 9.0);
+                    }
+                }
+            }
+            out
+        };
+        let reference = boxed(&|i| reference[i]);
+        let err = |x: &[[f32; 3]]| {
+            let x = boxed(&|i| x[i].map(f64::from));
+            let e: f64 = x.iter().zip(&reference).map(|(a, b)| (0..3).map(|c| (a[c] - b[c]).abs()).sum::<f64>()).sum();
+            e / reference.iter().map(|b| b.iter().sum::<f64>()).sum::<f64>()
+        };
+        let (e_still, e_blur) = (err(&still.rgb), err(&blurred));
+        assert!(e_still > 0.02, "the motion must blur visibly: still frame off by {e_still:.4}");
+        // measured 0.25: the lamps move with the camera, so their ellipse should not smear
+        assert!(e_blur < 0.35 * e_still, "blurred off by {e_blur:.4}, still by {e_still:.4}");
     }
 
     /// The rope's centre line lands where the pinhole model predicts.

@@ -604,7 +604,7 @@ impl Scene {
                 if g != base {
                     return (rgb_f(g), [0.0; 2]);
                 }
-                let cell = hash2(seed, (x / t).floor() as i64, (y / t).floor() as i64);
+                let cell = hash2(seed, floor_fast(x / t) as i64, floor_fast(y / t) as i64);
                 let f = 1.0 + k * 0.3 * (cell - 0.5) + k * 0.1 * (fbm(seed, 3.0 * fx, 3.0 * fy, 1) - 0.5);
                 (b.map(|c| (c * f).clamp(0.0, 255.0)), [0.0; 2])
             }
@@ -619,7 +619,7 @@ fn rgb_f(c: [u8; 3]) -> [f64; 3] {
 /// The tile grid of the plain floor (dark grout lines 6 mm wide).
 pub(crate) fn tiles_grout(n: f64, e: f64, base: [u8; 3], tile_m: f64) -> [u8; 3] {
     let (qx, qy) = (n / tile_m, e / tile_m);
-    let (fx, fy) = (qx - qx.floor(), qy - qy.floor());
+    let (fx, fy) = (qx - floor_fast(qx), qy - floor_fast(qy));
     let grout = 0.006 / tile_m;
     if fx < grout || fy < grout {
         [base[0] / 2 + 20, base[1] / 2 + 20, base[2] / 2 + 20]
@@ -647,9 +647,26 @@ fn hash2(seed: u64, i: i64, j: i64) -> f64 {
     (x >> 11) as f64 / (1u64 << 53) as f64
 }
 
+/// `x.floor()`, without the library call that a target without SSE4.1 makes of it (the
+/// textures take several floors a pixel); the same value for every finite `x`.
+#[inline]
+pub(crate) fn floor_fast(x: f64) -> f64 {
+    if x.abs() < 4.0e15 {
+        let t = x as i64 as f64;
+        if t > x {
+            t - 1.0
+        } else {
+            // -0.0 floors to itself
+            t.copysign(x)
+        }
+    } else {
+        x.floor()
+    }
+}
+
 /// Value noise in [0, 1] (smoothstep between lattice values).
 fn value_noise(seed: u64, x: f64, y: f64) -> f64 {
-    let (i, j) = (x.floor(), y.floor());
+    let (i, j) = (floor_fast(x), floor_fast(y));
     let (fx, fy) = (x - i, y - j);
     let (i, j) = (i as i64, j as i64);
     let s = |t: f64| t * t * (3.0 - 2.0 * t);
@@ -674,6 +691,19 @@ pub fn fbm(seed: u64, x: f64, y: f64, octaves: u32) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_fast_is_floor() {
+        for x in [0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.999_999, -2.000_001, 1e15 + 0.5, -1e15 - 0.5, 5e15, -7e20, 1e-300]
+        {
+            assert_eq!(floor_fast(x).to_bits(), x.floor().to_bits(), "{x}");
+        }
+        let mut g = cavepi_core::rng::Rng::new(3, 0);
+        for _ in 0..10_000 {
+            let x = (g.uniform() - 0.5) * 1e4;
+            assert_eq!(floor_fast(x), x.floor(), "{x}");
+        }
+    }
 
     #[test]
     fn noise_is_deterministic_and_bounded() {

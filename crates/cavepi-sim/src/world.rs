@@ -541,8 +541,8 @@ impl Floor {
                 let cols = depths[0].len();
                 let fi = ((n - origin[0]) / cell).clamp(0.0, (rows - 1) as f64);
                 let fj = ((e - origin[1]) / cell).clamp(0.0, (cols - 1) as f64);
-                let i0 = (fi.floor() as usize).min(rows - 2);
-                let j0 = (fj.floor() as usize).min(cols - 2);
+                let i0 = (fi as usize).min(rows - 2); // fi >= 0: truncation is the floor
+                let j0 = (fj as usize).min(cols - 2);
                 let (ti, tj) = (fi - i0 as f64, fj - j0 as f64);
                 let a = depths[i0][j0] * (1.0 - tj) + depths[i0][j0 + 1] * tj;
                 let b = depths[i0 + 1][j0] * (1.0 - tj) + depths[i0 + 1][j0 + 1] * tj;
@@ -556,11 +556,34 @@ impl Floor {
         matches!(self, Floor::Flat(_))
     }
 
-    /// The floor's upward normal in NED (pointing up = -d) at (n, e), by finite differences.
+    /// The floor's upward normal in NED (pointing up = -d) at (n, e): exact for a flat floor
+    /// and for a height map's bilinear patch (zero slope outside the map, where its edge is
+    /// held), by finite differences on slopes.
     pub fn normal_ned(&self, n: f64, e: f64) -> [f64; 3] {
-        let h = 1e-3;
-        let dn = (self.depth_m(n + h, e) - self.depth_m(n - h, e)) / (2.0 * h);
-        let de = (self.depth_m(n, e + h) - self.depth_m(n, e - h)) / (2.0 * h);
+        let (dn, de) = match self {
+            Floor::Flat(_) => return [0.0, 0.0, -1.0],
+            Floor::Heightmap { origin, cell, depths, .. } => {
+                let (rows, cols) = (depths.len(), depths[0].len());
+                let (xi, xj) = ((n - origin[0]) / cell, (e - origin[1]) / cell);
+                let (fi, fj) = (xi.clamp(0.0, (rows - 1) as f64), xj.clamp(0.0, (cols - 1) as f64));
+                let i0 = (fi as usize).min(rows - 2); // fi >= 0: truncation is the floor
+                let j0 = (fj as usize).min(cols - 2);
+                let (ti, tj) = (fi - i0 as f64, fj - j0 as f64);
+                let (d00, d01, d10, d11) =
+                    (depths[i0][j0], depths[i0][j0 + 1], depths[i0 + 1][j0], depths[i0 + 1][j0 + 1]);
+                let inside = |x: f64, k: usize| x > 0.0 && x < (k - 1) as f64;
+                let dn = if inside(xi, rows) { ((d10 - d00) * (1.0 - tj) + (d11 - d01) * tj) / cell } else { 0.0 };
+                let de = if inside(xj, cols) { ((d01 - d00) * (1.0 - ti) + (d11 - d10) * ti) / cell } else { 0.0 };
+                (dn, de)
+            }
+            Floor::Slopes { .. } => {
+                let h = 1e-3;
+                (
+                    (self.depth_m(n + h, e) - self.depth_m(n - h, e)) / (2.0 * h),
+                    (self.depth_m(n, e + h) - self.depth_m(n, e - h)) / (2.0 * h),
+                )
+            }
+        };
         // surface d = f(n, e); gradient of (f - d) is (dn, de, -1): points up.
         let len = (dn * dn + de * de + 1.0).sqrt();
         [dn / len, de / len, -1.0 / len]

@@ -39,7 +39,9 @@ points_m = [[0.2, 0.2], [1.0, 1.0, 2.0], [1.8, 1.9]]\ndiameter_m = 0.01\n[vehicl
 
 /// Worlds written before `[scene]` existed render bit for bit as they did (hashes taken
 /// from the renderer before scene content was added; the physical ones with the shadows that
-/// came later switched off).
+/// came later switched off). The height map's two were retaken when its normal became the
+/// bilinear patch's exact gradient: the finite difference it replaced differed only within
+/// 1 mm of a cell's edge, where it averaged the two cells.
 #[test]
 fn worlds_without_scene_render_as_before() {
     let phys = |t: &str| format!("{t}\n[optics]\nwater = \"silty-cave\"\nsnow_per_m3 = 300.0\nshadows = false\n");
@@ -51,7 +53,7 @@ fn worlds_without_scene_render_as_before() {
         frames_hash(&load(&phys(HEIGHTMAP))),
     ];
     let want: [u64; 5] =
-        [4193277966978752173, 11821581516486995045, 16346313011618027798, 1523288235251503953, 14144992887154051997];
+        [4193277966978752173, 11821581516486995045, 11195593520114545594, 1523288235251503953, 1593036293636334743];
     assert_eq!(got, want);
 }
 
