@@ -12,6 +12,12 @@
 //! The down camera sees the rope at any heading, so rotations and flips change nothing the
 //! network should care about; the photometric terms stand in for the water, light and camera
 //! changes of the twin's optics and of real caves.
+//!
+//! Random crops ([`augment_crop`]): the window's top-left corner is drawn first, uniform over
+//! the positions that keep it inside the frame, from the same generator. The geometric warp is
+//! evaluated only at the window's pixels (so the crop is exactly a window of the full-size
+//! flipped and rotated image, with its real content in the corners), then the photometric terms
+//! run on the window alone: a crop of a quarter of the pixels costs about a quarter of the time.
 
 use cavepi_core::rng::Rng;
 
@@ -38,14 +44,46 @@ pub fn sample_rng(seed: u64, epoch: usize, index: usize) -> Rng {
 /// Augment one sample: `rgb` (H x W x 3, 8-bit) and `mask` (H x W, 0/1) to an RGB float image
 /// in [0, 1] (H x W x 3) and the transformed mask.
 pub fn augment(aug: &Augment, rgb: &[u8], mask: &[u8], hw: [usize; 2], rng: &mut Rng) -> (Vec<f32>, Vec<u8>) {
-    let [h, w] = hw;
-    let mut img: Vec<f32> = rgb.iter().map(|&p| p as f32 / 255.0).collect();
-    let mut m = mask.to_vec();
+    augment_crop(aug, rgb, mask, hw, None, rng)
+}
+
+/// The top-left corner `[y, x]` of a `crop` window in a frame of `hw`, uniform over the
+/// positions inside the frame (`crop` no larger than `hw`).
+pub fn crop_origin(hw: [usize; 2], crop: [usize; 2], rng: &mut Rng) -> [usize; 2] {
+    [0, 1].map(|i| {
+        let n = (hw[i].saturating_sub(crop[i]) + 1) as u64;
+        (rng.next_u64() % n) as usize
+    })
+}
+
+/// [`augment`], then a random `crop` window (`[H, W]`, no larger than `hw`) of the result:
+/// image (crop H x W x 3, in [0, 1]) and mask (crop H x W). The window's corner is drawn first
+/// ([`crop_origin`]); without `crop` this is [`augment`] exactly. The warp is computed at the
+/// window's pixels only and the photometric terms on the window (see the module documentation).
+pub fn augment_crop(
+    aug: &Augment,
+    rgb: &[u8],
+    mask: &[u8],
+    hw: [usize; 2],
+    crop: Option<[usize; 2]>,
+    rng: &mut Rng,
+) -> (Vec<f32>, Vec<u8>) {
+    let (out_hw, origin) = match crop {
+        Some(c) => (c, crop_origin(hw, c, rng)),
+        None => (hw, [0, 0]),
+    };
+    let [h, w] = out_hw;
+    let (mut img, mut m) = if crop.is_some() && !aug.geometric {
+        window(rgb, mask, hw, out_hw, origin)
+    } else {
+        (rgb.iter().map(|&p| p as f32 / 255.0).collect(), mask.to_vec())
+    };
     if aug.geometric {
         let (fh, fv) = (rng.uniform() < 0.5, rng.uniform() < 0.5);
         let rot = if rng.uniform() < 0.5 { Some((rng.uniform() * 2.0 - 1.0) * std::f64::consts::PI) } else { None };
-        (img, m) = warp(&img, &m, hw, fh, fv, rot);
+        (img, m) = warp_window(&img, &m, hw, out_hw, origin, fh, fv, rot);
     }
+    let hw = out_hw;
     if aug.photometric {
         let gamma = (rng.uniform() < 0.5).then(|| 0.7 + 0.8 * rng.uniform());
         let cb = (rng.uniform() < 0.8).then(|| (0.6 + 0.8 * rng.uniform(), 0.3 * rng.uniform() - 0.15));
@@ -79,16 +117,49 @@ pub fn augment(aug: &Augment, rgb: &[u8], mask: &[u8], hw: [usize; 2], rng: &mut
     (img, m)
 }
 
+/// The `out_hw` window at `origin` (`[y, x]`) of an 8-bit image and its mask, the image as
+/// floats in [0, 1].
+fn window(rgb: &[u8], mask: &[u8], hw: [usize; 2], out_hw: [usize; 2], origin: [usize; 2]) -> (Vec<f32>, Vec<u8>) {
+    let ([oh, ow], [y0, x0], w) = (out_hw, origin, hw[1]);
+    let mut img = Vec::with_capacity(oh * ow * 3);
+    let mut m = Vec::with_capacity(oh * ow);
+    for y in y0..y0 + oh {
+        img.extend(rgb[(y * w + x0) * 3..(y * w + x0 + ow) * 3].iter().map(|&p| p as f32 / 255.0));
+        m.extend_from_slice(&mask[y * w + x0..y * w + x0 + ow]);
+    }
+    (img, m)
+}
+
 /// Flips and rotation as one inverse mapping of output to source pixels.
+#[cfg(test)]
 fn warp(img: &[f32], mask: &[u8], hw: [usize; 2], fh: bool, fv: bool, rot: Option<f64>) -> (Vec<f32>, Vec<u8>) {
+    warp_window(img, mask, hw, hw, [0, 0], fh, fv, rot)
+}
+
+/// Flips and rotation of the full frame `hw`, evaluated at the `out_hw` window whose top-left
+/// corner is `origin` (`[y, x]`) in the warped frame: one inverse mapping of output to source
+/// pixels, the rotation about the full frame's centre.
+#[allow(clippy::too_many_arguments)]
+fn warp_window(
+    img: &[f32],
+    mask: &[u8],
+    hw: [usize; 2],
+    out_hw: [usize; 2],
+    origin: [usize; 2],
+    fh: bool,
+    fv: bool,
+    rot: Option<f64>,
+) -> (Vec<f32>, Vec<u8>) {
     let [h, w] = hw;
+    let [oh, ow] = out_hw;
     let (cy, cx) = ((h as f64 - 1.0) / 2.0, (w as f64 - 1.0) / 2.0);
     let (s, c) = rot.unwrap_or(0.0).sin_cos();
-    let mut out = vec![0f32; img.len()];
-    let mut mout = vec![0u8; mask.len()];
+    let mut out = vec![0f32; oh * ow * 3];
+    let mut mout = vec![0u8; oh * ow];
     let clampi = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
-    for y in 0..h {
-        for x in 0..w {
+    for oy in 0..oh {
+        for ox in 0..ow {
+            let (y, x) = (oy + origin[0], ox + origin[1]);
             // rotate the output coordinate back, then flip
             let (dx, dy) = (x as f64 - cx, y as f64 - cy);
             let (mut sx, mut sy) = (c * dx + s * dy + cx, -s * dx + c * dy + cy);
@@ -98,7 +169,7 @@ fn warp(img: &[f32], mask: &[u8], hw: [usize; 2], fh: bool, fv: bool, rot: Optio
             if fv {
                 sy = h as f64 - 1.0 - sy;
             }
-            let o = y * w + x;
+            let o = oy * ow + ox;
             mout[o] = mask[clampi(sy.round() as i64, h) * w + clampi(sx.round() as i64, w)];
             let (x0, y0) = (sx.floor(), sy.floor());
             let (ax, ay) = ((sx - x0) as f32, (sy - y0) as f32);
@@ -192,5 +263,52 @@ mod tests {
             assert_eq!(m, mask);
             assert!(img.iter().all(|v| (0.0..=1.0).contains(v)));
         }
+    }
+
+    #[test]
+    fn crops_are_windows_of_the_full_size_augmentation() {
+        let hw = [16, 24];
+        let (rgb, mask) = pattern(hw);
+        let crop = [8, 16];
+        // without augmentation: a plain window at the drawn corner
+        let none = Augment { geometric: false, photometric: false };
+        for i in 0..10 {
+            let [y0, x0] = crop_origin(hw, crop, &mut sample_rng(4, 1, i));
+            assert!(y0 <= 8 && x0 <= 8);
+            let (img, m) = augment_crop(&none, &rgb, &mask, hw, Some(crop), &mut sample_rng(4, 1, i));
+            assert_eq!((img.len(), m.len()), (8 * 16 * 3, 8 * 16));
+            for y in 0..8 {
+                for x in 0..16 {
+                    assert_eq!(m[y * 16 + x], mask[(y + y0) * 24 + x + x0]);
+                    assert_eq!(img[(y * 16 + x) * 3], rgb[((y + y0) * 24 + x + x0) * 3] as f32 / 255.0);
+                }
+            }
+        }
+        // geometric: the window of the full-size warp with the same draws, bit for bit
+        let geo = Augment { geometric: true, photometric: false };
+        let mut corners = std::collections::BTreeSet::new();
+        for i in 0..10 {
+            let mut g = sample_rng(4, 2, i);
+            let [y0, x0] = crop_origin(hw, crop, &mut g);
+            corners.insert((y0, x0));
+            let (full, fm) = augment(&geo, &rgb, &mask, hw, &mut g);
+            let (img, m) = augment_crop(&geo, &rgb, &mask, hw, Some(crop), &mut sample_rng(4, 2, i));
+            for y in 0..8 {
+                for x in 0..16 {
+                    assert_eq!(m[y * 16 + x], fm[(y + y0) * 24 + x + x0]);
+                    for ch in 0..3 {
+                        assert_eq!(img[(y * 16 + x) * 3 + ch], full[((y + y0) * 24 + x + x0) * 3 + ch]);
+                    }
+                }
+            }
+        }
+        assert!(corners.len() > 3, "the corner is not random: {corners:?}");
+        // a crop of the whole frame is the full augmentation after one draw
+        let all = augment_crop(&Augment::default(), &rgb, &mask, hw, Some(hw), &mut sample_rng(1, 0, 0));
+        assert_eq!(all.0.len(), 16 * 24 * 3);
+        assert!(all.0.iter().all(|v| (0.0..=1.0).contains(v)));
+        // deterministic
+        let again = augment_crop(&Augment::default(), &rgb, &mask, hw, Some(crop), &mut sample_rng(1, 0, 3));
+        assert_eq!(again, augment_crop(&Augment::default(), &rgb, &mask, hw, Some(crop), &mut sample_rng(1, 0, 3)));
     }
 }

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use image::imageops::FilterType;
 use rayon::prelude::*;
 
-use crate::augment::{augment, sample_rng, Augment};
+use crate::augment::{augment_crop, sample_rng, Augment};
 use crate::error::{Error, Result};
 
 /// Network input normalisation (the names match `cavepi.normalize`).
@@ -159,23 +159,41 @@ impl SegData {
         conv: &InputConvention,
         aug: Option<(&Augment, u64, usize)>,
     ) -> (Vec<f32>, Vec<f32>, Vec<u8>) {
+        self.batch_cropped(indices, conv, aug, None)
+    }
+
+    /// [`SegData::batch`] of random `crop` windows (`[H, W]`, each no larger than [`SegData::hw`]):
+    /// tensors of `[N, 3, crop H, crop W]`. With `aug`, each sample's window is drawn from its
+    /// own generator ([`crate::augment::augment_crop`]); without (validation), the crop is
+    /// ignored and the samples are whole.
+    pub fn batch_cropped(
+        &self,
+        indices: &[usize],
+        conv: &InputConvention,
+        aug: Option<(&Augment, u64, usize)>,
+        crop: Option<[usize; 2]>,
+    ) -> (Vec<f32>, Vec<f32>, Vec<u8>) {
         let hw = self.hw;
+        let out_hw = match (aug, crop) {
+            (Some(_), Some(c)) => c,
+            _ => hw,
+        };
         let per: Vec<(Vec<f32>, Vec<u8>)> = indices
             .par_iter()
             .map(|&i| {
                 let (img, mask) = match aug {
                     Some((a, seed, epoch)) => {
-                        augment(a, &self.images[i], &self.masks[i], hw, &mut sample_rng(seed, epoch, i))
+                        augment_crop(a, &self.images[i], &self.masks[i], hw, crop, &mut sample_rng(seed, epoch, i))
                     }
                     None => (self.images[i].iter().map(|&p| p as f32 / 255.0).collect(), self.masks[i].clone()),
                 };
                 let mut x = Vec::with_capacity(img.len());
-                conv.to_chw(&img, hw, &mut x);
+                conv.to_chw(&img, out_hw, &mut x);
                 (x, mask)
             })
             .collect();
-        let mut x = Vec::with_capacity(per.len() * 3 * hw[0] * hw[1]);
-        let mut truth = Vec::with_capacity(per.len() * hw[0] * hw[1]);
+        let mut x = Vec::with_capacity(per.len() * 3 * out_hw[0] * out_hw[1]);
+        let mut truth = Vec::with_capacity(per.len() * out_hw[0] * out_hw[1]);
         for (xi, mi) in per {
             x.extend(xi);
             truth.extend(mi);

@@ -15,6 +15,13 @@
 //! `Concat` and `Resize` (linear, `half_pixel`: PyTorch's bilinear with align_corners=False; the
 //! ASPP pooling branch back to the feature map and the logits to the input size);
 //! dropout is absent (eval mode).
+//!
+//! A decision bias `delta` ([`export_onnx_biased`], from [`crate::calibrate`]) is added to the
+//! bias of the last convolution's caveline outputs, so the exported logits satisfy
+//! `l1 - l0 = (l1 - l0 of the network) + delta` everywhere: for `lite` the head's channels 4 to 7
+//! (the pixel shuffle takes class `c` from channels `4c .. 4c + 3`), for `deeplabv3-mnv3l`
+//! `classifier.4`'s channel 1, before the bilinear upsampling (whose weights sum to 1, so a
+//! constant passes through it unchanged). The value is recorded as [`KEY_DECISION_BIAS`].
 
 use prost::Message as _;
 use tract_onnx::pb;
@@ -29,9 +36,20 @@ use crate::net::NetRef;
 pub const KEY_CLASSES: &str = "cavepi.classes";
 /// Metadata key of the architecture name.
 pub const KEY_ARCH: &str = "cavepi.arch";
+/// Metadata key of the decision bias baked into the caveline logit (informational: the
+/// runtime needs nothing but the logits).
+pub const KEY_DECISION_BIAS: &str = "cavepi.decision_bias";
+
+/// Add `delta` to the caveline outputs of the last layer's bias `b` (`cout` = 2 classes x `per`
+/// sub-pixel channels, class-major).
+fn bias_line_class(b: &mut [f32], delta: f32) {
+    let per = b.len() / 2;
+    b[per..].iter_mut().for_each(|v| *v += delta);
+}
 
 struct OnnxBuilder<'a> {
     net: &'a Lite,
+    delta: f32,
     nodes: Vec<pb::NodeProto>,
     inits: Vec<pb::TensorProto>,
     n: usize,
@@ -124,7 +142,10 @@ impl GraphBuilder for OnnxBuilder<'_> {
     type T = String;
 
     fn conv(&mut self, s: &ConvSpec, x: &String) -> Result<String> {
-        let (w, b) = self.net.folded(s)?;
+        let (w, mut b) = self.net.folded(s)?;
+        if s.name == crate::model::HEAD {
+            bias_line_class(&mut b, self.delta);
+        }
         let (wn, bn) = (format!("{}.weight", s.name), format!("{}.bias", s.name));
         self.inits.push(tensor(&wn, vec![s.cout as i64, s.cin as i64, s.k as i64, s.k as i64], &w));
         self.inits.push(tensor(&bn, vec![s.cout as i64], &b));
@@ -164,6 +185,7 @@ impl GraphBuilder for OnnxBuilder<'_> {
 
 struct DlOnnxBuilder<'a> {
     net: &'a DeepLab,
+    delta: f32,
     nodes: Vec<pb::NodeProto>,
     inits: Vec<pb::TensorProto>,
     n: usize,
@@ -187,7 +209,10 @@ impl DlBuilder for DlOnnxBuilder<'_> {
     type T = String;
 
     fn conv(&mut self, c: &DlConv, x: &String) -> Result<String> {
-        let (w, b) = self.net.folded(c)?;
+        let (w, mut b) = self.net.folded(c)?;
+        if c.conv == self.net.layout.cls.conv {
+            bias_line_class(&mut b, self.delta);
+        }
         let (wn, bn) = (format!("{}.weight", c.conv), format!("{}.bias", c.conv));
         self.inits.push(tensor(&wn, c.weight_shape().iter().map(|&d| d as i64).collect(), &w));
         self.inits.push(tensor(&bn, vec![c.cout as i64], &b));
@@ -245,10 +270,27 @@ pub fn export_onnx<'a>(
     conv: &InputConvention,
     extra: &[(String, String)],
 ) -> Result<Vec<u8>> {
+    export_onnx_biased(net, hw, conv, extra, None)
+}
+
+/// [`export_onnx`] with a decision bias: `Some(delta)` adds `delta` to the caveline logit (the
+/// last layer's caveline bias, see the module documentation) and records it as
+/// [`KEY_DECISION_BIAS`]; `None` is [`export_onnx`].
+pub fn export_onnx_biased<'a>(
+    net: impl Into<NetRef<'a>>,
+    hw: [usize; 2],
+    conv: &InputConvention,
+    extra: &[(String, String)],
+    decision_bias: Option<f64>,
+) -> Result<Vec<u8>> {
+    if let Some(d) = decision_bias.filter(|d| !d.is_finite()) {
+        return Err(crate::error::Error::Config(format!("decision bias {d}: must be finite")));
+    }
+    let delta = decision_bias.unwrap_or(0.0) as f32;
     let input = "input".to_string();
     let (mut nodes, initializer, out, arch, graph_name) = match net.into() {
         NetRef::Lite(net) => {
-            let mut b = OnnxBuilder { net, nodes: Vec::new(), inits: Vec::new(), n: 0 };
+            let mut b = OnnxBuilder { net, delta, nodes: Vec::new(), inits: Vec::new(), n: 0 };
             let out = lite_graph(&mut b, &input, hw)?;
             (b.nodes, b.inits, out, crate::net::LITE, "cavepi_lite")
         }
@@ -261,7 +303,7 @@ pub fn export_onnx<'a>(
                     crate::deeplab::ARCH
                 )));
             }
-            let mut b = DlOnnxBuilder { net, nodes: Vec::new(), inits: Vec::new(), n: 0 };
+            let mut b = DlOnnxBuilder { net, delta, nodes: Vec::new(), inits: Vec::new(), n: 0 };
             let out = deeplab_graph(&mut b, &net.layout, &input, hw)?;
             (b.nodes, b.inits, out, crate::deeplab::ARCH, "cavepi_deeplabv3_mnv3l")
         }
@@ -279,6 +321,9 @@ pub fn export_onnx<'a>(
         meta(KEY_CLASSES, "background,caveline".into()),
         meta(KEY_ARCH, arch.into()),
     ];
+    if let Some(d) = decision_bias {
+        metadata_props.push(meta(KEY_DECISION_BIAS, format!("{d}")));
+    }
     metadata_props.extend(extra.iter().map(|(k, v)| meta(k, v.clone())));
     let model = pb::ModelProto {
         ir_version: 8,

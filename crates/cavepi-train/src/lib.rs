@@ -8,17 +8,20 @@
 //! - [`schedule`]: the paper's cosine annealing (PyTorch `CosineAnnealingLR`).
 //! - [`optim`]: Adam with PyTorch's defaults, its state open for checkpoints.
 //! - [`augment`]: flips, rotation, gamma / contrast / brightness, colour cast, blur, noise,
-//!   deterministic for a seed.
+//!   random crops, deterministic for a seed.
 //! - [`data`]: labelled folders (several layouts), resized into memory; batches.
 //! - [`trainer`]: the loop, validation every epoch, checkpoints, metrics log and curve.
 //! - [`checkpoint`]: safetensors with the optimiser state and the epoch, for `--resume`.
 //! - [`export`]: ONNX for cavepi's runtime, with its metadata.
+//! - [`calibrate`]: the decision bias on the caveline logit that maximises the validation IoU,
+//!   baked into the export.
 //!
 //! Known limitations (intentional): float32 on the CPU; `cuda` builds candle's CUDA backend
 //! but is untested here (no GPU); two architectures (`lite`, `deeplabv3-mnv3l`); two classes.
 #![deny(missing_docs)]
 
 pub mod augment;
+pub mod calibrate;
 pub mod checkpoint;
 pub mod data;
 pub mod deeplab;

@@ -81,6 +81,10 @@ pub const LITE: [ConvSpec; 11] = [
     ConvSpec { name: "head", cin: 8, cout: 8, k: 3, stride: 1, dilation: 1, bn_relu: false },
 ];
 
+/// Name of the last layer: 2 classes x (2 x 2) sub-pixel channels, class-major (channels
+/// `4c .. 4c + 3` are class `c`, the pixel shuffle of the graph).
+pub const HEAD: &str = "head";
+
 /// The spatial factor the input size must be a multiple of.
 pub const SIZE_MULTIPLE: usize = 8;
 
@@ -121,7 +125,7 @@ pub(crate) fn lite_graph<B: GraphBuilder>(b: &mut B, x: &B::T, hw: [usize; 2]) -
     let p2 = b.conv(spec("proj2"), &d2)?;
     let u2 = b.up2(&p2)?;
     let d1 = b.add(&u2, &s1)?;
-    let h = b.conv(spec("head"), &d1)?;
+    let h = b.conv(spec(HEAD), &d1)?;
     b.pixel_shuffle2(&h, [hw[0] / 2, hw[1] / 2])
 }
 

@@ -2,10 +2,14 @@
 //! last checkpoints, the metrics log and the training curve.
 //!
 //! Determinism: the initial weights come from `seed`, the shuffle of epoch `e` from
-//! `(seed, e)`, every augmentation from `(seed, e, sample)`; candle's CPU kernels reduce in a
-//! fixed order for a given thread count. So two runs with the same seed, data and thread count
-//! give the same weights bit for bit, and a run resumed from the checkpoint of epoch `e` is the
-//! same as one that never stopped.
+//! `(seed, e)`, every augmentation (and the random crop window) from `(seed, e, sample)`;
+//! candle's CPU kernels reduce in a fixed order for a given thread count. So two runs with the
+//! same seed, data and thread count give the same weights bit for bit, and a run resumed from
+//! the checkpoint of epoch `e` is the same as one that never stopped.
+//!
+//! With [`TrainConfig::crop`], training batches are random windows of the samples; validation
+//! ([`Trainer::evaluate`]) and the decision-bias calibration ([`Trainer::calibrate_bias`]) run on
+//! whole samples.
 //!
 //! Progress is pushed to the caller through [`Event`]s; the loop itself prints nothing.
 
@@ -16,6 +20,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::augment::Augment;
+use crate::calibrate::{BiasSweep, Calibration};
 use crate::checkpoint;
 use crate::data::{InputConvention, SegData};
 use crate::deeplab::DeepLabConfig;
@@ -49,6 +54,12 @@ pub struct TrainConfig {
     pub augment: Augment,
     /// Input normalisation and channel order (written into the exported model).
     pub input: InputConvention,
+    /// Train on random `[H, W]` windows of the (augmented) samples instead of whole ones: each
+    /// side a multiple of the architecture's size multiple, no larger than [`TrainConfig::hw`].
+    /// Validation and the export stay at `hw` (the networks are fully convolutional). Absent
+    /// (older checkpoints too): whole samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub crop: Option<[usize; 2]>,
 }
 
 impl TrainConfig {
@@ -66,6 +77,7 @@ impl TrainConfig {
             schedule: CosineAnnealing::paper(),
             augment: Augment::default(),
             input: InputConvention::paper(),
+            crop: None,
         }
     }
 
@@ -90,6 +102,21 @@ impl TrainConfig {
                 "size {w}x{h}: for {} each side must be a multiple of {multiple}, {multiple} to 2048",
                 self.arch
             )));
+        }
+        if let Some([ch, cw]) = self.crop {
+            if ch < multiple
+                || cw < multiple
+                || !ch.is_multiple_of(multiple)
+                || !cw.is_multiple_of(multiple)
+                || ch > h
+                || cw > w
+            {
+                return Err(Error::Config(format!(
+                    "crop {cw}x{ch}: for {} each side must be a multiple of {multiple}, from {multiple} to the \
+                     training size {w}x{h}",
+                    self.arch
+                )));
+            }
         }
         if !(self.schedule.base_lr > 0.0 && self.schedule.base_lr.is_finite()) {
             return Err(Error::Config(format!("learning rate {}: must be positive", self.schedule.base_lr)));
@@ -199,8 +226,8 @@ impl Trainer {
         })
     }
 
-    fn tensors(&self, x: Vec<f32>, t: Vec<f32>, n: usize) -> Result<(Tensor, Tensor)> {
-        let [h, w] = self.config.hw;
+    fn tensors(&self, x: Vec<f32>, t: Vec<f32>, n: usize, hw: [usize; 2]) -> Result<(Tensor, Tensor)> {
+        let [h, w] = hw;
         let dev = self.net.device().clone();
         Ok((Tensor::from_vec(x, (n, 3, h, w), &dev)?, Tensor::from_vec(t, (n, 1, h, w), &dev)?))
     }
@@ -221,8 +248,9 @@ impl Trainer {
         let steps = order.len().div_ceil(self.config.batch);
         let mut sum = 0.0;
         for (s, idx) in order.chunks(self.config.batch).enumerate() {
-            let (x, t, _) = train.batch(idx, &self.config.input, Some((&self.config.augment, self.config.seed, epoch)));
-            let (x, t) = self.tensors(x, t, idx.len())?;
+            let aug = Some((&self.config.augment, self.config.seed, epoch));
+            let (x, t, _) = train.batch_cropped(idx, &self.config.input, aug, self.config.crop);
+            let (x, t) = self.tensors(x, t, idx.len(), self.config.crop.unwrap_or(self.config.hw))?;
             let logits = self.net.forward(&x, true)?;
             let l = loss(self.config.loss, &logits, &t)?;
             let grads = l.backward()?;
@@ -246,12 +274,32 @@ impl Trainer {
         let per = data.hw[0] * data.hw[1];
         for idx in all.chunks(self.config.batch.clamp(1, 8)) {
             let (x, t, truth) = data.batch(idx, &self.config.input, None);
-            let (x, t) = self.tensors(x, t, idx.len())?;
+            let (x, t) = self.tensors(x, t, idx.len(), data.hw)?;
             let logits = self.net.forward(&x, false)?;
             sum += loss(self.config.loss, &logits, &t)?.to_scalar::<f32>()? as f64 * idx.len() as f64;
             conf.add_logits(&logits.flatten_all()?.to_vec1::<f32>()?, &truth, per)?;
         }
         Ok((sum / data.len().max(1) as f64, conf))
+    }
+
+    /// Decision-bias calibration of the network as it stands on `data` (the validation set):
+    /// the logits once in evaluation mode, then the `delta` of `grid` (ascending; see
+    /// [`crate::calibrate::bias_grid`]) that maximises the caveline IoU summed over the set when
+    /// a pixel is caveline iff `l1 - l0 + delta > 0`.
+    pub fn calibrate_bias(&mut self, data: &SegData, grid: &[f64]) -> Result<Calibration> {
+        if data.is_empty() {
+            return Err(Error::Config("decision-bias calibration: no validation samples".into()));
+        }
+        let mut sweep = BiasSweep::new(grid)?;
+        let all: Vec<usize> = (0..data.len()).collect();
+        let per = data.hw[0] * data.hw[1];
+        for idx in all.chunks(self.config.batch.clamp(1, 8)) {
+            let (x, t, truth) = data.batch(idx, &self.config.input, None);
+            let (x, _) = self.tensors(x, t, idx.len(), data.hw)?;
+            let logits = self.net.forward(&x, false)?;
+            sweep.add_logits(&logits.flatten_all()?.to_vec1::<f32>()?, &truth, per)?;
+        }
+        Ok(sweep.calibration())
     }
 }
 
@@ -282,6 +330,10 @@ impl RunFiles {
     /// `curve.png`.
     pub fn curve(&self) -> PathBuf {
         self.dir.join("curve.png")
+    }
+    /// `calibration.json`: the decision-bias calibration ([`Calibration`]), when one was run.
+    pub fn calibration(&self) -> PathBuf {
+        self.dir.join("calibration.json")
     }
 }
 

@@ -1,14 +1,17 @@
 //! The export round trip: candle's forward, cavepi's tract runtime and onnxruntime (the Python
 //! peer) agree on the exported `lite` within max abs 1e-4 on random inputs, and the runtime
-//! reads the metadata. A missing Python or onnxruntime fails the test (testkit policy).
+//! reads the metadata; a decision bias baked into the export shifts `l1 - l0` by exactly that
+//! much everywhere, for `lite` and `deeplabv3-mnv3l`. A missing Python or onnxruntime fails the
+//! test (testkit policy).
 
 mod common;
 
 use candle_core::{Device, Tensor};
 use cavepi_onnx::metadata::{resolve, ModelInfo, Requested};
 use cavepi_onnx::{ChannelOrder, Normalisation, OnnxSegmenter, SegmenterConfig};
-use cavepi_train::export::export_onnx;
-use cavepi_train::{InputConvention, Lite};
+use cavepi_train::deeplab::{DeepLab, DeepLabConfig};
+use cavepi_train::export::{export_onnx, export_onnx_biased, KEY_DECISION_BIAS};
+use cavepi_train::{InputConvention, Lite, NetRef};
 
 const TOL: f32 = 1e-4;
 
@@ -84,4 +87,63 @@ fn agree(hw: [usize; 2]) {
         eprintln!("input {i}: candle vs onnxruntime max abs {d:e}");
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `l1 - l0` per pixel of `[1, 2, H, W]` logits.
+fn margins(l: &[f32]) -> Vec<f32> {
+    let p = l.len() / 2;
+    (0..p).map(|i| l[p + i] - l[i]).collect()
+}
+
+/// Export `net` plain and with the decision bias `delta`; through tract and onnxruntime, the
+/// biased model's `l1 - l0` is the plain one's plus `delta` at every pixel and `l0` is unchanged.
+fn bias_shifts_the_margin(net: NetRef<'_>, hw: [usize; 2], delta: f64, tag: &str) {
+    let dir = cavepi_testkit::temp_dir(&format!("train-export-bias-{tag}"));
+    let conv = InputConvention::imagenet_rgb();
+    let (plain, biased) = (dir.join("plain.onnx"), dir.join("biased.onnx"));
+    std::fs::write(&plain, export_onnx(net, hw, &conv, &[]).unwrap()).unwrap();
+    std::fs::write(&biased, export_onnx_biased(net, hw, &conv, &[], Some(delta)).unwrap()).unwrap();
+    let key = |p: &std::path::Path| ModelInfo::read(p).unwrap().metadata.get(KEY_DECISION_BIAS).cloned();
+    assert_eq!(key(&plain), None);
+    assert_eq!(key(&biased).map(|v| v.parse::<f64>().unwrap()), Some(delta));
+    let load = |p: &std::path::Path| {
+        OnnxSegmenter::load_with(p, SegmenterConfig { threads: Some(1), ..Default::default() }).unwrap()
+    };
+    let (sp, sb) = (load(&plain), load(&biased));
+    let py = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "onnxruntime, numpy", "onnxruntime numpy");
+    let mut g = cavepi_core::rng::Rng::new(23, 4);
+    for i in 0..2 {
+        let x: Vec<f32> = (0..3 * hw[0] * hw[1]).map(|_| g.gauss(1.2) as f32).collect();
+        let runs = [
+            ("tract", sp.infer_logits(&x).unwrap(), sb.infer_logits(&x).unwrap()),
+            (
+                "onnxruntime",
+                common::onnxruntime_logits(&py, &plain, &x, hw, &dir, &format!("p{i}")),
+                common::onnxruntime_logits(&py, &biased, &x, hw, &dir, &format!("b{i}")),
+            ),
+        ];
+        for (rt, p, b) in runs {
+            let (mp, mb) = (margins(&p), margins(&b));
+            let d = mp.iter().zip(&mb).map(|(a, b)| (b - a - delta as f32).abs()).fold(0.0, f32::max);
+            let n = p.len() / 2;
+            let d0 = max_abs(&p[..n], &b[..n]);
+            eprintln!("{tag} {rt} input {i}: max |margin shift - {delta}| {d:e}, background logit max abs {d0:e}");
+            assert!(d <= TOL, "{tag} {rt}: the margin moved by {delta} +- {d}");
+            assert!(d0 <= TOL, "{tag} {rt}: the background logit moved by {d0}");
+            // the shift changes decisions, or the test would not see a wrong channel
+            assert!(mp.iter().zip(&mb).any(|(a, b)| (*a > 0.0) != (*b > 0.0)), "{tag} {rt}: no decision changed");
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn decision_bias_shifts_the_caveline_margin_in_the_export() {
+    let hw = [48, 64];
+    let lite = trained_net(6, hw);
+    bias_shifts_the_margin(NetRef::Lite(&lite), hw, 0.7, "lite");
+    bias_shifts_the_margin(NetRef::Lite(&lite), hw, -1.3, "lite-neg");
+    let small = DeepLabConfig { width_mult: 0.25, aspp_channels: 32 };
+    let dl = DeepLab::new(small, 5, &Device::Cpu).unwrap();
+    bias_shifts_the_margin(NetRef::DeepLab(&dl), [32, 48], 0.4, "deeplab");
 }

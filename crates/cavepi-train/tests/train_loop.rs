@@ -1,6 +1,7 @@
 //! The training loop end to end on a tiny synthetic set (seconds): it lowers the loss and
 //! raises the caveline IoU, two runs with one seed are identical bit for bit, and a run
-//! resumed from a checkpoint ends exactly where an uninterrupted run ends.
+//! resumed from a checkpoint ends exactly where an uninterrupted run ends; the same with random
+//! crops; the decision-bias calibration never lowers the validation IoU.
 
 mod common;
 
@@ -104,4 +105,68 @@ fn bad_config_and_checkpoint_are_errors() {
     let mut t = Trainer::new(config(1), &Device::Cpu).unwrap();
     assert!(t.train_epoch(&common::lines(2, [16, 16], 1, 1.0), &mut |_| {}).is_err(), "size mismatch must be an error");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn random_crops_train_validate_at_full_size_and_resume_exactly() {
+    let (train, val) = (common::lines(24, [32, 32], 1, 1.0), common::lines(8, [32, 32], 2, 1.0));
+    let crop = |epochs| TrainConfig { crop: Some([16, 16]), ..config(epochs) };
+    let mut t = Trainer::new(crop(12), &Device::Cpu).unwrap();
+    let (l0, c0) = t.evaluate(&val).unwrap();
+    let dir = cavepi_testkit::temp_dir("train-crop");
+    let files = RunFiles { dir: dir.clone() };
+    fit(&mut t, &train, &val, &files, &mut |_| {}).unwrap();
+    let (l1, c1) = t.evaluate(&val).unwrap();
+    let (i0, i1) = (c0.iou()[1].unwrap_or(0.0), c1.iou()[1].unwrap_or(0.0));
+    let losses: Vec<f64> = t.history.iter().map(|r| r.train_loss).collect();
+    eprintln!("crop 16 of 32: val loss {l0} -> {l1}, caveline IoU {i0} -> {i1}, train losses {losses:?}");
+    assert!(losses[11] < 0.7 * losses[0], "train loss {losses:?}");
+    assert!(l1 < l0 && i1 > i0 + 0.1, "validation at full size: loss {l0} -> {l1}, IoU {i0} -> {i1}");
+    // the crop is part of the configuration: checkpoints keep it
+    let ck = Trainer::resume(&files.last(), &Device::Cpu).unwrap();
+    assert_eq!(ck.config.crop, Some([16, 16]));
+
+    // the calibration on the same validation set: never worse than delta 0, which is the
+    // trainer's own decision
+    let cal = t.calibrate_bias(&val, &cavepi_train::calibrate::bias_grid()).unwrap();
+    assert_eq!(cal.before, c1);
+    assert!(cal.iou_caveline_after() >= cal.iou_caveline_before(), "{cal:?}");
+    eprintln!("calibration: delta {} IoU {} -> {}", cal.delta, cal.iou_caveline_before(), cal.iou_caveline_after());
+
+    // deterministic, and a resumed cropped run ends where an uninterrupted one does
+    let run = |epochs: usize, dir: &std::path::Path| {
+        let mut t = Trainer::new(crop(epochs), &Device::Cpu).unwrap();
+        fit(&mut t, &train, &val, &RunFiles { dir: dir.to_path_buf() }, &mut |_| {}).unwrap();
+        t
+    };
+    let (da, db) = (cavepi_testkit::temp_dir("crop-a"), cavepi_testkit::temp_dir("crop-b"));
+    let a = run(2, &da);
+    let first = run(1, &db);
+    assert_eq!(params(&first), params(&run(1, &db)), "two cropped runs with one seed differ");
+    let mut r = Trainer::resume(&RunFiles { dir: db.clone() }.last(), &Device::Cpu).unwrap();
+    r.config.epochs = 2;
+    fit(&mut r, &train, &val, &RunFiles { dir: db.clone() }, &mut |_| {}).unwrap();
+    assert_eq!(params(&r), params(&a), "resumed cropped run differs from the uninterrupted one");
+    // and the crop changes what is trained
+    let mut whole = Trainer::new(config(1), &Device::Cpu).unwrap();
+    whole.train_epoch(&train, &mut |_| {}).unwrap();
+    assert_ne!(params(&whole), params(&first));
+    for d in [dir, da, db] {
+        std::fs::remove_dir_all(d).ok();
+    }
+}
+
+#[test]
+fn a_bad_crop_is_refused_naming_it() {
+    for (crop, want) in [([20, 20], "crop 20x20"), ([16, 40], "crop 40x16"), ([0, 16], "crop 16x0")] {
+        let e = Trainer::new(TrainConfig { crop: Some(crop), ..config(1) }, &Device::Cpu).err().unwrap().to_string();
+        assert!(e.contains(want) && e.contains("multiple of 8") && e.contains("32x32"), "{e}");
+    }
+    // a crop of the whole sample is allowed, and old configurations without the field still load
+    Trainer::new(TrainConfig { crop: Some([32, 32]), ..config(1) }, &Device::Cpu).unwrap();
+    let mut json = serde_json::to_value(config(1)).unwrap();
+    assert!(json.get("crop").is_none(), "no crop is not written");
+    json.as_object_mut().unwrap().remove("crop");
+    let back: TrainConfig = serde_json::from_value(json).unwrap();
+    assert_eq!(back, config(1));
 }

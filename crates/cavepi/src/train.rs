@@ -70,6 +70,19 @@ pub(crate) struct TrainArgs {
     /// No augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Train on random N x N (or WxH) windows of the augmented samples: steps about
+    /// (size / crop)^2 times cheaper for the same number of samples. Multiples of 8 (16 for
+    /// deeplabv3-mnv3l), at most --size; validation and the export stay at --size [default: none].
+    #[arg(long, value_name = "N")]
+    crop: Option<String>,
+    /// After training, choose the decision bias on the caveline logit that maximises the
+    /// validation caveline IoU (grid -3.0 to 3.0, step 0.1) and bake it into the export
+    /// (the default).
+    #[arg(long, overrides_with = "no_calibrate_bias")]
+    calibrate_bias: bool,
+    /// Export the best epoch's logits unchanged (no decision-bias calibration).
+    #[arg(long, overrides_with = "calibrate_bias")]
+    no_calibrate_bias: bool,
     /// Start from the weights of a checkpoint (a run's best.safetensors, or `default`: the
     /// shipped model's, models/lite-default.safetensors) with a fresh optimiser and schedule:
     /// fine-tuning. Its architecture, input size and input convention are kept unless the flags
@@ -115,6 +128,9 @@ fn apply_flags(base: TrainConfig, a: &TrainArgs) -> Result<TrainConfig> {
     }
     if let Some(s) = &a.size {
         c.hw = parse_size(s)?;
+    }
+    if let Some(s) = &a.crop {
+        c.crop = Some(parse_size(s).map_err(|e| anyhow::anyhow!("--crop: {e:#}"))?);
     }
     if let Some(l) = &a.loss {
         c.loss = l.parse().map_err(|e| anyhow::anyhow!("--loss: {e}"))?;
@@ -172,6 +188,7 @@ fn check_resume_flags(ck: &TrainConfig, a: &TrainArgs) -> Result<()> {
         (want.seed != ck.seed, "--seed"),
         (want.input != ck.input, "--normalize/--channel-order"),
         (want.augment != ck.augment, "--no-augment"),
+        (want.crop != ck.crop, "--crop"),
     ]
     .into_iter()
     .filter_map(|(d, n)| d.then_some(n))
@@ -262,9 +279,10 @@ fn init_trainer(path: &Path, a: &TrainArgs, device: &cavepi_train::Device) -> Re
 }
 
 fn describe(c: &TrainConfig) -> String {
+    let crop = c.crop.map(|[h, w]| format!(" (random {w}x{h} crops)")).unwrap_or_default();
     format!(
-        "arch {}, {} epochs, batch {}, input {}x{}, loss {}, Adam lr {} cosine T_max {} (eta_min {}), seed {}, augment {}, \
-         normalise {} {}",
+        "arch {}, {} epochs, batch {}, input {}x{}{crop}, loss {}, Adam lr {} cosine T_max {} (eta_min {}), seed {}, \
+         augment {}, normalise {} {}",
         c.arch,
         c.epochs,
         c.batch,
@@ -381,7 +399,6 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     run_with_progress(&mut trainer, &train_data, &val_data, &files, a.quiet)?;
     let train_s = t0.elapsed().as_secs_f64();
-    export_best(&trainer, &files, &a.out, &data_desc)?;
     let best = trainer.history.iter().max_by(|x, y| x.val_miou.total_cmp(&y.val_miou));
     if let Some(b) = best {
         println!(
@@ -389,6 +406,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
             b.epoch, b.val_miou, b.val_iou_caveline, b.val_iou_background, train_s
         );
     }
+    export_best(&trainer, &files, &a.out, &data_desc, (!a.no_calibrate_bias).then_some(&val_data))?;
     println!("wrote {}", a.out.display());
     Ok(())
 }
@@ -428,11 +446,13 @@ fn run_with_progress(t: &mut Trainer, train: &SegData, val: &SegData, files: &Ru
     Ok(())
 }
 
-/// Export the best checkpoint (or the last one if none was better) to `out`.
-fn export_best(t: &Trainer, files: &RunFiles, out: &Path, data: &str) -> Result<()> {
+/// Export the best checkpoint (or the last one if none was better) to `out`; with `calibrate`
+/// (the validation data), the decision bias chosen on it is baked in, printed, written to
+/// RUN_DIR/calibration.json and into the model's metadata.
+fn export_best(t: &Trainer, files: &RunFiles, out: &Path, data: &str, calibrate: Option<&SegData>) -> Result<()> {
     let best_path = files.best();
     let src = if best_path.is_file() { best_path } else { files.last() };
-    let ck = cavepi_train::checkpoint::load(&src, t.net.device())?;
+    let mut ck = Trainer::resume(&src, t.net.device())?;
     let best = ck.history.last().copied();
     let mut extra = vec![
         ("cavepi.train.data".to_string(), data.to_string()),
@@ -444,7 +464,31 @@ fn export_best(t: &Trainer, files: &RunFiles, out: &Path, data: &str) -> Result<
         extra.push(("cavepi.train.val_miou".into(), format!("{:.4}", b.val_miou)));
         extra.push(("cavepi.train.val_iou_caveline".into(), format!("{:.4}", b.val_iou_caveline)));
     }
-    let bytes = cavepi_train::export::export_onnx(&ck.net, ck.config.hw, &ck.config.input, &extra)?;
+    let delta = match calibrate {
+        Some(val) => {
+            let cal = ck.calibrate_bias(val, &cavepi_train::calibrate::bias_grid())?;
+            let (before, after) = (cal.iou_caveline_before(), cal.iou_caveline_after());
+            println!(
+                "decision bias {:+.1} on the caveline logit (chosen on {} validation samples): val caveline IoU \
+                 {before:.4} -> {after:.4}, mIoU {:.4} -> {:.4}",
+                cal.delta,
+                val.len(),
+                cal.before.miou(),
+                cal.after.miou()
+            );
+            let path = files.calibration();
+            let mut record = cal.to_json();
+            record["checkpoint"] = serde_json::json!(src.display().to_string());
+            record["val_samples"] = serde_json::json!(val.len());
+            std::fs::write(&path, serde_json::to_string_pretty(&record)?)
+                .with_context(|| format!("cannot write {}", path.display()))?;
+            extra.push(("cavepi.train.val_iou_caveline_calibrated".into(), format!("{after:.4}")));
+            extra.push(("cavepi.train.val_miou_calibrated".into(), format!("{:.4}", cal.after.miou())));
+            Some(cal.delta)
+        }
+        None => None,
+    };
+    let bytes = cavepi_train::export::export_onnx_biased(&ck.net, ck.config.hw, &ck.config.input, &extra, delta)?;
     if let Some(d) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
     }

@@ -1,5 +1,6 @@
 //! `cavepi train` end to end: twin data at a tiny size, export, the runtime loads the model,
-//! resume extends the run, and bad input is a clear error.
+//! resume extends the run, random crops and the decision-bias calibration, and bad input is a
+//! clear error.
 
 use std::path::Path;
 use std::process::{Command, Output};
@@ -99,12 +100,15 @@ fn synthetic_training_exports_a_model_the_runtime_scores_and_resume_extends_it()
 #[test]
 fn bad_input_is_a_clear_error() {
     let d = cavepi_testkit::temp_dir("cli-train-bad");
-    let cases: [(&[&str], &str); 5] = [
+    let cases: [(&[&str], &str); 8] = [
         (&["train"], "give training data"),
         (&["train", "--synthetic", "16", "--size", "30"], "multiple of 8"),
         (&["train", "--synthetic", "16", "--arch", "resnet"], "--arch resnet"),
         (&["train", "--data", "/nonexistent/cavepi-data"], "/nonexistent/cavepi-data"),
         (&["train", "--synthetic", "16", "--loss", "focal"], "expected ce, wce, dice or ce+dice"),
+        (&["train", "--synthetic", "16", "--size", "32", "--crop", "20"], "crop 20x20"),
+        (&["train", "--synthetic", "16", "--size", "32", "--crop", "64"], "crop 64x64"),
+        (&["train", "--synthetic", "16", "--crop", "big"], "--crop"),
     ];
     for (args, want) in cases {
         let run = d.join("run");
@@ -113,5 +117,56 @@ fn bad_input_is_a_clear_error() {
         assert!(!o.status.success(), "{args:?} succeeded: {t}");
         assert!(t.contains(want), "{args:?}: {t}");
     }
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn random_crops_and_the_decision_bias_calibration() {
+    let d = cavepi_testkit::temp_dir("cli-train-crop");
+    let (run, model) = (d.join("run"), d.join("m.onnx"));
+    let (run_s, model_s) = (run.to_str().unwrap(), model.to_str().unwrap());
+    let with_crop = |crop: &'static str| {
+        let common = ["--batch", "8", "--epochs", "1", "--loss", "ce+dice", "--run-dir", run_s, "--out", model_s, "-q"];
+        [&["train", "--synthetic", "16", "--size", "32", "--crop", crop][..], &common[..]].concat()
+    };
+    let base = with_crop("16");
+    // calibration is on by default: printed, recorded, baked in and named in the metadata
+    let o = cavepi(&base);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("input 32x32 (random 16x16 crops)"), "{t}");
+    assert!(t.contains("decision bias ") && t.contains("val caveline IoU"), "{t}");
+    let cal: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("calibration.json")).unwrap()).unwrap();
+    let delta = cal["decision_bias"].as_f64().unwrap();
+    assert!((-3.0..=3.0).contains(&delta), "{cal}");
+    let (before, after) = (cal["val_iou_caveline_before"].as_f64(), cal["val_iou_caveline_after"].as_f64());
+    assert!(after.unwrap_or(0.0) >= before.unwrap_or(0.0), "{cal}");
+    let has_key = |p: &Path| {
+        let b = std::fs::read(p).unwrap();
+        b.windows(b"cavepi.decision_bias".len()).any(|w| w == b"cavepi.decision_bias")
+    };
+    assert!(has_key(&model));
+    // the model still scores with the runtime (its metadata read, the bias inside the weights)
+    let o = cavepi(&[
+        "eval-seg",
+        "--model",
+        model_s,
+        "--data",
+        run.join("data/val").to_str().unwrap(),
+        "--out",
+        d.join("eval").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    // resuming with another crop is refused
+    let last = run.join("last.safetensors");
+    let o = cavepi(&[&with_crop("8")[..], &["--resume", last.to_str().unwrap()]].concat());
+    assert!(!o.status.success() && text(&o).contains("drop --crop"), "{}", text(&o));
+    // --no-calibrate-bias exports the logits unchanged
+    let o = cavepi(&[&base[..], &["--no-calibrate-bias"]].concat());
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(!t.contains("decision bias"), "{t}");
+    assert!(!has_key(&model));
     std::fs::remove_dir_all(&d).ok();
 }
