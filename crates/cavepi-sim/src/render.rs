@@ -227,11 +227,13 @@ fn ray_heightmap(origin: [f64; 2], cell: f64, depths: &[Vec<f64>], o: &Vec3, d: 
     let region =
         |x: f64, x0: f64, n: i64| (crate::scene::floor_fast((x - x0) / cell).clamp(-1.0, (n - 1) as f64)) as i64;
     let (mut i, mut j) = (region(o.x, origin[0], rows), region(o.y, origin[1], cols));
-    let exit = |k: i64, n: i64, x0: f64, ox: f64, dx: f64| {
+    // reciprocals, so the walk multiplies instead of dividing at every cell
+    let (inv_cell, inv_dx, inv_dy) = (1.0 / cell, 1.0 / d.x, 1.0 / d.y);
+    let exit = |k: i64, n: i64, x0: f64, ox: f64, dx: f64, inv_dx: f64| {
         if dx > 0.0 && k < n - 1 {
-            (x0 + (k + 1) as f64 * cell - ox) / dx
+            (x0 + (k + 1) as f64 * cell - ox) * inv_dx
         } else if dx < 0.0 && k >= 0 {
-            (x0 + k as f64 * cell - ox) / dx
+            (x0 + k as f64 * cell - ox) * inv_dx
         } else {
             f64::INFINITY
         }
@@ -243,12 +245,13 @@ fn ray_heightmap(origin: [f64; 2], cell: f64, depths: &[Vec<f64>], o: &Vec3, d: 
         } else if k >= n - 1 {
             ((n - 2) as usize, 1.0, 0.0)
         } else {
-            (k as usize, (ox - (x0 + k as f64 * cell)) / cell, dx / cell)
+            (k as usize, (ox - (x0 + k as f64 * cell)) * inv_cell, dx * inv_cell)
         }
     };
     let mut t = 0.0;
     loop {
-        let (ti_exit, tj_exit) = (exit(i, rows, origin[0], o.x, d.x), exit(j, cols, origin[1], o.y, d.y));
+        let (ti_exit, tj_exit) =
+            (exit(i, rows, origin[0], o.x, d.x, inv_dx), exit(j, cols, origin[1], o.y, d.y, inv_dy));
         let t_out = ti_exit.min(tj_exit).min(MAX_RANGE_M);
         let (ci, a0, sa) = piece(i, rows, origin[0], o.x, d.x);
         let (cj, b0, sb) = piece(j, cols, origin[1], o.y, d.y);
@@ -1261,7 +1264,8 @@ fn blur_along_motion(rad: &Radiance, cam: &Pinhole, view: &BodyView, views: &[Bo
 
 /// Renders one frame with the physical underwater model (docs/rendering.md): per-channel
 /// attenuation and backscatter, daylight fading with depth, the vehicle's spotlights,
-/// marine snow, motion blur over `optics.blur_subframes` sub-frames when `motion` is given,
+/// marine snow, motion blur over `optics.blur_subframes` instants when `motion` is given
+/// (from one rendered instant: [`blur_along_motion`]),
 /// vignetting, exposure, gain, shot and read noise (from a generator seeded per row by
 /// `(noise_seed, row)`; none without a seed). The rope mask is the primary-ray hit set at
 /// the middle of the exposure (the pose `view`), whatever the blur. Deterministic for a
