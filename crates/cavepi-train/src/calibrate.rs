@@ -105,19 +105,8 @@ impl BiasSweep {
     /// Add `logits` (`[N, 2, H, W]` flattened, `per` = H x W pixels per image) against `truth`
     /// (`[N, H, W]`, > 0 = caveline), as [`Confusion::add_logits`] takes them.
     pub fn add_logits(&mut self, logits: &[f32], truth: &[u8], per: usize) -> Result<()> {
-        if per == 0 || logits.len() != 2 * truth.len() || !truth.len().is_multiple_of(per) {
-            return Err(Error::Config(format!(
-                "bias sweep: {} logits for {} truth pixels of {per} per image",
-                logits.len(),
-                truth.len()
-            )));
-        }
-        for (img, t) in truth.chunks(per).enumerate() {
-            let base = img * 2 * per;
-            let (l0, l1) = (&logits[base..base + per], &logits[base + per..base + 2 * per]);
-            for ((&a, &b), &y) in l0.iter().zip(l1).zip(t) {
-                self.add_margin(b as f64 - a as f64, y > 0);
-            }
+        for (l0, l1, line) in crate::loss::pixel_logits(logits, truth, per, "bias sweep")? {
+            self.add_margin(l1 as f64 - l0 as f64, line);
         }
         Ok(())
     }

@@ -121,23 +121,35 @@ pub struct Confusion {
     pub tn: u64,
 }
 
+/// Each pixel's background and caveline logits and whether it is caveline, from `logits`
+/// (`[N, 2, H, W]` flattened, `per` = H x W pixels per image) and `truth` (`[N, H, W]`, one
+/// byte per pixel, > 0 = caveline); `what` names the caller when the sizes do not match.
+pub(crate) fn pixel_logits<'a>(
+    logits: &'a [f32],
+    truth: &'a [u8],
+    per: usize,
+    what: &str,
+) -> Result<impl Iterator<Item = (f32, f32, bool)> + 'a> {
+    if per == 0 || logits.len() != 2 * truth.len() || !truth.len().is_multiple_of(per) {
+        return Err(Error::Config(format!(
+            "{what}: {} logits for {} truth pixels of {per} per image",
+            logits.len(),
+            truth.len()
+        )));
+    }
+    Ok(truth.chunks(per).enumerate().flat_map(move |(img, t)| {
+        let base = img * 2 * per;
+        let (l0, l1) = (&logits[base..base + per], &logits[base + per..base + 2 * per]);
+        l0.iter().zip(l1).zip(t).map(|((&a, &b), &y)| (a, b, y > 0))
+    }))
+}
+
 impl Confusion {
     /// Add the decisions of `logits` (`[N, 2, H, W]` flattened, `per` = H x W pixels per
     /// image) against `truth` (`[N, H, W]`, one byte per pixel, > 0 = caveline).
     pub fn add_logits(&mut self, logits: &[f32], truth: &[u8], per: usize) -> Result<()> {
-        if per == 0 || logits.len() != 2 * truth.len() || !truth.len().is_multiple_of(per) {
-            return Err(Error::Config(format!(
-                "confusion: {} logits for {} truth pixels of {per} per image",
-                logits.len(),
-                truth.len()
-            )));
-        }
-        for (img, t) in truth.chunks(per).enumerate() {
-            let base = img * 2 * per;
-            let (l0, l1) = (&logits[base..base + per], &logits[base + per..base + 2 * per]);
-            for ((&a, &b), &y) in l0.iter().zip(l1).zip(t) {
-                self.add(b > a, y > 0);
-            }
+        for (l0, l1, line) in pixel_logits(logits, truth, per, "confusion")? {
+            self.add(l1 > l0, line);
         }
         Ok(())
     }

@@ -270,16 +270,29 @@ impl Trainer {
     pub fn evaluate(&mut self, data: &SegData) -> Result<(f64, Confusion)> {
         let mut conf = Confusion::default();
         let mut sum = 0.0;
+        let (kind, per) = (self.config.loss, data.hw[0] * data.hw[1]);
+        self.for_each_eval_batch(data, |logits, target, truth| {
+            sum += loss(kind, logits, target)?.to_scalar::<f32>()? as f64 * (truth.len() / per) as f64;
+            conf.add_logits(&logits.flatten_all()?.to_vec1::<f32>()?, truth, per)
+        })?;
+        Ok((sum / data.len().max(1) as f64, conf))
+    }
+
+    /// The network in evaluation mode over `data` in batches of at most 8 whole samples:
+    /// `f(logits, target, truth)` for each.
+    fn for_each_eval_batch(
+        &mut self,
+        data: &SegData,
+        mut f: impl FnMut(&Tensor, &Tensor, &[u8]) -> Result<()>,
+    ) -> Result<()> {
         let all: Vec<usize> = (0..data.len()).collect();
-        let per = data.hw[0] * data.hw[1];
         for idx in all.chunks(self.config.batch.clamp(1, 8)) {
             let (x, t, truth) = data.batch(idx, &self.config.input, None);
             let (x, t) = self.tensors(x, t, idx.len(), data.hw)?;
             let logits = self.net.forward(&x, false)?;
-            sum += loss(self.config.loss, &logits, &t)?.to_scalar::<f32>()? as f64 * idx.len() as f64;
-            conf.add_logits(&logits.flatten_all()?.to_vec1::<f32>()?, &truth, per)?;
+            f(&logits, &t, &truth)?;
         }
-        Ok((sum / data.len().max(1) as f64, conf))
+        Ok(())
     }
 
     /// Decision-bias calibration of the network as it stands on `data` (the validation set):
@@ -291,14 +304,10 @@ impl Trainer {
             return Err(Error::Config("decision-bias calibration: no validation samples".into()));
         }
         let mut sweep = BiasSweep::new(grid)?;
-        let all: Vec<usize> = (0..data.len()).collect();
         let per = data.hw[0] * data.hw[1];
-        for idx in all.chunks(self.config.batch.clamp(1, 8)) {
-            let (x, t, truth) = data.batch(idx, &self.config.input, None);
-            let (x, _) = self.tensors(x, t, idx.len(), data.hw)?;
-            let logits = self.net.forward(&x, false)?;
-            sweep.add_logits(&logits.flatten_all()?.to_vec1::<f32>()?, &truth, per)?;
-        }
+        self.for_each_eval_batch(data, |logits, _, truth| {
+            sweep.add_logits(&logits.flatten_all()?.to_vec1::<f32>()?, truth, per)
+        })?;
         Ok(sweep.calibration())
     }
 }
