@@ -552,7 +552,9 @@ impl Lit {
 
     /// Ambient backscatter of channel `c` over range `r_m`: B_inf A (1 - exp(-beta_B r)).
     pub fn veil(&self, c: usize, r_m: f64) -> f64 {
-        if r_m.is_infinite() {
+        // no daylight (a cave, night): no veil, and no exponential to take (0 x anything
+        // finite is the same 0)
+        if r_m.is_infinite() || self.ambient_veil[c] == 0.0 {
             return self.ambient_veil[c];
         }
         self.ambient_veil[c] * (1.0 - exp_f32(-(self.optics.beta_b_per_m[c] * r_m)))
@@ -675,7 +677,19 @@ fn exp_f32(x: f64) -> f64 {
 /// with the optical axis, to a digital number, with noise from `z_shot`, `z_read` (standard
 /// normal samples; zero for a noiseless frame).
 pub fn sensor_dn(o: &Optics, radiance: f64, cos_axis: f64, z_shot: f64, z_read: f64) -> u8 {
-    let vig = 1.0 - o.vignetting + o.vignetting * cos_axis.powi(4);
+    sensor_dn_vignetted(o, radiance, vignetting(o, cos_axis), z_shot, z_read)
+}
+
+/// The vignetting factor of a pixel whose ray makes `cos_axis` with the optical axis:
+/// `1 - v + v cos^4`, one value for the pixel's three channels.
+#[inline]
+pub fn vignetting(o: &Optics, cos_axis: f64) -> f64 {
+    1.0 - o.vignetting + o.vignetting * cos_axis.powi(4)
+}
+
+/// [`sensor_dn`] with the pixel's [`vignetting`] factor `vig` given.
+#[inline]
+pub fn sensor_dn_vignetted(o: &Optics, radiance: f64, vig: f64, z_shot: f64, z_read: f64) -> u8 {
     // photo-electrons: full scale (255 DN at unit gain) is full_well_e
     let e = (radiance * vig * o.exposure).max(0.0) * o.full_well_e;
     let e_noisy = e + e.sqrt() * z_shot + o.read_noise_e * z_read;

@@ -96,6 +96,20 @@ fn wall_distance(world: &World, n: f64, e: f64) -> f64 {
     best.sqrt()
 }
 
+/// [`wall_distance`] where it may be below `limit_m`, else infinity: a wall's line is never
+/// farther than its segment, so a point more than `limit_m` (and a nanometre for rounding)
+/// from every wall's line is that far from the walls, and is answered without the
+/// segments. The comparisons with `limit_m` come out as with [`wall_distance`].
+fn wall_distance_within(world: &World, n: f64, e: f64, limit_m: f64) -> f64 {
+    let far = limit_m + 1e-9;
+    let near = |w: &crate::world::WallPlane| ((n - w.a[0]) * w.normal[0] + (e - w.a[1]) * w.normal[1]).abs() < far;
+    if world.walls.planes.iter().any(near) {
+        wall_distance(world, n, e)
+    } else {
+        f64::INFINITY
+    }
+}
+
 /// The look of the primary hit `hit` at `p` (not for [`Hit::None`] and [`Hit::Surface`]).
 fn surface(world: &World, hit: Hit, p: &Vec3) -> Surf {
     use crate::scene::class;
@@ -111,7 +125,8 @@ fn surface(world: &World, hit: Hit, p: &Vec3) -> Surf {
                     normal: Vec3::new(n[0], n[1], n[2]),
                 },
                 Some(sc) => {
-                    let wd = if sc.spec.tank_edge_m > 0.0 { wall_distance(world, p.x, p.y) } else { f64::INFINITY };
+                    let edge = sc.spec.tank_edge_m;
+                    let wd = if edge > 0.0 { wall_distance_within(world, p.x, p.y, edge) } else { f64::INFINITY };
                     let (rgb, class_id, bump) = sc.floor_look([p.x, p.y, p.z], floor_rgb, tile_m, wd);
                     let normal = if bump == [0.0; 2] {
                         Vec3::new(n[0], n[1], n[2])
@@ -666,16 +681,29 @@ fn capsule_boxes(line: &crate::world::Caveline, cam: &Pinhole, pose: &CameraPose
     boxes
 }
 
+/// The unit NED rays through the pixel centres of row `v`, columns `u0..u1` (index 0 is
+/// column `u0`): computed once a row and shared by the rope, object and surface tests.
+fn row_rays(cam: &Pinhole, pose: &CameraPose, v: usize, u0: usize, u1: usize) -> Vec<Vec3> {
+    let r = pose.rot_opt_to_ned;
+    (u0..u1).map(|u| (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize()).collect()
+}
+
 /// Range to the rope along each pixel ray of row `v` (infinity where it misses) and the
-/// segment hit.
-fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<(f64, u32)> {
-    let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
+/// segment hit. `rays`: [`row_rays`] of the row from column `u0`, covering every box.
+fn rope_row(
+    world: &World,
+    pose: &CameraPose,
+    boxes: &[RopeBox],
+    v: usize,
+    rays: &[Vec3],
+    u0: usize,
+) -> Vec<(f64, u32)> {
+    let o = pose.pos_ned_m;
     let rad = world.caveline.radius_m;
-    let mut rope_t = vec![(f64::INFINITY, 0); cam.width_px as usize];
+    let mut rope_t = vec![(f64::INFINITY, 0); u0 + rays.len()];
     for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
         for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
-            let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
-            if let Some(t) = ray_capsule(&o, &d, &bx.a, &bx.b, rad) {
+            if let Some(t) = ray_capsule(&o, &rays[u - u0], &bx.a, &bx.b, rad) {
                 if t < slot.0 {
                     *slot = (t, bx.seg);
                 }
@@ -686,20 +714,27 @@ fn rope_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], 
 }
 
 /// Range, object index and segment of the nearest scene object along each pixel ray of row
-/// `v` (infinity and `u32::MAX` where it misses).
-fn object_row(world: &World, cam: &Pinhole, pose: &CameraPose, boxes: &[RopeBox], v: usize) -> Vec<(f64, u32, u32)> {
-    let mut out = vec![(f64::INFINITY, u32::MAX, 0); cam.width_px as usize];
+/// `v` (infinity and `u32::MAX` where it misses); `rays` as for [`rope_row`].
+fn object_row(
+    world: &World,
+    pose: &CameraPose,
+    boxes: &[RopeBox],
+    v: usize,
+    rays: &[Vec3],
+    u0: usize,
+) -> Vec<(f64, u32, u32)> {
+    let mut out = vec![(f64::INFINITY, u32::MAX, 0); u0 + rays.len()];
     let Some(sc) = world.scene.as_ref() else { return out };
-    let (o, r) = (pose.pos_ned_m, pose.rot_opt_to_ned);
+    let o = pose.pos_ned_m;
     let ns = sc.strands.len();
     for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
         let k = bx.tag as usize;
         for (u, slot) in out.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
-            let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
+            let d = &rays[u - u0];
             let t = if k < ns {
-                ray_capsule(&o, &d, &bx.a, &bx.b, sc.strands[k].line.radius_m)
+                ray_capsule(&o, d, &bx.a, &bx.b, sc.strands[k].line.radius_m)
             } else {
-                ray_marker(&sc.markers[k - ns], &o, &d)
+                ray_marker(&sc.markers[k - ns], &o, d)
             };
             if let Some(t) = t {
                 if t < slot.0 {
@@ -797,7 +832,6 @@ pub fn render_moving(
     }
     let w = cam.width_px as usize;
     let o = pose.pos_ned_m;
-    let r = pose.rot_opt_to_ned;
     // 1. each rope capsule's bounding box in the image (its part in front of the lens)
     let boxes = rope_boxes(world, cam, pose);
     let reach = wall_reach(world, &pose.pos_ned_m);
@@ -816,10 +850,10 @@ pub fn render_moving(
         .enumerate()
         .for_each(|(v, ((img_row, mask_row), class_row))| {
             let mut rng = noise_seed.map(|s| Rng::new(s, v as u64));
-            let rope_t = rope_row(world, cam, pose, &boxes, v);
-            let obj = object_row(world, cam, pose, &objs, v);
-            for u in 0..w {
-                let d = (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize();
+            let rays = row_rays(cam, pose, v, 0, w);
+            let rope_t = rope_row(world, pose, &boxes, v, &rays, 0);
+            let obj = object_row(world, pose, &objs, v, &rays, 0);
+            for (u, &d) in rays.iter().enumerate() {
                 let (hit, best_t) = primary(world, &o, &d, rope_t[u], obj[u], Some(&reach));
                 let p = o + d * best_t;
                 let rgb = match hit {
@@ -989,8 +1023,9 @@ impl ShadowMap {
         let mut row_min = vec![f32::INFINITY; tw * h];
         if w > 0 {
             range_m.par_chunks_mut(w).zip(row_min.par_chunks_mut(tw)).enumerate().for_each(|(j, (row, mins))| {
-                let rope = rope_row(world, &cam, &pose, &boxes, v0 + j);
-                let obj = object_row(world, &cam, &pose, &objs, v0 + j);
+                let rays = row_rays(&cam, &pose, v0 + j, u0, u1);
+                let rope = rope_row(world, &pose, &boxes, v0 + j, &rays, u0);
+                let obj = object_row(world, &pose, &objs, v0 + j, &rays, u0);
                 for (i, r) in row.iter_mut().enumerate() {
                     *r = rope[u0 + i].0.min(obj[u0 + i].0) as f32;
                 }
@@ -1090,11 +1125,11 @@ fn radiance(world: &World, cam: &Pinhole, view: &BodyView, optics: &crate::optic
         .zip(classes.data.par_chunks_mut(w))
         .enumerate()
         .for_each(|(v, (((rgb_row, range_row), mask_row), class_row))| {
-            let rope_t = rope_row(world, cam, &pose, &boxes, v);
-            let obj = object_row(world, cam, &pose, &objs, v);
-            for u in 0..w {
+            let rays = row_rays(cam, &pose, v, 0, w);
+            let rope_t = rope_row(world, &pose, &boxes, v, &rays, 0);
+            let obj = object_row(world, &pose, &objs, v, &rays, 0);
+            for (u, &d) in rays.iter().enumerate() {
                 let (uc, vc) = (u as f64 + 0.5, v as f64 + 0.5);
-                let d = (r * cam.ray(uc, vc)).normalize();
                 let (hit, t) = primary(world, &o, &d, rope_t[u], obj[u], Some(&reach));
                 let p = o + d * t;
                 // a surface's normal, turned towards the camera
@@ -1340,9 +1375,10 @@ pub fn render_physical(
                 }
                 None => [0.0; 6],
             };
+            let vig = crate::optics::vignetting(optics, cos_axis);
             for c in 0..3 {
                 let l = rad_row[u][c] as f64;
-                img_row[3 * u + c] = crate::optics::sensor_dn(optics, l, cos_axis, z[2 * c], z[2 * c + 1]);
+                img_row[3 * u + c] = crate::optics::sensor_dn_vignetted(optics, l, vig, z[2 * c], z[2 * c + 1]);
             }
         }
     });
