@@ -9,12 +9,15 @@
 //! `classes/NNNNNN.png` (the class id of every pixel's nearest surface: 0 background,
 //! 1 caveline, 2 arrow, 3 cookie, 4 root, 5 moss, 6 other rope, 7 crack, 8 tank edge,
 //! 9 wall, 10 ceiling; docs/rendering.md) and `meta.jsonl` (one line per image, in order).
+//! With `--decoys F` a fraction F of the images have decoys: roots, moss and tank edges
+//! painted like the line ([`Decoys`]).
 
 use anyhow::{bail, Context, Result};
 use cavepi_core::frames::{Euler, Vec3};
 use cavepi_core::rng::Rng;
 use cavepi_sim::optics::{preset, Optics};
 use cavepi_sim::render::{render_physical, BodyView, Motion};
+use cavepi_sim::scene::class;
 use cavepi_sim::sensors::CameraParams;
 use cavepi_sim::world::{WallSpec, World, BUILTIN_WORLDS};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -44,6 +47,10 @@ pub(crate) struct DatasetArgs {
     /// backscatter, dense snow, high gain, motion blur).
     #[arg(long, default_value = "train")]
     split: String,
+    /// Fraction of the images with decoys: roots, moss and tank edges painted a line-like
+    /// red (docs/rendering.md), 0 to 1. The images without are those of `--decoys 0`.
+    #[arg(long, value_name = "FRACTION", default_value_t = 0.0)]
+    decoys: f64,
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
@@ -88,6 +95,9 @@ impl Split {
 
 /// Fraction of images taken away from the line (their masks are empty).
 const AWAY_FRAC: f64 = 0.1;
+/// Seed-stream bit of the decoy draws: a generator of their own, so an image without decoys
+/// is the same as it would be without the feature.
+const DECOY_STREAM: u64 = 1 << 44;
 /// Tries to find a pose away from the line that sees no rope.
 const AWAY_TRIES: usize = 8;
 
@@ -121,6 +131,9 @@ struct Meta {
     visible_classes: Vec<&'static str>,
     /// Whether a marker or distractor (class 2 to 8) is in view.
     distractors: bool,
+    /// The line-like colour the world's roots, moss and tank edge were painted for this
+    /// image (decoys; see [`Decoys`]), or null.
+    decoy_rgb: Option<[u8; 3]>,
     water: String,
     /// Daylight at the camera's depth (the surface value times exp(-Kd z), green channel).
     light_level: f64,
@@ -288,6 +301,69 @@ fn pick_world(g: &mut Rng, worlds: &[World], split: Split) -> usize {
     worlds.len() - 1
 }
 
+/// Decoys (`--decoys F`): in a fraction of the images the world's roots, moss strands and tank edge take a
+/// red like the line's, so that a segmenter must tell the line by its shape and context (a
+/// thin rope on the floor) and not by its colour alone; a red-stained tank rim or a reddish
+/// root fools the classical redness threshold. Other ropes keep their colour: a second rope
+/// of the line's colour is ambiguous by its looks. Drawn from their own seed stream.
+#[derive(Debug, Clone, Copy)]
+struct Decoys {
+    /// Whether this image has them (when its world has roots, moss or a tank edge).
+    on: bool,
+    /// The colour, RGB, or None for the line's own.
+    rgb: Option<[u8; 3]>,
+    /// Which strands take it (each root or moss strand with probability `strand_frac`).
+    strand_frac: f64,
+    /// Seed of the per-strand draws.
+    strand_seed: u64,
+    /// Width of a painted tank edge band, m (the world's own is 5 cm).
+    edge_m: f64,
+}
+
+impl Decoys {
+    /// Image `i`'s draw, with decoys in a fraction `frac` of the images.
+    fn draw(seed: u64, split: Split, i: usize, frac: f64) -> Self {
+        let mut g = Rng::new(seed, split.stream(i) | DECOY_STREAM);
+        let on = g.uniform() < frac;
+        // the line's own colour in a third of them, otherwise a red to red-brown
+        let rgb = if g.uniform() < 1.0 / 3.0 {
+            None
+        } else {
+            Some([
+                uniform(&mut g, 140.0, 235.0) as u8,
+                uniform(&mut g, 15.0, 75.0) as u8,
+                uniform(&mut g, 15.0, 65.0) as u8,
+            ])
+        };
+        let strand_frac = uniform(&mut g, 0.3, 1.0);
+        Decoys { on, rgb, strand_frac, strand_seed: g.next_u64(), edge_m: uniform(&mut g, 0.02, 0.08) }
+    }
+
+    /// `world` painted with the decoys and their colour, or None when it has nothing to
+    /// paint (no scene, or no roots, moss or tank edge) or the image has none.
+    fn paint(&self, world: &World) -> Option<(World, [u8; 3])> {
+        let sc = world.scene.as_ref()?;
+        let strands = sc.strands.iter().any(|s| s.class_id == class::ROOT || s.class_id == class::MOSS);
+        if !self.on || (!strands && sc.spec.tank_edge_m <= 0.0) {
+            return None;
+        }
+        let rgb = self.rgb.unwrap_or(world.caveline.color_rgb);
+        let mut w = world.clone();
+        let sc = w.scene.as_mut().expect("scene");
+        sc.spec.edge_rgb = rgb;
+        if sc.spec.tank_edge_m > 0.0 {
+            sc.spec.tank_edge_m = self.edge_m;
+        }
+        let mut g = Rng::new(self.strand_seed, 0);
+        for s in sc.strands.iter_mut().filter(|s| s.class_id == class::ROOT || s.class_id == class::MOSS) {
+            if g.uniform() < self.strand_frac {
+                s.line.color_rgb = rgb;
+            }
+        }
+        Some((w, rgb))
+    }
+}
+
 fn rope_px(mask: &cavepi_core::messages::GrayImage) -> u64 {
     mask.data.iter().filter(|&&m| m > 0).count() as u64
 }
@@ -298,6 +374,7 @@ fn sample(
     cam: &CameraParams,
     seed: u64,
     split: Split,
+    decoy_frac: f64,
     i: usize,
 ) -> (cavepi_sim::render::Render, Meta) {
     let mut g = Rng::new(seed, split.stream(i));
@@ -310,13 +387,22 @@ fn sample(
     };
     let mut away = g.uniform() < AWAY_FRAC;
     let mut wi = pick_world(&mut g, worlds, split);
+    let decoys = Decoys::draw(seed, split, i, decoy_frac);
+    // the world as this image sees it: painted with its decoys, if any
+    let view = |wi: usize| -> (std::borrow::Cow<World>, Option<[u8; 3]>) {
+        match decoys.paint(&worlds[wi]) {
+            Some((w, rgb)) => (std::borrow::Cow::Owned(w), Some(rgb)),
+            None => (std::borrow::Cow::Borrowed(&worlds[wi]), None),
+        }
+    };
     let mut shot = None;
     if away {
         // a world and a pose that see no rope; a world too small for that is skipped
         for _ in 0..AWAY_TRIES {
             if let Some((pos, att)) = pose_away(&mut g, &worlds[wi]) {
+                let (world, decoy_rgb) = view(wi);
                 let r = render_physical(
-                    &worlds[wi],
+                    &world,
                     &cam.pinhole(),
                     &BodyView::down(cam, pos, att),
                     &optics,
@@ -324,7 +410,7 @@ fn sample(
                     Some(noise_seed),
                 );
                 if rope_px(&r.rope_mask) == 0 {
-                    shot = Some((r, pos, att));
+                    shot = Some((r, pos, att, decoy_rgb));
                     break;
                 }
             }
@@ -332,19 +418,20 @@ fn sample(
         }
         away = shot.is_some();
     }
-    let (r, pos, att) = match shot {
+    let (r, pos, att, decoy_rgb) = match shot {
         Some(s) => s,
         None => {
             let (pos, att) = pose_on_line(&mut g, &worlds[wi]);
+            let (world, decoy_rgb) = view(wi);
             let r = render_physical(
-                &worlds[wi],
+                &world,
                 &cam.pinhole(),
                 &BodyView::down(cam, pos, att),
                 &optics,
                 Some(&motion),
                 Some(noise_seed),
             );
-            (r, pos, att)
+            (r, pos, att, decoy_rgb)
         }
     };
     let world = &worlds[wi];
@@ -372,6 +459,7 @@ fn sample(
         rope_px: rope_px(&r.rope_mask),
         visible_classes,
         distractors,
+        decoy_rgb,
         water: optics.water.clone(),
         light_level: optics.daylight * (-optics.kd_per_m[1] * cam_ned.z.max(0.0)).exp(),
         turbidity_per_m: optics.beta_b_per_m[1],
@@ -400,6 +488,10 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     if !(16..=4096).contains(&w) || !(16..=4096).contains(&h) {
         bail!("--size {}: each side must be 16 to 4096 px", a.size);
     }
+    let decoy_frac = a.decoys;
+    if !(0.0..=1.0).contains(&decoy_frac) {
+        bail!("--decoys {decoy_frac}: expected a fraction from 0 to 1");
+    }
     let names: Vec<String> = if a.worlds.is_empty() {
         BUILTIN_WORLDS.iter().map(|(n, _)| n.to_string()).collect()
     } else {
@@ -424,7 +516,7 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     let metas: Vec<Meta> = (0..a.count)
         .into_par_iter()
         .map(|i| -> Result<Meta> {
-            let (r, meta) = sample(&worlds, &cam, a.seed, split, i);
+            let (r, meta) = sample(&worlds, &cam, a.seed, split, decoy_frac, i);
             cavepi_eval::images::save_rgb(&img_dir.join(format!("{i:06}.png")), &r.image)?;
             cavepi_eval::images::save_gray(&mask_dir.join(format!("{i:06}.png")), &r.rope_mask)?;
             cavepi_eval::images::save_gray(&class_dir.join(format!("{i:06}.png")), &r.class_mask)?;
@@ -444,17 +536,92 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     let dt = t0.elapsed().as_secs_f64();
     let away = metas.iter().filter(|m| m.away).count();
     let busy = metas.iter().filter(|m| m.distractors).count();
+    let decoys = metas.iter().filter(|m| m.decoy_rgb.is_some()).count();
     println!(
-        "wrote {} {} images {}x{} ({} away from the line, {} with markers or distractors) to {} in {:.1} s ({:.1} images/s)",
+        "wrote {} {} images {}x{} ({} away from the line, {} with markers or distractors, {} with decoys) to {} in {:.1} s ({:.1} images/s)",
         a.count,
         split.name(),
         w,
         h,
         away,
         busy,
+        decoys,
         a.out.display(),
         dt,
         a.count as f64 / dt
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn decoys(on: bool, rgb: Option<[u8; 3]>, strand_frac: f64) -> Decoys {
+        Decoys { on, rgb, strand_frac, strand_seed: 7, edge_m: 0.03 }
+    }
+
+    fn strand_rgbs(w: &World, class_id: u8) -> Vec<[u8; 3]> {
+        w.scene.as_ref().unwrap().strands.iter().filter(|s| s.class_id == class_id).map(|s| s.line.color_rgb).collect()
+    }
+
+    #[test]
+    fn decoys_paint_roots_moss_and_the_tank_edge_and_nothing_else() {
+        let red = [200, 30, 30];
+        let grotto = World::load("cave-grotto").unwrap();
+        let (g, rgb) = decoys(true, Some(red), 1.0).paint(&grotto).unwrap();
+        assert_eq!(rgb, red);
+        for c in [class::ROOT, class::MOSS] {
+            assert!(!strand_rgbs(&g, c).is_empty());
+            assert!(strand_rgbs(&g, c).iter().all(|&x| x == red), "class {c}");
+            assert!(strand_rgbs(&grotto, c).iter().all(|&x| x != red), "the world itself is untouched");
+        }
+        // the line, the walls and every other part of the world are as loaded
+        assert_eq!(g.caveline.color_rgb, grotto.caveline.color_rgb);
+        assert_eq!(format!("{:?}", g.walls), format!("{:?}", grotto.walls));
+        // another rope keeps its colour: one of the line's colour would be ambiguous
+        let spring = World::load("spring-current").unwrap();
+        let (s, _) = decoys(true, Some(red), 1.0).paint(&spring).unwrap();
+        assert_eq!(strand_rgbs(&s, class::OTHER_ROPE), strand_rgbs(&spring, class::OTHER_ROPE));
+        assert!(strand_rgbs(&s, class::MOSS).iter().all(|&x| x == red));
+        // the tank: its edge band, in the drawn width; None is the line's own colour
+        let tank = World::load("tank-rectangle").unwrap();
+        let (t, rgb) = decoys(true, None, 1.0).paint(&tank).unwrap();
+        assert_eq!(rgb, tank.caveline.color_rgb);
+        let spec = &t.scene.as_ref().unwrap().spec;
+        assert_eq!((spec.edge_rgb, spec.tank_edge_m), (tank.caveline.color_rgb, 0.03));
+        // nothing to paint, or no decoys drawn
+        assert!(decoys(true, Some(red), 1.0).paint(&World::load("hexagon").unwrap()).is_none());
+        assert!(decoys(false, Some(red), 1.0).paint(&grotto).is_none());
+        // a fraction of the strands
+        let (h, _) = decoys(true, Some(red), 0.5).paint(&grotto).unwrap();
+        let all: Vec<_> = [class::ROOT, class::MOSS].iter().flat_map(|&c| strand_rgbs(&h, c)).collect();
+        let painted = all.iter().filter(|&&x| x == red).count();
+        assert!(painted > 0 && painted < all.len(), "{painted} of {}", all.len());
+    }
+
+    #[test]
+    fn decoys_share_of_each_split_and_their_colours() {
+        for (split, want) in [(Split::Train, 0.4), (Split::Val, 0.25), (Split::Challenge, 0.6)] {
+            let n = 4000;
+            let d: Vec<Decoys> = (0..n).map(|i| Decoys::draw(9, split, i, want)).collect();
+            let on = d.iter().filter(|d| d.on).count() as f64 / n as f64;
+            assert!((on - want).abs() < 0.03, "{split:?}: {on}");
+            let own = d.iter().filter(|d| d.rgb.is_none()).count() as f64 / n as f64;
+            assert!((own - 1.0 / 3.0).abs() < 0.03, "{split:?}: the line's own colour in {own}");
+            for d in &d {
+                if let Some([r, g, b]) = d.rgb {
+                    assert!(r >= 140 && g < 75 && b < 65, "{:?} is not a red", d.rgb);
+                }
+                assert!((0.02..0.08).contains(&d.edge_m) && (0.3..1.0).contains(&d.strand_frac));
+            }
+        }
+        // the same image, the same draw; another image, another
+        let draw = |i| format!("{:?}", Decoys::draw(9, Split::Train, i, 0.4));
+        assert_eq!(draw(5), draw(5));
+        assert_ne!(draw(5), draw(6));
+        // none at 0, all at 1
+        assert!((0..500).all(|i| !Decoys::draw(9, Split::Challenge, i, 0.0).on));
+        assert!((0..500).all(|i| Decoys::draw(9, Split::Val, i, 1.0).on));
+    }
 }

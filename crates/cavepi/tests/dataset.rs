@@ -88,6 +88,9 @@ fn two_splits_files_meta_and_determinism() {
             let listed: Vec<&str> =
                 m["visible_classes"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
             assert_eq!(listed, present, "{split} line {k}");
+            // decoys only with --decoys
+            assert!(m.as_object().unwrap().contains_key("decoy_rgb"));
+            assert!(m["decoy_rgb"].is_null(), "{split} line {k}: decoys without --decoys");
         }
         if split == "challenge" {
             assert!(lines.iter().all(|m| m["water"] == "silty-cave" || m["water"] == "coastal"));
@@ -96,6 +99,33 @@ fn two_splits_files_meta_and_determinism() {
             assert!(busy >= 6, "only {busy} of 12 challenge images see distractors");
         }
     }
+    // with decoys: only where a world has roots, moss or a tank edge to paint, and every
+    // image without them is the file it is without --decoys (their draws have a seed stream
+    // of their own)
+    let z = root.join("challenge-decoys");
+    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
+        .args(["dataset", "--out", z.to_str().unwrap(), "--count", "12", "--seed", "7", "--size", "96x72"])
+        .args(["--split", "challenge", "--decoys", "0.6", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let with: Vec<serde_json::Value> = std::fs::read_to_string(z.join("meta.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let (a, b) = (files(&root.join("challenge-1").join("images")), files(&z.join("images")));
+    let mut painted = 0;
+    for (k, m) in with.iter().enumerate() {
+        if m["decoy_rgb"].is_null() {
+            assert_eq!(a[k], b[k], "image {k} has no decoys but changed");
+        } else {
+            let w = m["world"].as_str().unwrap();
+            assert!(["tank-rectangle", "tank-slopes", "spring-current", "cave-grotto"].contains(&w), "{w}");
+            painted += 1;
+        }
+    }
+    assert!((2..12).contains(&painted), "{painted} of 12 with decoys");
     // another seed, other images
     let c = root.join("train-seed8");
     let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
@@ -105,7 +135,7 @@ fn two_splits_files_meta_and_determinism() {
     assert!(o.status.success());
     assert_ne!(files(&c.join("images"))[0], files(&root.join("train-1").join("images"))[0]);
     // bad arguments are errors, not panics
-    for bad in [["--split", "test"], ["--size", "96"], ["--worlds", "nowhere"]] {
+    for bad in [["--split", "test"], ["--size", "96"], ["--worlds", "nowhere"], ["--decoys", "1.5"]] {
         let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
             .args(["dataset", "--out", root.join("bad").to_str().unwrap(), "--count", "2", "--quiet"])
             .args(bad)
