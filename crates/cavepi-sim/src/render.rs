@@ -1023,11 +1023,19 @@ impl ShadowMap {
         let mut row_min = vec![f32::INFINITY; tw * h];
         if w > 0 {
             range_m.par_chunks_mut(w).zip(row_min.par_chunks_mut(tw)).enumerate().for_each(|(j, (row, mins))| {
-                let rays = row_rays(&cam, &pose, v0 + j, u0, u1);
-                let rope = rope_row(world, &pose, &boxes, v0 + j, &rays, u0);
-                let obj = object_row(world, &pose, &objs, v0 + j, &rays, u0);
+                // the rays of this row's boxes' columns only (the window is every row's)
+                let v = v0 + j;
+                let on_row = || all().filter(|b| (b.v0..b.v1).contains(&v));
+                let a = on_row().map(|b| b.u0).min().unwrap_or(u1);
+                let b = on_row().map(|b| b.u1).max().unwrap_or(u1);
+                let rays = row_rays(&cam, &pose, v, a, b);
+                let rope = rope_row(world, &pose, &boxes, v, &rays, a);
+                let obj = object_row(world, &pose, &objs, v, &rays, a);
+                let t_at = |u: usize| {
+                    rope.get(u).map_or(f64::INFINITY, |r| r.0).min(obj.get(u).map_or(f64::INFINITY, |o| o.0))
+                };
                 for (i, r) in row.iter_mut().enumerate() {
-                    *r = rope[u0 + i].0.min(obj[u0 + i].0) as f32;
+                    *r = t_at(u0 + i) as f32;
                 }
                 for (ti, m) in mins.iter_mut().enumerate() {
                     *m = row[ti * t..(ti * t + t + 1).min(w)].iter().fold(f32::INFINITY, |a, &b| a.min(b));
