@@ -688,8 +688,28 @@ fn row_rays(cam: &Pinhole, pose: &CameraPose, v: usize, u0: usize, u1: usize) ->
     (u0..u1).map(|u| (r * cam.ray(u as f64 + 0.5, v as f64 + 0.5)).normalize()).collect()
 }
 
+/// `f(box, its slot in out, the column's ray)` for the pixels of row `v` inside each box that
+/// covers the row, box by box; `out` has a slot per column from 0, `rays` is the row's
+/// [`row_rays`] from column `u0`, and both cover every box.
+#[inline]
+fn for_box_pixels<T>(
+    boxes: &[RopeBox],
+    v: usize,
+    rays: &[Vec3],
+    u0: usize,
+    out: &mut [T],
+    mut f: impl FnMut(&RopeBox, &mut T, &Vec3),
+) {
+    for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
+        let end = bx.u1.min(out.len());
+        for (slot, d) in out[bx.u0..end].iter_mut().zip(&rays[bx.u0 - u0..end - u0]) {
+            f(bx, slot, d);
+        }
+    }
+}
+
 /// Range to the rope along each pixel ray of row `v` (infinity where it misses) and the
-/// segment hit. `rays`: [`row_rays`] of the row from column `u0`, covering every box.
+/// segment hit; `rays` and `u0` as for [`for_box_pixels`].
 fn rope_row(
     world: &World,
     pose: &CameraPose,
@@ -701,20 +721,18 @@ fn rope_row(
     let o = pose.pos_ned_m;
     let rad = world.caveline.radius_m;
     let mut rope_t = vec![(f64::INFINITY, 0); u0 + rays.len()];
-    for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
-        for (u, slot) in rope_t.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
-            if let Some(t) = ray_capsule(&o, &rays[u - u0], &bx.a, &bx.b, rad) {
-                if t < slot.0 {
-                    *slot = (t, bx.seg);
-                }
+    for_box_pixels(boxes, v, rays, u0, &mut rope_t, |bx, slot, d| {
+        if let Some(t) = ray_capsule(&o, d, &bx.a, &bx.b, rad) {
+            if t < slot.0 {
+                *slot = (t, bx.seg);
             }
         }
-    }
+    });
     rope_t
 }
 
 /// Range, object index and segment of the nearest scene object along each pixel ray of row
-/// `v` (infinity and `u32::MAX` where it misses); `rays` as for [`rope_row`].
+/// `v` (infinity and `u32::MAX` where it misses); `rays` and `u0` as for [`for_box_pixels`].
 fn object_row(
     world: &World,
     pose: &CameraPose,
@@ -727,22 +745,19 @@ fn object_row(
     let Some(sc) = world.scene.as_ref() else { return out };
     let o = pose.pos_ned_m;
     let ns = sc.strands.len();
-    for bx in boxes.iter().filter(|bx| (bx.v0..bx.v1).contains(&v)) {
+    for_box_pixels(boxes, v, rays, u0, &mut out, |bx, slot, d| {
         let k = bx.tag as usize;
-        for (u, slot) in out.iter_mut().enumerate().take(bx.u1).skip(bx.u0) {
-            let d = &rays[u - u0];
-            let t = if k < ns {
-                ray_capsule(&o, d, &bx.a, &bx.b, sc.strands[k].line.radius_m)
-            } else {
-                ray_marker(&sc.markers[k - ns], &o, d)
-            };
-            if let Some(t) = t {
-                if t < slot.0 {
-                    *slot = (t, bx.tag, bx.seg);
-                }
+        let t = if k < ns {
+            ray_capsule(&o, d, &bx.a, &bx.b, sc.strands[k].line.radius_m)
+        } else {
+            ray_marker(&sc.markers[k - ns], &o, d)
+        };
+        if let Some(t) = t {
+            if t < slot.0 {
+                *slot = (t, bx.tag, bx.seg);
             }
         }
-    }
+    });
     out
 }
 
