@@ -342,9 +342,9 @@ impl Decoys {
     /// `world` painted with the decoys and their colour, or None when it has nothing to
     /// paint (no scene, or no roots, moss or tank edge) or the image has none.
     fn paint(&self, world: &World) -> Option<(World, [u8; 3])> {
-        let sc = world.scene.as_ref()?;
+        let sc = world.scene.as_ref().filter(|_| self.on)?;
         let strands = sc.strands.iter().any(|s| s.class_id == class::ROOT || s.class_id == class::MOSS);
-        if !self.on || (!strands && sc.spec.tank_edge_m <= 0.0) {
+        if !strands && sc.spec.tank_edge_m <= 0.0 {
             return None;
         }
         let rgb = self.rgb.unwrap_or(world.caveline.color_rgb);
@@ -488,9 +488,8 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     if !(16..=4096).contains(&w) || !(16..=4096).contains(&h) {
         bail!("--size {}: each side must be 16 to 4096 px", a.size);
     }
-    let decoy_frac = a.decoys;
-    if !(0.0..=1.0).contains(&decoy_frac) {
-        bail!("--decoys {decoy_frac}: expected a fraction from 0 to 1");
+    if !(0.0..=1.0).contains(&a.decoys) {
+        bail!("--decoys {}: expected a fraction from 0 to 1", a.decoys);
     }
     let names: Vec<String> = if a.worlds.is_empty() {
         BUILTIN_WORLDS.iter().map(|(n, _)| n.to_string()).collect()
@@ -516,7 +515,7 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     let metas: Vec<Meta> = (0..a.count)
         .into_par_iter()
         .map(|i| -> Result<Meta> {
-            let (r, meta) = sample(&worlds, &cam, a.seed, split, decoy_frac, i);
+            let (r, meta) = sample(&worlds, &cam, a.seed, split, a.decoys, i);
             cavepi_eval::images::save_rgb(&img_dir.join(format!("{i:06}.png")), &r.image)?;
             cavepi_eval::images::save_gray(&mask_dir.join(format!("{i:06}.png")), &r.rope_mask)?;
             cavepi_eval::images::save_gray(&class_dir.join(format!("{i:06}.png")), &r.class_mask)?;
