@@ -13,9 +13,11 @@ the mean of its points, and (as "mask_contours") the unsorted external contours 
 itself. Prints one JSON document on stdout.
 
 Usage:
-  opencv_contours.py DIR [--edges-out DIR2] [--threads N]
+  opencv_contours.py DIR [--edges-out DIR2] [--specks-out DIR3 --speck-min N] [--threads N]
 With --edges-out the Canny edge map of each input is written there as NAME (P5 PGM), so a
-caller can compare edge maps pixel by pixel. --threads N calls cv2.setNumThreads(N) first
+caller can compare edge maps pixel by pixel. With --specks-out each mask is written there
+with its 8-connected components of fewer than N pixels cleared
+(cv2.connectedComponentsWithStats), the speck filter's peer. --threads N calls cv2.setNumThreads(N) first
 (default: OpenCV's default, as the reference runs).
 Needs: pip install numpy opencv-python-headless
 """
@@ -90,6 +92,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("dir")
     ap.add_argument("--edges-out")
+    ap.add_argument("--specks-out")
+    ap.add_argument("--speck-min", type=int, default=0)
     ap.add_argument("--threads", type=int)
     a = ap.parse_args()
     if a.threads is not None:
@@ -101,6 +105,11 @@ def main():
         name = os.path.basename(p)
         if a.edges_out:
             write_pgm(os.path.join(a.edges_out, name), edges)
+        if a.specks_out:
+            n, labels, stats, _ = cv2.connectedComponentsWithStats((mask > 0).astype(np.uint8), connectivity=8)
+            small = np.zeros(n, dtype=bool)
+            small[1:] = stats[1:, cv2.CC_STAT_AREA] < a.speck_min
+            write_pgm(os.path.join(a.specks_out, name), np.where(small[labels], 0, mask).astype(np.uint8))
         # Also the external contours of the mask itself (no Canny), in OpenCV's order: a
         # direct check of the border follower on filled regions with holes and islands.
         raw, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)

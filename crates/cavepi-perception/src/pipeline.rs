@@ -27,11 +27,17 @@ pub struct ContourConfig {
     pub canny_high: f64,
     /// Fewest simple-chain points for a line fit (deployed: 5).
     pub min_fit_points: usize,
+    /// Connected regions of the mask (8-connected) with fewer pixels than this are cleared
+    /// before anything reads the mask ([`remove_small_regions`]): a speck filter for a
+    /// network's isolated false positives, which Algorithm 1 would otherwise take as the
+    /// waypoint when they lie farthest from the image centre. Frame pixels. 0 (the default,
+    /// as the paper and the deployed code) keeps every pixel.
+    pub min_region_px: usize,
 }
 
 impl Default for ContourConfig {
     fn default() -> Self {
-        Self { canny_low: 50.0, canny_high: 150.0, min_fit_points: 5 }
+        Self { canny_low: 50.0, canny_high: 150.0, min_fit_points: 5, min_region_px: 0 }
     }
 }
 
@@ -98,7 +104,7 @@ mod tests {
     #[test]
     fn config_defaults_and_serde() {
         let c = ContourConfig::default();
-        assert_eq!((c.canny_low, c.canny_high, c.min_fit_points), (50.0, 150.0, 5));
+        assert_eq!((c.canny_low, c.canny_high, c.min_fit_points, c.min_region_px), (50.0, 150.0, 5, 0));
         let d: ContourConfig = serde_json::from_str("{}").unwrap();
         assert_eq!(d, c);
         let d: ContourConfig = serde_json::from_str(r#"{"min_fit_points": 3}"#).unwrap();
@@ -163,6 +169,49 @@ pub fn summarise_regions(mask: &GrayImage, cfg: &ContourConfig) -> Vec<ContourSu
     contours.iter().map(|c| summarise_contour(c, cfg.min_fit_points)).collect()
 }
 
+/// Clears every 8-connected region of non-zero pixels with fewer than `min_px` pixels; the
+/// rest of the mask is untouched. `min_px <= 1` changes nothing. Regions are those of
+/// [`find_external_contours`] (8-connectivity), so a cleared region is exactly one contour
+/// fewer.
+pub fn remove_small_regions(mask: &mut GrayImage, min_px: usize) {
+    let w = mask.width as usize;
+    let h = mask.height as usize;
+    if min_px <= 1 || w == 0 || h == 0 || mask.data.len() < w * h {
+        return;
+    }
+    // A flood fill from each unvisited line pixel; `region` holds the pixels of the region
+    // being measured.
+    let mut seen = vec![false; w * h];
+    let mut stack: Vec<usize> = Vec::new();
+    let mut region: Vec<usize> = Vec::new();
+    for start in 0..w * h {
+        if mask.data[start] == 0 || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        region.clear();
+        while let Some(i) = stack.pop() {
+            region.push(i);
+            let (x, y) = (i % w, i / w);
+            for ny in y.saturating_sub(1)..=(y + 1).min(h - 1) {
+                for nx in x.saturating_sub(1)..=(x + 1).min(w - 1) {
+                    let j = ny * w + nx;
+                    if mask.data[j] != 0 && !seen[j] {
+                        seen[j] = true;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        if region.len() < min_px {
+            for &i in &region {
+                mask.data[i] = 0;
+            }
+        }
+    }
+}
+
 /// Clears the aft part of a down-camera mask, keeping the columns `u >= (1 - forward_frac) w`
 /// (image +u is the robot's forward direction).
 ///
@@ -197,10 +246,63 @@ mod roi_tests {
         forward_roi(&mut m, 0.0);
         assert_eq!(m.data, vec![0; 4]);
     }
+
+    /// A 3 x 2 bar (6 px), a diagonal pair (2 px, one region under 8-connectivity), a single
+    /// pixel and a 10 x 4 block (40 px) in a 16 x 12 mask.
+    fn specks() -> GrayImage {
+        let mut m = GrayImage::new(16, 12);
+        let mut set = |x: usize, y: usize| m.data[y * 16 + x] = 255;
+        for (x, y) in [(1, 1), (2, 1), (3, 1), (1, 2), (2, 2), (3, 2)] {
+            set(x, y);
+        }
+        set(8, 1);
+        set(9, 2);
+        set(14, 1);
+        for y in 6..10 {
+            for x in 3..13 {
+                set(x, y);
+            }
+        }
+        m
+    }
+
+    #[test]
+    fn small_regions_are_cleared_and_large_ones_kept_whole() {
+        let m0 = specks();
+        assert_eq!(find_external_contours(&m0).len(), 4);
+        let count = |m: &GrayImage| m.data.iter().filter(|&&v| v != 0).count();
+        // min 2: only the single pixel goes; the diagonal pair is one 2-px region
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 2);
+        assert_eq!(count(&m), 6 + 2 + 40);
+        assert_eq!(m.data[16 + 14], 0);
+        assert_eq!(find_external_contours(&m).len(), 3);
+        // min 6: a region of exactly 6 px is kept
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 6);
+        assert_eq!(count(&m), 6 + 40);
+        // min 7: only the block is left, untouched
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 7);
+        assert_eq!(count(&m), 40);
+        let block: Vec<usize> = (0..m.data.len()).filter(|&i| m0.data[i] != 0 && (6..10).contains(&(i / 16))).collect();
+        assert!(block.iter().all(|&i| m.data[i] == 255));
+        // 0 and 1 change nothing; more than every region clears the mask
+        for k in [0, 1] {
+            let mut m = m0.clone();
+            remove_small_regions(&mut m, k);
+            assert_eq!(m, m0);
+        }
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 41);
+        assert_eq!(count(&m), 0);
+        remove_small_regions(&mut GrayImage::new(0, 0), 5);
+    }
 }
 
 /// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin's runner builds it:
-/// the 4-px mask samples of the whole mask, then, on the forward region of interest
+/// the speck filter (`cfg.min_region_px`, [`remove_small_regions`]; off by default), the 4-px
+/// mask samples of the whole mask, then, on the forward region of interest
 /// ([`forward_roi`], `forward_frac = 1` for the whole image), the deployed chain's edge
 /// contours ([`summarise_mask`]) and the paper's mask regions ([`summarise_regions`]).
 pub fn observe(
@@ -210,6 +312,15 @@ pub fn observe(
     t_capture_s: f64,
     t_s: f64,
 ) -> LineObservation {
+    let cleaned;
+    let mask = if cfg.min_region_px > 1 {
+        let mut c = mask.clone();
+        remove_small_regions(&mut c, cfg.min_region_px);
+        cleaned = c;
+        &cleaned
+    } else {
+        mask
+    };
     let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
     let roi;
     let m = if forward_frac < 1.0 {
@@ -252,5 +363,19 @@ mod observe_tests {
         let half = observe(&m, &cfg, 0.5, 0.0, 0.0);
         assert!(half.regions[0].bbox_px[0] >= 32);
         assert_eq!(half.mask_samples_px, o.mask_samples_px, "samples come from the whole mask");
+        // a 2 x 2 speck in the far corner: Algorithm 1's farthest region until it is filtered
+        for y in 0..2 {
+            for x in 60..62 {
+                m.data[y * 64 + x] = 255;
+            }
+        }
+        let raw = observe(&m, &cfg, 1.0, 0.0, 0.0);
+        assert_eq!(raw.regions.len(), 2);
+        assert_ne!(raw.mask_samples_px, o.mask_samples_px, "the speck is on the sample grid");
+        let filtered = ContourConfig { min_region_px: 5, ..cfg };
+        let f = observe(&m, &filtered, 1.0, 0.0, 0.0);
+        assert_eq!(f.regions, o.regions);
+        assert_eq!(f.contours, o.contours);
+        assert_eq!(f.mask_samples_px, o.mask_samples_px);
     }
 }

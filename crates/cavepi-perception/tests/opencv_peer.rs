@@ -24,13 +24,21 @@
 //! included, so nothing is tolerated beyond floating-point rounding of the fits and
 //! centroids; the test fails on any difference and lists them.
 //!
+//! The speck filter (`remove_small_regions`, 8-connected regions under 60 px cleared) is
+//! compared pixel by pixel with `cv2.connectedComponentsWithStats(connectivity=8)` on every
+//! mask.
+//!
 //! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`. No Python,
 //! Python without cv2/numpy, or a `CAVEPI_PYTHON` that cannot be run: the test fails, saying
 //! how to install them.
 
 use cavepi_core::messages::GrayImage;
 use cavepi_core::rng::Rng;
+use cavepi_perception::pipeline::remove_small_regions;
 use cavepi_perception::{canny, find_external_contours, sorted_edge_contours, summarise_contour, ContourConfig};
+
+/// The speck filter's threshold in the comparison, px.
+const SPECK_MIN_PX: usize = 60;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -318,9 +326,10 @@ fn matches_opencv_postprocess() {
 
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
     let dir = std::env::temp_dir().join(format!("cavepi-perception-peer-{}-{nanos}", std::process::id()));
-    let (inp, edges_dir) = (dir.join("in"), dir.join("edges"));
-    std::fs::create_dir_all(&inp).unwrap();
-    std::fs::create_dir_all(&edges_dir).unwrap();
+    let (inp, edges_dir, specks_dir) = (dir.join("in"), dir.join("edges"), dir.join("specks"));
+    for d in [&inp, &edges_dir, &specks_dir] {
+        std::fs::create_dir_all(d).unwrap();
+    }
     let masks = masks();
     let greys = grey_images();
     assert!(masks.len() >= 30);
@@ -334,6 +343,10 @@ fn matches_opencv_postprocess() {
         .arg(&inp)
         .arg("--edges-out")
         .arg(&edges_dir)
+        .arg("--specks-out")
+        .arg(&specks_dir)
+        .arg("--speck-min")
+        .arg(SPECK_MIN_PX.to_string())
         .output()
         .expect("run peer script");
     assert!(out.status.success(), "peer failed: {}", String::from_utf8_lossy(&out.stderr));
@@ -346,6 +359,7 @@ fn matches_opencv_postprocess() {
     let mut failures: Vec<String> = Vec::new();
     let (mut n_contours, mut exact_points, mut n_mask_contours) = (0usize, 0usize, 0usize);
     let (mut n_segments, mut n_vertical, mut n_zero_area) = (0usize, 0usize, 0usize);
+    let mut n_speck_px = 0usize;
 
     // Smooth grey images: edge maps only.
     for (name, img) in &greys {
@@ -366,6 +380,16 @@ fn matches_opencv_postprocess() {
         let diff = ours_edges.data.iter().zip(&theirs_edges.data).filter(|(a, b)| a != b).count();
         if diff != 0 {
             failures.push(format!("{name}: Canny differs at {diff} pixels"));
+        }
+        // The speck filter against connectedComponentsWithStats.
+        let mut ours_clean = mask.clone();
+        remove_small_regions(&mut ours_clean, SPECK_MIN_PX);
+        let theirs_clean = read_pgm(&specks_dir.join(name));
+        let cleared = mask.data.iter().zip(&theirs_clean.data).filter(|(a, b)| a != b).count();
+        n_speck_px += cleared;
+        let diff = ours_clean.data.iter().zip(&theirs_clean.data).filter(|(a, b)| a != b).count();
+        if diff != 0 {
+            failures.push(format!("{name}: speck filter differs at {diff} pixels ({cleared} cleared by OpenCV)"));
         }
         // Contours of OpenCV's own edge map too, to separate tracer from Canny errors.
         let on_their_edges = find_external_contours(&theirs_edges);
@@ -455,9 +479,10 @@ fn matches_opencv_postprocess() {
         "{} masks, {n_contours} edge contours: {exact_points} with identical point lists; \
          {n_zero_area} of zero area (point-mean centroid); {n_segments} segments compared, \
          {n_vertical} vertical contours (fallback checked); {n_mask_contours} contours of the \
-         masks themselves compared",
+         masks themselves compared; speck filter: {n_speck_px} pixels cleared by OpenCV",
         masks.len()
     );
+    assert!(n_speck_px > 0, "the masks must have specks under {SPECK_MIN_PX} px for the filter's comparison");
     let _ = std::fs::remove_dir_all(&dir);
     assert!(failures.is_empty(), "{} mismatches:\n{}", failures.len(), failures.join("\n"));
 }

@@ -534,6 +534,7 @@ pub fn run_with(
                     m
                 }
             };
+            cavepi_perception::pipeline::remove_small_regions(&mut mask, cfg.perception.contours.min_region_px);
             let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
             if autopilot.phase() == Phase::Follow {
                 // the paper's estimator, as the robot would compute it on board, with the

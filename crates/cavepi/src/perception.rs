@@ -482,6 +482,11 @@ pub(crate) struct DetectArgs {
     /// (1 = the whole image, as the authors' detector; the twin's closed loop uses 0.4).
     #[arg(long, default_value_t = 1.0)]
     forward_roi: f64,
+    /// Clear the mask's 8-connected regions of fewer pixels than this before the contours
+    /// (a speck filter, `perception.contours.min_region_px` in the twin); 0 keeps every pixel,
+    /// as the paper. The masks written are the detector's own, unfiltered.
+    #[arg(long, default_value_t = 0)]
+    min_region_px: usize,
     /// Output folder: masks/, overlays/ and detections.jsonl.
     #[arg(long, default_value = "runs/detect")]
     out: PathBuf,
@@ -522,7 +527,13 @@ pub(crate) fn detect(a: DetectArgs) -> Result<()> {
         a.planner.parse().map_err(|_| anyhow::anyhow!("--planner {}: expected `paper` or `deployed`", a.planner))?;
     let inputs = expand_inputs(&a.inputs)?;
     let det = a.model.load()?;
-    eprintln!("cavepi detect: {} | planner {} | forward ROI {}", det.describe(), kind.as_str(), a.forward_roi);
+    eprintln!(
+        "cavepi detect: {} | planner {} | forward ROI {} | min region {} px",
+        det.describe(),
+        kind.as_str(),
+        a.forward_roi,
+        a.min_region_px
+    );
     let (masks_dir, overlays_dir) = (a.out.join("masks"), a.out.join("overlays"));
     for d in [&a.out, &masks_dir, &overlays_dir] {
         if a.no_images && d != &a.out {
@@ -534,7 +545,7 @@ pub(crate) fn detect(a: DetectArgs) -> Result<()> {
     let mut jsonl = std::io::BufWriter::new(
         std::fs::File::create(&jsonl_path).with_context(|| format!("cannot create {}", jsonl_path.display()))?,
     );
-    let contours = ContourConfig::default();
+    let contours = ContourConfig { min_region_px: a.min_region_px, ..ContourConfig::default() };
     let mut planner = Planner::new(PlannerConfig::with_kind(kind));
     let n_images = inputs.iter().filter(|i| matches!(i, Input::Image(_))).count() as u64;
     let pb = bar(n_images, "detect", a.quiet || inputs.iter().any(|i| matches!(i, Input::Video(_))));
