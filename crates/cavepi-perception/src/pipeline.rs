@@ -33,11 +33,15 @@ pub struct ContourConfig {
     /// waypoint when they lie farthest from the image centre. Frame pixels. 0 (the default,
     /// as the paper and the deployed code) keeps every pixel.
     pub min_region_px: usize,
+    /// Regions with less than this fraction of the mask's largest region's pixels are
+    /// cleared too ([`remove_small_regions`]): pieces of a root or a stain beside the line.
+    /// 0 (the default, as the paper) keeps them.
+    pub min_region_frac: f64,
 }
 
 impl Default for ContourConfig {
     fn default() -> Self {
-        Self { canny_low: 50.0, canny_high: 150.0, min_fit_points: 5, min_region_px: 0 }
+        Self { canny_low: 50.0, canny_high: 150.0, min_fit_points: 5, min_region_px: 0, min_region_frac: 0.0 }
     }
 }
 
@@ -104,7 +108,10 @@ mod tests {
     #[test]
     fn config_defaults_and_serde() {
         let c = ContourConfig::default();
-        assert_eq!((c.canny_low, c.canny_high, c.min_fit_points, c.min_region_px), (50.0, 150.0, 5, 0));
+        assert_eq!(
+            (c.canny_low, c.canny_high, c.min_fit_points, c.min_region_px, c.min_region_frac),
+            (50.0, 150.0, 5, 0, 0.0)
+        );
         let d: ContourConfig = serde_json::from_str("{}").unwrap();
         assert_eq!(d, c);
         let d: ContourConfig = serde_json::from_str(r#"{"min_fit_points": 3}"#).unwrap();
@@ -169,45 +176,51 @@ pub fn summarise_regions(mask: &GrayImage, cfg: &ContourConfig) -> Vec<ContourSu
     contours.iter().map(|c| summarise_contour(c, cfg.min_fit_points)).collect()
 }
 
-/// Clears every 8-connected region of non-zero pixels with fewer than `min_px` pixels; the
-/// rest of the mask is untouched. `min_px <= 1` changes nothing. Regions are those of
-/// [`find_external_contours`] (8-connectivity), so a cleared region is exactly one contour
-/// fewer.
-pub fn remove_small_regions(mask: &mut GrayImage, min_px: usize) {
+/// Clears every 8-connected region of non-zero pixels with fewer than `min_px` pixels, or
+/// with less than `min_frac_of_largest` of the largest region's pixels; the rest of the mask
+/// is untouched. `min_px <= 1` and `min_frac_of_largest <= 0` change nothing. Regions are
+/// those of [`find_external_contours`] (8-connectivity), so a cleared region is exactly one
+/// contour fewer.
+pub fn remove_small_regions(mask: &mut GrayImage, min_px: usize, min_frac_of_largest: f64) {
     let w = mask.width as usize;
     let h = mask.height as usize;
-    if min_px <= 1 || w == 0 || h == 0 || mask.data.len() < w * h {
+    let relative = min_frac_of_largest > 0.0;
+    if (min_px <= 1 && !relative) || w == 0 || h == 0 || mask.data.len() < w * h {
         return;
     }
-    // A flood fill from each unvisited line pixel; `region` holds the pixels of the region
-    // being measured.
-    let mut seen = vec![false; w * h];
+    // Label the regions by flood fill (label 0: background), counting their pixels.
+    let mut label = vec![0u32; w * h];
+    let mut size: Vec<usize> = vec![0];
     let mut stack: Vec<usize> = Vec::new();
-    let mut region: Vec<usize> = Vec::new();
     for start in 0..w * h {
-        if mask.data[start] == 0 || seen[start] {
+        if mask.data[start] == 0 || label[start] != 0 {
             continue;
         }
-        seen[start] = true;
+        let id = size.len() as u32;
+        let mut n = 0usize;
+        label[start] = id;
         stack.push(start);
-        region.clear();
         while let Some(i) = stack.pop() {
-            region.push(i);
+            n += 1;
             let (x, y) = (i % w, i / w);
             for ny in y.saturating_sub(1)..=(y + 1).min(h - 1) {
                 for nx in x.saturating_sub(1)..=(x + 1).min(w - 1) {
                     let j = ny * w + nx;
-                    if mask.data[j] != 0 && !seen[j] {
-                        seen[j] = true;
+                    if mask.data[j] != 0 && label[j] == 0 {
+                        label[j] = id;
                         stack.push(j);
                     }
                 }
             }
         }
-        if region.len() < min_px {
-            for &i in &region {
-                mask.data[i] = 0;
-            }
+        size.push(n);
+    }
+    let largest = size.iter().copied().max().unwrap_or(0);
+    let keep: Vec<bool> =
+        size.iter().map(|&n| n >= min_px && (!relative || n as f64 >= min_frac_of_largest * largest as f64)).collect();
+    for (v, &l) in mask.data.iter_mut().zip(&label) {
+        if l != 0 && !keep[l as usize] {
+            *v = 0;
         }
     }
 }
@@ -273,35 +286,49 @@ mod roi_tests {
         let count = |m: &GrayImage| m.data.iter().filter(|&&v| v != 0).count();
         // min 2: only the single pixel goes; the diagonal pair is one 2-px region
         let mut m = m0.clone();
-        remove_small_regions(&mut m, 2);
+        remove_small_regions(&mut m, 2, 0.0);
         assert_eq!(count(&m), 6 + 2 + 40);
         assert_eq!(m.data[16 + 14], 0);
         assert_eq!(find_external_contours(&m).len(), 3);
         // min 6: a region of exactly 6 px is kept
         let mut m = m0.clone();
-        remove_small_regions(&mut m, 6);
+        remove_small_regions(&mut m, 6, 0.0);
         assert_eq!(count(&m), 6 + 40);
         // min 7: only the block is left, untouched
         let mut m = m0.clone();
-        remove_small_regions(&mut m, 7);
+        remove_small_regions(&mut m, 7, 0.0);
         assert_eq!(count(&m), 40);
         let block: Vec<usize> = (0..m.data.len()).filter(|&i| m0.data[i] != 0 && (6..10).contains(&(i / 16))).collect();
         assert!(block.iter().all(|&i| m.data[i] == 255));
         // 0 and 1 change nothing; more than every region clears the mask
         for k in [0, 1] {
             let mut m = m0.clone();
-            remove_small_regions(&mut m, k);
+            remove_small_regions(&mut m, k, 0.0);
             assert_eq!(m, m0);
         }
         let mut m = m0.clone();
-        remove_small_regions(&mut m, 41);
+        remove_small_regions(&mut m, 41, 0.0);
         assert_eq!(count(&m), 0);
-        remove_small_regions(&mut GrayImage::new(0, 0), 5);
+        remove_small_regions(&mut GrayImage::new(0, 0), 5, 0.5);
+        // relative to the largest (40 px): 0.15 of it is 6 px, so the 6-px bar stays
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 0, 0.15);
+        assert_eq!(count(&m), 6 + 40);
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 0, 0.16);
+        assert_eq!(count(&m), 40);
+        // both bounds: the larger one decides
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 2, 0.01);
+        assert_eq!(count(&m), 6 + 2 + 40);
+        let mut m = m0.clone();
+        remove_small_regions(&mut m, 0, 1.0);
+        assert_eq!(count(&m), 40, "the largest region is always kept");
     }
 }
 
 /// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin's runner builds it:
-/// the speck filter (`cfg.min_region_px`, [`remove_small_regions`]; off by default), the 4-px
+/// the speck filter (`cfg.min_region_px` and `cfg.min_region_frac`, [`remove_small_regions`]; off by default), the 4-px
 /// mask samples of the whole mask, then, on the forward region of interest
 /// ([`forward_roi`], `forward_frac = 1` for the whole image), the deployed chain's edge
 /// contours ([`summarise_mask`]) and the paper's mask regions ([`summarise_regions`]).
@@ -313,9 +340,9 @@ pub fn observe(
     t_s: f64,
 ) -> LineObservation {
     let cleaned;
-    let mask = if cfg.min_region_px > 1 {
+    let mask = if cfg.min_region_px > 1 || cfg.min_region_frac > 0.0 {
         let mut c = mask.clone();
-        remove_small_regions(&mut c, cfg.min_region_px);
+        remove_small_regions(&mut c, cfg.min_region_px, cfg.min_region_frac);
         cleaned = c;
         &cleaned
     } else {
@@ -377,5 +404,7 @@ mod observe_tests {
         assert_eq!(f.regions, o.regions);
         assert_eq!(f.contours, o.contours);
         assert_eq!(f.mask_samples_px, o.mask_samples_px);
+        let relative = ContourConfig { min_region_frac: 0.1, ..cfg };
+        assert_eq!(observe(&m, &relative, 1.0, 1.0, 1.25), o);
     }
 }

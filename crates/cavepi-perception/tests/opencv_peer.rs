@@ -383,7 +383,7 @@ fn matches_opencv_postprocess() {
         }
         // The speck filter against connectedComponentsWithStats.
         let mut ours_clean = mask.clone();
-        remove_small_regions(&mut ours_clean, SPECK_MIN_PX);
+        remove_small_regions(&mut ours_clean, SPECK_MIN_PX, 0.0);
         let theirs_clean = read_pgm(&specks_dir.join(name));
         let cleared = mask.data.iter().zip(&theirs_clean.data).filter(|(a, b)| a != b).count();
         n_speck_px += cleared;

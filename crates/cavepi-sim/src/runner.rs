@@ -213,6 +213,9 @@ impl RunConfig {
         if !(self.perception_latency_s >= 0.0 && self.perception_latency_s < 10.0) {
             return bad("perception_latency_s", "must be in [0, 10) s");
         }
+        if !(0.0..=1.0).contains(&self.perception.contours.min_region_frac) {
+            return bad("perception.contours.min_region_frac", "must be in [0, 1]");
+        }
         if !(self.log_rate_hz > 0.0 && self.log_rate_hz <= 100.0) {
             return bad("log_rate_hz", "must be in (0, 100] Hz");
         }
@@ -534,7 +537,8 @@ pub fn run_with(
                     m
                 }
             };
-            cavepi_perception::pipeline::remove_small_regions(&mut mask, cfg.perception.contours.min_region_px);
+            let c = &cfg.perception.contours;
+            cavepi_perception::pipeline::remove_small_regions(&mut mask, c.min_region_px, c.min_region_frac);
             let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
             if autopilot.phase() == Phase::Follow {
                 // the paper's estimator, as the robot would compute it on board, with the
@@ -823,5 +827,23 @@ mod tests {
     fn bad_timing_is_refused() {
         let c = RunConfig { physics_dt_s: 0.01, ..RunConfig::default() };
         assert!(c.validate().unwrap_err().to_string().contains("physics_dt_s"));
+    }
+
+    #[test]
+    fn region_filter_is_read_and_checked() {
+        let c = RunConfig::default();
+        assert_eq!((c.perception.contours.min_region_px, c.perception.contours.min_region_frac), (0, 0.0));
+        let o = c
+            .with_overrides(&[
+                "perception.contours.min_region_px=200".into(),
+                "perception.contours.min_region_frac=0.2".into(),
+            ])
+            .unwrap();
+        assert_eq!((o.perception.contours.min_region_px, o.perception.contours.min_region_frac), (200, 0.2));
+        assert!(o.validate().is_ok());
+        for bad in ["1.5", "-0.1"] {
+            let b = c.with_overrides(&[format!("perception.contours.min_region_frac={bad}")]).unwrap();
+            assert!(b.validate().unwrap_err().to_string().contains("min_region_frac"), "{bad}");
+        }
     }
 }

@@ -487,6 +487,10 @@ pub(crate) struct DetectArgs {
     /// as the paper. The masks written are the detector's own, unfiltered.
     #[arg(long, default_value_t = 0)]
     min_region_px: usize,
+    /// Clear, too, the regions with less than this fraction (0 to 1) of the largest region's
+    /// pixels (`perception.contours.min_region_frac`); 0 keeps them, as the paper.
+    #[arg(long, default_value_t = 0.0)]
+    min_region_frac: f64,
     /// Output folder: masks/, overlays/ and detections.jsonl.
     #[arg(long, default_value = "runs/detect")]
     out: PathBuf,
@@ -520,6 +524,9 @@ pub(crate) fn detect(a: DetectArgs) -> Result<()> {
     if a.forward_roi.is_nan() || a.forward_roi <= 0.0 || a.forward_roi > 1.0 {
         bail!("--forward-roi {}: must be in (0, 1]", a.forward_roi);
     }
+    if !(0.0..=1.0).contains(&a.min_region_frac) {
+        bail!("--min-region-frac {}: must be in [0, 1]", a.min_region_frac);
+    }
     if a.fps.is_nan() || a.fps <= 0.0 {
         bail!("--fps {}: must be > 0", a.fps);
     }
@@ -528,11 +535,12 @@ pub(crate) fn detect(a: DetectArgs) -> Result<()> {
     let inputs = expand_inputs(&a.inputs)?;
     let det = a.model.load()?;
     eprintln!(
-        "cavepi detect: {} | planner {} | forward ROI {} | min region {} px",
+        "cavepi detect: {} | planner {} | forward ROI {} | min region {} px, {} of the largest",
         det.describe(),
         kind.as_str(),
         a.forward_roi,
-        a.min_region_px
+        a.min_region_px,
+        a.min_region_frac
     );
     let (masks_dir, overlays_dir) = (a.out.join("masks"), a.out.join("overlays"));
     for d in [&a.out, &masks_dir, &overlays_dir] {
@@ -545,7 +553,11 @@ pub(crate) fn detect(a: DetectArgs) -> Result<()> {
     let mut jsonl = std::io::BufWriter::new(
         std::fs::File::create(&jsonl_path).with_context(|| format!("cannot create {}", jsonl_path.display()))?,
     );
-    let contours = ContourConfig { min_region_px: a.min_region_px, ..ContourConfig::default() };
+    let contours = ContourConfig {
+        min_region_px: a.min_region_px,
+        min_region_frac: a.min_region_frac,
+        ..ContourConfig::default()
+    };
     let mut planner = Planner::new(PlannerConfig::with_kind(kind));
     let n_images = inputs.iter().filter(|i| matches!(i, Input::Image(_))).count() as u64;
     let pb = bar(n_images, "detect", a.quiet || inputs.iter().any(|i| matches!(i, Input::Video(_))));
