@@ -328,8 +328,8 @@ mod roi_tests {
 }
 
 /// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin's runner builds it:
-/// the speck filter (`cfg.min_region_px` and `cfg.min_region_frac`, [`remove_small_regions`]; off by default), the 4-px
-/// mask samples of the whole mask, then, on the forward region of interest
+/// the region filter (`cfg.min_region_px`, `cfg.min_region_frac`: [`remove_small_regions`], off
+/// by default), the 4-px mask samples of the whole mask, then, on the forward region of interest
 /// ([`forward_roi`], `forward_frac = 1` for the whole image), the deployed chain's edge
 /// contours ([`summarise_mask`]) and the paper's mask regions ([`summarise_regions`]).
 pub fn observe(

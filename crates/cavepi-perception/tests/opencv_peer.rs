@@ -36,12 +36,12 @@ use cavepi_core::messages::GrayImage;
 use cavepi_core::rng::Rng;
 use cavepi_perception::pipeline::remove_small_regions;
 use cavepi_perception::{canny, find_external_contours, sorted_edge_contours, summarise_contour, ContourConfig};
-
-/// The speck filter's threshold in the comparison, px.
-const SPECK_MIN_PX: usize = 60;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+/// The speck filter's threshold in the comparison, px.
+const SPECK_MIN_PX: usize = 60;
 
 const W: u32 = 640;
 const H: u32 = 480;

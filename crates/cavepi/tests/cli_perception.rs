@@ -115,6 +115,14 @@ fn detect_writes_masks_overlays_and_one_json_line_per_frame() {
     ));
     assert_eq!(lines(&out2.join("detections.jsonl")).len(), 1);
     assert!(!out2.join("masks").exists());
+    // the region filter: only the largest region is left at a fraction of 1; out of range refused
+    let out3 = dir.join("out3");
+    let args = ["detect", s(&one), "--classical", "--no-images", "--min-region-frac", "1", "--out", s(&out3), "-q"];
+    ok(&cavepi(None, &args));
+    let rec = &lines(&out3.join("detections.jsonl"))[0];
+    assert_eq!(rec["regions"], 1, "{rec}");
+    let e = fails(&cavepi(None, &["detect", s(&one), "--classical", "--min-region-frac", "1.5", "--out", s(&out3)]));
+    assert!(e.contains("--min-region-frac 1.5"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
 
