@@ -284,46 +284,35 @@ mod roi_tests {
         let m0 = specks();
         assert_eq!(find_external_contours(&m0).len(), 4);
         let count = |m: &GrayImage| m.data.iter().filter(|&&v| v != 0).count();
+        let filtered = |min_px: usize, frac: f64| {
+            let mut m = m0.clone();
+            remove_small_regions(&mut m, min_px, frac);
+            m
+        };
         // min 2: only the single pixel goes; the diagonal pair is one 2-px region
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 2, 0.0);
+        let m = filtered(2, 0.0);
         assert_eq!(count(&m), 6 + 2 + 40);
         assert_eq!(m.data[16 + 14], 0);
         assert_eq!(find_external_contours(&m).len(), 3);
         // min 6: a region of exactly 6 px is kept
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 6, 0.0);
-        assert_eq!(count(&m), 6 + 40);
+        assert_eq!(count(&filtered(6, 0.0)), 6 + 40);
         // min 7: only the block is left, untouched
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 7, 0.0);
+        let m = filtered(7, 0.0);
         assert_eq!(count(&m), 40);
         let block: Vec<usize> = (0..m.data.len()).filter(|&i| m0.data[i] != 0 && (6..10).contains(&(i / 16))).collect();
         assert!(block.iter().all(|&i| m.data[i] == 255));
         // 0 and 1 change nothing; more than every region clears the mask
         for k in [0, 1] {
-            let mut m = m0.clone();
-            remove_small_regions(&mut m, k, 0.0);
-            assert_eq!(m, m0);
+            assert_eq!(filtered(k, 0.0), m0);
         }
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 41, 0.0);
-        assert_eq!(count(&m), 0);
+        assert_eq!(count(&filtered(41, 0.0)), 0);
         remove_small_regions(&mut GrayImage::new(0, 0), 5, 0.5);
         // relative to the largest (40 px): 0.15 of it is 6 px, so the 6-px bar stays
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 0, 0.15);
-        assert_eq!(count(&m), 6 + 40);
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 0, 0.16);
-        assert_eq!(count(&m), 40);
+        assert_eq!(count(&filtered(0, 0.15)), 6 + 40);
+        assert_eq!(count(&filtered(0, 0.16)), 40);
         // both bounds: the larger one decides
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 2, 0.01);
-        assert_eq!(count(&m), 6 + 2 + 40);
-        let mut m = m0.clone();
-        remove_small_regions(&mut m, 0, 1.0);
-        assert_eq!(count(&m), 40, "the largest region is always kept");
+        assert_eq!(count(&filtered(2, 0.01)), 6 + 2 + 40);
+        assert_eq!(count(&filtered(0, 1.0)), 40, "the largest region is always kept");
     }
 }
 
@@ -339,25 +328,18 @@ pub fn observe(
     t_capture_s: f64,
     t_s: f64,
 ) -> LineObservation {
-    let cleaned;
-    let mask = if cfg.min_region_px > 1 || cfg.min_region_frac > 0.0 {
-        let mut c = mask.clone();
-        remove_small_regions(&mut c, cfg.min_region_px, cfg.min_region_frac);
-        cleaned = c;
-        &cleaned
-    } else {
-        mask
-    };
-    let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
-    let roi;
-    let m = if forward_frac < 1.0 {
-        let mut c = mask.clone();
-        forward_roi(&mut c, forward_frac);
-        roi = c;
-        &roi
-    } else {
-        mask
-    };
+    // one copy of the mask, made only when the region filter or the region of interest
+    // changes it; both are no-ops when off
+    let filter = cfg.min_region_px > 1 || cfg.min_region_frac > 0.0;
+    let mut own = (filter || forward_frac < 1.0).then(|| mask.clone());
+    if let Some(c) = own.as_mut() {
+        remove_small_regions(c, cfg.min_region_px, cfg.min_region_frac);
+    }
+    let mask_samples_px = own.as_ref().unwrap_or(mask).samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
+    if let Some(c) = own.as_mut() {
+        forward_roi(c, forward_frac);
+    }
+    let m = own.as_ref().unwrap_or(mask);
     LineObservation {
         t_capture_s,
         t_s,
