@@ -318,10 +318,17 @@ pub struct Summary {
     pub estimator_agreement_cm: EstimatorAgreement,
     /// Depth error over the follow phase, cm (statistics of |depth - target|).
     pub depth_error_cm: DepthStats,
-    /// Times the tracking signal became lost during the follow phase.
+    /// Times the tracking signal became lost during the follow phase, before the camera
+    /// reached the end of an open line (a loss that starts there is the line running out,
+    /// counted in [`Summary::lost_after_line_end_s`] instead).
     pub line_lost_events: u32,
-    /// Time spent lost during the follow phase, s.
+    /// Time spent lost during the follow phase in the losses counted by
+    /// [`Summary::line_lost_events`], s.
     pub line_lost_time_s: f64,
+    /// Open line: time spent lost after the camera reached the line's end, in the last
+    /// `end_after_line_end_s` of the mission, s (0 for a loop; absent in older summaries).
+    #[serde(default)]
+    pub lost_after_line_end_s: f64,
     /// Distance along the line covered in the direction of travel, m.
     pub progress_m: f64,
     /// Completed laps of a closed line.
@@ -489,6 +496,8 @@ pub fn run_with(
     let mut lost_since: Option<f64> = None;
     let (mut track_abs, mut depth_abs) = (Vec::new(), Vec::new());
     let (mut lost_events, mut lost_time) = (0u32, 0.0);
+    // lost after the camera reached the end of an open line: the line ran out
+    let (mut lost_after_end, mut lost_after_end_s) = (false, 0.0);
     let mut follow_start: Option<f64> = None;
     let mut last_s: Option<f64> = None;
     let mut progress_m = 0.0f64;
@@ -620,12 +629,19 @@ pub fn run_with(
                     follow_start = Some(t);
                 }
                 if tracking == TrackingSignal::Lost {
-                    lost_time += cfg.control_period_s;
                     if last_tracking != TrackingSignal::Lost {
-                        lost_events += 1;
-                        let c = pos + r_nb * cam_pos_body;
-                        lost_at.push((c.x, c.y));
-                        lost_since = Some(t);
+                        lost_after_end = line_end_at.is_some();
+                        if !lost_after_end {
+                            lost_events += 1;
+                            let c = pos + r_nb * cam_pos_body;
+                            lost_at.push((c.x, c.y));
+                            lost_since = Some(t);
+                        }
+                    }
+                    if lost_after_end {
+                        lost_after_end_s += cfg.control_period_s;
+                    } else {
+                        lost_time += cfg.control_period_s;
                     }
                 } else if let Some(s0) = lost_since.take() {
                     lost_intervals.push((s0, t));
@@ -734,6 +750,7 @@ pub fn run_with(
         depth_error_cm: DepthStats { mean: d.mean, std: d.std, max: d.max, n: d.n },
         line_lost_events: lost_events,
         line_lost_time_s: lost_time,
+        lost_after_line_end_s: lost_after_end_s,
         progress_m: progress_m.abs(),
         laps,
         lap_time_s,

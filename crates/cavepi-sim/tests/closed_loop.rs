@@ -4,7 +4,7 @@
 //! default and run by the test script with `--release -- --include-ignored`.
 
 use cavepi_sim::runner::{run, Outcome, RunConfig};
-use cavepi_sim::world::World;
+use cavepi_sim::world::{World, WorldSpec};
 
 fn fly(world: &str, cfg: &RunConfig, seed: u64) -> Outcome {
     let w = World::load(world).unwrap();
@@ -120,4 +120,39 @@ fn spiral_to_the_end() {
 fn cave_grotto_to_the_end() {
     // the physical model in the dark, roots, moss and arrows beside the line (issue 3)
     follows("cave-grotto");
+}
+
+/// An open line that ends: the camera reaches its end, the line runs out of view and the
+/// autopilot declares it lost. That last loss is the mission's end, not a line loss: it is
+/// reported apart (`lost_after_line_end_s`) and `line_lost_events` stays 0.
+#[test]
+fn the_line_running_out_is_not_a_loss() {
+    let spec = WorldSpec::from_toml(
+        r#"
+name = "short-line"
+[water]
+depth_m = 1.5
+[floor]
+kind = "flat"
+[caveline]
+points_m = [[0.5, 1.0], [3.0, 1.0]]
+diameter_m = 0.02
+color_rgb = [210, 30, 30]
+[vehicle]
+start_m = [0.9, 1.0, 0.1]
+[mission]
+target_depth_m = 0.35
+duration_s = 200.0
+"#,
+        "short-line.toml",
+    )
+    .unwrap();
+    let o = run(&World::new(spec), &RunConfig::default(), 1, &mut |_| {}).unwrap();
+    let s = &o.summary;
+    assert!(s.completed, "{}", report(&o));
+    eprintln!("{}; lost after the line's end {:.2} s", report(&o), s.lost_after_line_end_s);
+    assert!(s.lost_after_line_end_s > 0.0, "{}", report(&o));
+    assert_eq!(s.line_lost_events, 0, "{}", report(&o));
+    assert_eq!(s.line_lost_time_s, 0.0, "{}", report(&o));
+    assert!(o.lost_intervals.is_empty() && o.lost_at.is_empty(), "{:?}", o.lost_intervals);
 }

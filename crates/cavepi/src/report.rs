@@ -169,7 +169,14 @@ fn print_table(s: &Summary) {
         if s.line_closed { "loop" } else { "open line" }
     );
     println!("  {:<28} {}  [{laps}] s", "laps", s.laps);
-    println!("  {:<28} {} events, {:.1} s", "line lost", s.line_lost_events, s.line_lost_time_s);
+    if s.lost_after_line_end_s > 0.0 {
+        println!(
+            "  {:<28} {} events, {:.1} s (and {:.1} s after the line's end, not counted)",
+            "line lost", s.line_lost_events, s.line_lost_time_s, s.lost_after_line_end_s
+        );
+    } else {
+        println!("  {:<28} {} events, {:.1} s", "line lost", s.line_lost_events, s.line_lost_time_s);
+    }
     println!("  {:<28} {}", "collisions", s.collisions);
     println!("  {:<28} {}", "completed", if s.completed { "yes" } else { "no" });
 }
