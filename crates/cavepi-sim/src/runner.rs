@@ -329,6 +329,14 @@ pub struct Summary {
     /// `end_after_line_end_s` of the mission, s (0 for a loop; absent in older summaries).
     #[serde(default)]
     pub lost_after_line_end_s: f64,
+    /// Stalls of the follow phase ([`stall_intervals`]: no [`STALL_ADVANCE_M`] of progress along
+    /// the line in [`STALL_WINDOW_S`]), before the camera reached the end of an open line. A
+    /// detector fooled by a false region often stalls on it rather than losing the line.
+    #[serde(default)]
+    pub stall_events: u32,
+    /// Time spent stalled, s, counted from the start of each stall's window.
+    #[serde(default)]
+    pub stalled_s: f64,
     /// Distance along the line covered in the direction of travel, m.
     pub progress_m: f64,
     /// Completed laps of a closed line.
@@ -351,6 +359,38 @@ pub struct Summary {
     pub perception_frames: u64,
     /// The effective configuration of the run.
     pub config: serde_json::Value,
+}
+
+/// A stall: this long without progress along the line, s.
+pub const STALL_WINDOW_S: f64 = 60.0;
+/// A stall: less than this much progress along the line in [`STALL_WINDOW_S`], m.
+pub const STALL_ADVANCE_M: f64 = 0.25;
+
+/// The stalls in a log: intervals (start, end) s of the follow phase in which the progress
+/// along the line never got `advance_m` beyond where it was `window_s` earlier. A stall starts
+/// at the start of its window; overlapping windows merge into one interval. Only samples up to
+/// `until_s` (the camera reaching an open line's end) are read.
+pub fn stall_intervals(samples: &[Sample], window_s: f64, advance_m: f64, until_s: f64) -> Vec<(f64, f64)> {
+    let follow: Vec<&Sample> = samples.iter().filter(|x| x.phase == Phase::Follow && x.t_s <= until_s).collect();
+    let mut out: Vec<(f64, f64)> = Vec::new();
+    let mut j = 0; // the window's first sample: the first at or after t - window_s
+    for (i, now) in follow.iter().enumerate() {
+        if now.t_s - follow[0].t_s < window_s {
+            continue;
+        }
+        while follow[j].t_s < now.t_s - window_s {
+            j += 1;
+        }
+        let furthest = follow[j..=i].iter().map(|x| x.progress_m).fold(f64::NEG_INFINITY, f64::max);
+        if furthest - follow[j].progress_m < advance_m {
+            let start = follow[j].t_s;
+            match out.last_mut() {
+                Some(last) if last.1 >= start => last.1 = now.t_s,
+                _ => out.push((start, now.t_s)),
+            }
+        }
+    }
+    out
 }
 
 /// A finished mission: summary and the logs behind it.
@@ -733,6 +773,7 @@ pub fn run_with(
     let d = Stats::of(&depth_abs);
     let laps = lap_marks.len() as u32;
     let completed = if line.closed { laps >= 1 } else { line_end_at.is_some() };
+    let stalls = stall_intervals(&samples, STALL_WINDOW_S, STALL_ADVANCE_M, line_end_at.unwrap_or(f64::INFINITY));
     let mut effective = cfg.clone();
     effective.duration_s = Some(duration);
     effective.target_depth_m = Some(target);
@@ -751,6 +792,8 @@ pub fn run_with(
         line_lost_events: lost_events,
         line_lost_time_s: lost_time,
         lost_after_line_end_s: lost_after_end_s,
+        stall_events: stalls.len() as u32,
+        stalled_s: stalls.iter().map(|(a, b)| b - a).sum(),
         progress_m: progress_m.abs(),
         laps,
         lap_time_s,
@@ -816,6 +859,48 @@ impl RunConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A log at 10 Hz whose progress is `p(t)`, in the follow phase from 10 s.
+    fn log(until_s: f64, p: impl Fn(f64) -> f64) -> Vec<Sample> {
+        (0..=(until_s * 10.0).round() as i64)
+            .map(|k| {
+                let t = k as f64 / 10.0;
+                Sample {
+                    t_s: t,
+                    cam_n_m: 0.0,
+                    cam_e_m: 0.0,
+                    depth_m: 0.0,
+                    depth_target_m: 0.0,
+                    tracking_error_cm: 0.0,
+                    yaw_deg: 0.0,
+                    phase: if t < 10.0 { Phase::DepthHold } else { Phase::Follow },
+                    tracking: TrackingSignal::Straight,
+                    progress_m: p(t),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn stalls_found_where_the_progress_stops() {
+        // 0.05 m/s: 3 m per minute, never a stall
+        assert!(stall_intervals(&log(300.0, |t| 0.05 * (t - 10.0).max(0.0)), 60.0, 0.25, f64::INFINITY).is_empty());
+        // moving to 100 s, parked from 100 to 250 s, moving again: one stall, from just after
+        // 95 s (the first window with less than 0.25 m: 0.05 m/s for under 5 s, then parked)
+        // to just before 255 s (the last such window's end)
+        let p = |t: f64| 0.05 * (t.min(100.0) - 10.0).max(0.0) + 0.05 * (t - 250.0).max(0.0);
+        let st = stall_intervals(&log(400.0, p), 60.0, 0.25, f64::INFINITY);
+        assert_eq!(st.len(), 1, "{st:?}");
+        let (a, b) = st[0];
+        assert!((a - 95.1).abs() < 1e-6 && (b - 254.9).abs() < 0.11, "{st:?}");
+        // oscillating on the spot (+-0.1 m) is a stall too; going backwards and forwards
+        // over the same 0.2 m does not count as progress
+        let st = stall_intervals(&log(200.0, |t| 1.0 + 0.1 * (t / 5.0).sin()), 60.0, 0.25, f64::INFINITY);
+        assert_eq!(st.len(), 1, "{st:?}");
+        assert!((st[0].0 - 10.0).abs() < 0.11 && (st[0].1 - 200.0).abs() < 0.11, "{st:?}");
+        // nothing after `until_s` is read: the end of an open line
+        assert!(stall_intervals(&log(400.0, p), 60.0, 0.25, 150.0).is_empty());
+    }
 
     #[test]
     fn overrides() {

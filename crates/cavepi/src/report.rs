@@ -177,6 +177,14 @@ fn print_table(s: &Summary) {
     } else {
         println!("  {:<28} {} events, {:.1} s", "line lost", s.line_lost_events, s.line_lost_time_s);
     }
+    println!(
+        "  {:<28} {} ({:.1} s; under {} m of progress in {} s)",
+        "stalls",
+        s.stall_events,
+        s.stalled_s,
+        cavepi_sim::runner::STALL_ADVANCE_M,
+        cavepi_sim::runner::STALL_WINDOW_S
+    );
     println!("  {:<28} {}", "collisions", s.collisions);
     println!("  {:<28} {}", "completed", if s.completed { "yes" } else { "no" });
 }
