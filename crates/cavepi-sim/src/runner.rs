@@ -793,7 +793,7 @@ pub fn run_with(
         line_lost_time_s: lost_time,
         lost_after_line_end_s: lost_after_end_s,
         stall_events: stalls.len() as u32,
-        stalled_s: stalls.iter().map(|(a, b)| b - a).sum(),
+        stalled_s: stalls.iter().fold(0.0, |acc, (a, b)| acc + (b - a)), // an empty f64 sum is -0.0
         progress_m: progress_m.abs(),
         laps,
         lap_time_s,

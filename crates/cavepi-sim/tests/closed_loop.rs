@@ -35,7 +35,8 @@ fn tank_rectangle_lap() {
     assert!(s.tracking_error_cm.mean < 15.0 && s.tracking_error_cm.max < 40.0, "{}", report(&o));
     assert!(s.depth_error_cm.mean < 3.0, "{}", report(&o));
     assert_eq!(s.line_lost_events, 0);
-    assert_eq!((s.stall_events, s.stalled_s), (0, 0.0), "{}", report(&o));
+    assert_eq!(s.stall_events, 0, "{}", report(&o));
+    assert!(s.stalled_s == 0.0 && s.stalled_s.is_sign_positive(), "{}", s.stalled_s);
     // the paper's on-board estimator, re-aligned with the heading, agrees with the truth
     let a = &s.estimator_agreement_cm;
     assert!(a.n > 300 && a.heading_frame_mean < 2.5, "{a:?}");
