@@ -16,6 +16,7 @@ use crate::contours::{bounding_rect, find_external_contours, moments, Contour};
 use crate::linefit::fit_segment;
 use cavepi_core::messages::{ContourSummary, GrayImage, LineObservation};
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 
 /// Tunables of the mask post-processing; the defaults are the deployed values.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -33,9 +34,11 @@ pub struct ContourConfig {
     /// waypoint when they lie farthest from the image centre. Frame pixels. 0 (the default,
     /// as the paper and the deployed code) keeps every pixel.
     pub min_region_px: usize,
-    /// Regions with less than this fraction of the mask's largest region's pixels are
-    /// cleared too ([`remove_small_regions`]): pieces of a root or a stain beside the line.
-    /// 0 (the default, as the paper) keeps them.
+    /// Regions with less than this fraction of the largest region's pixels are cleared too
+    /// ([`remove_small_regions`]): pieces of a root or a stain beside the line. For the
+    /// planner the largest region is the largest in its forward region of interest
+    /// ([`planner_view`]); for the mask samples, the largest in the whole frame. 0 (the
+    /// default, as the paper) keeps them.
     pub min_region_frac: f64,
 }
 
@@ -244,6 +247,26 @@ pub fn forward_roi(mask: &mut GrayImage, forward_frac: f64) {
     }
 }
 
+/// The mask the planner reads: the speck filter (`cfg.min_region_px`) on the whole mask, the
+/// forward region of interest ([`forward_roi`]), then the relative filter
+/// (`cfg.min_region_frac`) among the regions left in that view. So "the largest region" is the
+/// largest one the planner sees: where a marker on the line splits it in two and the piece
+/// behind the camera, with a root lying across it, is the larger, the forward piece is kept
+/// (judged on the whole frame, it would be cleared and the view left empty). Borrows the mask
+/// when nothing changes it.
+pub fn planner_view<'a>(mask: &'a GrayImage, cfg: &ContourConfig, forward_frac: f64) -> Cow<'a, GrayImage> {
+    let specks = cfg.min_region_px > 1;
+    let relative = cfg.min_region_frac > 0.0;
+    if !specks && !relative && forward_frac >= 1.0 {
+        return Cow::Borrowed(mask);
+    }
+    let mut m = mask.clone();
+    remove_small_regions(&mut m, cfg.min_region_px, 0.0);
+    forward_roi(&mut m, forward_frac);
+    remove_small_regions(&mut m, 0, cfg.min_region_frac);
+    Cow::Owned(m)
+}
+
 #[cfg(test)]
 mod roi_tests {
     use super::*;
@@ -317,10 +340,11 @@ mod roi_tests {
 }
 
 /// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin's runner builds it:
-/// the region filter (`cfg.min_region_px`, `cfg.min_region_frac`: [`remove_small_regions`], off
-/// by default), the 4-px mask samples of the whole mask, then, on the forward region of interest
-/// ([`forward_roi`], `forward_frac = 1` for the whole image), the deployed chain's edge
-/// contours ([`summarise_mask`]) and the paper's mask regions ([`summarise_regions`]).
+/// the 4-px mask samples of the whole mask after the region filter (`cfg.min_region_px`,
+/// `cfg.min_region_frac`: [`remove_small_regions`], off by default), then, on the planner's view
+/// ([`planner_view`]: the forward region of interest, `forward_frac = 1` for the whole image,
+/// filtered the same way), the deployed chain's edge contours ([`summarise_mask`]) and the
+/// paper's mask regions ([`summarise_regions`]).
 pub fn observe(
     mask: &GrayImage,
     cfg: &ContourConfig,
@@ -328,18 +352,16 @@ pub fn observe(
     t_capture_s: f64,
     t_s: f64,
 ) -> LineObservation {
-    // one copy of the mask, made only when the region filter or the region of interest
-    // changes it; both are no-ops when off
-    let filter = cfg.min_region_px > 1 || cfg.min_region_frac > 0.0;
-    let mut own = (filter || forward_frac < 1.0).then(|| mask.clone());
-    if let Some(c) = own.as_mut() {
-        remove_small_regions(c, cfg.min_region_px, cfg.min_region_frac);
-    }
-    let mask_samples_px = own.as_ref().unwrap_or(mask).samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
-    if let Some(c) = own.as_mut() {
-        forward_roi(c, forward_frac);
-    }
-    let m = own.as_ref().unwrap_or(mask);
+    // copies of the mask only where a filter or the region of interest changes it
+    let mask_samples_px = if cfg.min_region_px > 1 || cfg.min_region_frac > 0.0 {
+        let mut whole = mask.clone();
+        remove_small_regions(&mut whole, cfg.min_region_px, cfg.min_region_frac);
+        whole.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX)
+    } else {
+        mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX)
+    };
+    let view = planner_view(mask, cfg, forward_frac);
+    let m = view.as_ref();
     LineObservation {
         t_capture_s,
         t_s,
@@ -388,5 +410,38 @@ mod observe_tests {
         assert_eq!(f.mask_samples_px, o.mask_samples_px);
         let relative = ContourConfig { min_region_frac: 0.1, ..cfg };
         assert_eq!(observe(&m, &relative, 1.0, 1.0, 1.25), o);
+    }
+
+    #[test]
+    fn the_largest_region_is_the_largest_the_planner_sees() {
+        // a line split by a marker at x 30..34; behind the marker a root crosses it, which
+        // makes that piece (276 px) the frame's largest region; ahead of it, 156 px of line
+        let mut m = GrayImage { width: 64, height: 48, data: vec![0; 64 * 48] };
+        for y in 0..48 {
+            for x in 0..64 {
+                let band = (20..26).contains(&y) && ((5..30).contains(&x) || (34..60).contains(&x));
+                if band || (14..17).contains(&x) {
+                    m.data[y * 64 + x] = 255;
+                }
+            }
+        }
+        let largest = ContourConfig { min_region_frac: 1.0, ..ContourConfig::default() };
+        let o = observe(&m, &largest, 0.5, 0.0, 0.0);
+        assert_eq!(o.regions.len(), 1);
+        assert_eq!(o.regions[0].bbox_px[0], 34, "the forward piece");
+        // the whole-frame filter, which the samples read, keeps the piece behind instead
+        let mut whole = m.clone();
+        remove_small_regions(&mut whole, 0, 1.0);
+        assert_eq!((whole.data[22 * 64 + 40], whole.data[22 * 64 + 15]), (0, 255));
+        assert_eq!(o.mask_samples_px, whole.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX));
+        // with the whole image in view both are the same
+        assert_eq!(planner_view(&m, &largest, 1.0).as_ref(), &whole);
+        // the speck filter counts a region's pixels in the whole frame: the piece behind passes
+        // 150 px with its 276, though only 126 of them are in a view that starts at x = 16
+        let specks = ContourConfig { min_region_px: 150, ..ContourConfig::default() };
+        let v = planner_view(&m, &specks, 0.75);
+        assert_eq!((v.data[2 * 64 + 16], v.data[2 * 64 + 15]), (255, 0));
+        // nothing to change: the mask itself
+        assert!(matches!(planner_view(&m, &ContourConfig::default(), 1.0), Cow::Borrowed(_)));
     }
 }

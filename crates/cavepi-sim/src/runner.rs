@@ -587,6 +587,10 @@ pub fn run_with(
                 }
             };
             let c = &cfg.perception.contours;
+            // what the planner reads (the region of interest, filtered within it), before the
+            // whole-frame filter below, which the samples and the estimator read
+            let view =
+                cavepi_perception::pipeline::planner_view(&mask, c, cfg.perception.forward_roi_frac).into_owned();
             cavepi_perception::pipeline::remove_small_regions(&mut mask, c.min_region_px, c.min_region_frac);
             let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
             if autopilot.phase() == Phase::Follow {
@@ -599,9 +603,8 @@ pub fn run_with(
                 let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
                 estimator.record(&mask, &cam, imu_now, good_sonar, t_cs, truth_cm);
             }
-            cavepi_perception::pipeline::forward_roi(&mut mask, cfg.perception.forward_roi_frac);
-            let contours = cavepi_perception::pipeline::summarise_mask(&mask, &cfg.perception.contours);
-            let regions = cavepi_perception::pipeline::summarise_regions(&mask, &cfg.perception.contours);
+            let contours = cavepi_perception::pipeline::summarise_mask(&view, &cfg.perception.contours);
+            let regions = cavepi_perception::pipeline::summarise_regions(&view, &cfg.perception.contours);
             let obs = LineObservation {
                 t_capture_s: t,
                 t_s: t + cfg.perception_latency_s,

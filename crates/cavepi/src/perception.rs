@@ -488,7 +488,8 @@ pub(crate) struct DetectArgs {
     #[arg(long, default_value_t = 0)]
     min_region_px: usize,
     /// Clear, too, the regions with less than this fraction (0 to 1) of the largest region's
-    /// pixels (`perception.contours.min_region_frac`); 0 keeps them, as the paper.
+    /// pixels (`perception.contours.min_region_frac`): the largest within --forward-roi for the
+    /// waypoint; 0 keeps them, as the paper.
     #[arg(long, default_value_t = 0.0)]
     min_region_frac: f64,
     /// Output folder: masks/, overlays/ and detections.jsonl.
