@@ -247,6 +247,18 @@ pub fn forward_roi(mask: &mut GrayImage, forward_frac: f64) {
     }
 }
 
+/// The whole frame after the region filter (`cfg.min_region_px`, `cfg.min_region_frac`:
+/// [`remove_small_regions`]), as the mask samples and the paper's estimator read it. Borrows
+/// the mask when the filter is off.
+pub fn filtered_frame<'a>(mask: &'a GrayImage, cfg: &ContourConfig) -> Cow<'a, GrayImage> {
+    if cfg.min_region_px <= 1 && cfg.min_region_frac <= 0.0 {
+        return Cow::Borrowed(mask);
+    }
+    let mut m = mask.clone();
+    remove_small_regions(&mut m, cfg.min_region_px, cfg.min_region_frac);
+    Cow::Owned(m)
+}
+
 /// The mask the planner reads: the speck filter (`cfg.min_region_px`) on the whole mask, the
 /// forward region of interest ([`forward_roi`]), then the relative filter
 /// (`cfg.min_region_frac`) among the regions left in that view. So "the largest region" is the
@@ -339,9 +351,9 @@ mod roi_tests {
     }
 }
 
-/// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin's runner builds it:
-/// the 4-px mask samples of the whole mask after the region filter (`cfg.min_region_px`,
-/// `cfg.min_region_frac`: [`remove_small_regions`], off by default), then, on the planner's view
+/// A whole [`LineObservation`] from a frame-sized 0/255 mask, as the twin, `cavepi detect` and
+/// `cavepi run` build it: the 4-px mask samples of [`filtered_frame`] (the region filter,
+/// off by default), then, on the planner's view
 /// ([`planner_view`]: the forward region of interest, `forward_frac = 1` for the whole image,
 /// filtered the same way), the deployed chain's edge contours ([`summarise_mask`]) and the
 /// paper's mask regions ([`summarise_regions`]).
@@ -352,14 +364,7 @@ pub fn observe(
     t_capture_s: f64,
     t_s: f64,
 ) -> LineObservation {
-    // copies of the mask only where a filter or the region of interest changes it
-    let mask_samples_px = if cfg.min_region_px > 1 || cfg.min_region_frac > 0.0 {
-        let mut whole = mask.clone();
-        remove_small_regions(&mut whole, cfg.min_region_px, cfg.min_region_frac);
-        whole.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX)
-    } else {
-        mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX)
-    };
+    let mask_samples_px = filtered_frame(mask, cfg).samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
     let view = planner_view(mask, cfg, forward_frac);
     let m = view.as_ref();
     LineObservation {

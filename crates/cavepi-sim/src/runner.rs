@@ -566,7 +566,7 @@ pub fn run_with(
             let v_body = Vec3::new(st.nu[0], st.nu[1], st.nu[2]);
             let motion = Motion { vel_ned_mps: (r_nb * v_body).into(), rates_body_rps: [st.nu[3], st.nu[4], st.nu[5]] };
             let frame = render_moving(world, &cam, &pose, &shading, Some(&motion), Some(rng_cam.next_u64()));
-            let mut mask = match segmentation.as_deref_mut() {
+            let mask = match segmentation.as_deref_mut() {
                 None => cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope),
                 Some(s) => {
                     let m = s.segment(&frame.image).map_err(|why| ConfigError::Perception {
@@ -586,13 +586,14 @@ pub fn run_with(
                     m
                 }
             };
-            let c = &cfg.perception.contours;
-            // what the planner reads (the region of interest, filtered within it), before the
-            // whole-frame filter below, which the samples and the estimator read
-            let view =
-                cavepi_perception::pipeline::planner_view(&mask, c, cfg.perception.forward_roi_frac).into_owned();
-            cavepi_perception::pipeline::remove_small_regions(&mut mask, c.min_region_px, c.min_region_frac);
-            let mask_samples_px = mask.samples(cavepi_core::messages::MASK_SAMPLE_STEP_PX);
+            let contours_cfg = &cfg.perception.contours;
+            let obs = cavepi_perception::pipeline::observe(
+                &mask,
+                contours_cfg,
+                cfg.perception.forward_roi_frac,
+                t,
+                t + cfg.perception_latency_s,
+            );
             if autopilot.phase() == Phase::Follow {
                 // the paper's estimator, as the robot would compute it on board, with the
                 // IMU's attitude at capture
@@ -601,19 +602,9 @@ pub fn run_with(
                 let c = pos + r_nb * cam_pos_body;
                 let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
                 let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
-                estimator.record(&mask, &cam, imu_now, good_sonar, t_cs, truth_cm);
+                let whole = cavepi_perception::pipeline::filtered_frame(&mask, contours_cfg);
+                estimator.record(&whole, &cam, imu_now, good_sonar, t_cs, truth_cm);
             }
-            let contours = cavepi_perception::pipeline::summarise_mask(&view, &cfg.perception.contours);
-            let regions = cavepi_perception::pipeline::summarise_regions(&view, &cfg.perception.contours);
-            let obs = LineObservation {
-                t_capture_s: t,
-                t_s: t + cfg.perception_latency_s,
-                width_px: cam.width_px,
-                height_px: cam.height_px,
-                contours,
-                regions,
-                mask_samples_px,
-            };
             let (att_capture, range_capture_m) = if ours {
                 let a = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_follow).attitude;
                 let s = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
