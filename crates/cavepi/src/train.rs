@@ -96,7 +96,8 @@ pub(crate) struct TrainArgs {
     /// The exported model.
     #[arg(long, default_value = "model.onnx")]
     out: PathBuf,
-    /// Checkpoints, metrics.csv / metrics.json, curve.png [default: runs/train-<seed>].
+    /// Checkpoints, metrics.csv / metrics.json, curve.png [default: runs/train-<seed>, which
+    /// must not hold another run's checkpoints; a folder given here is overwritten].
     #[arg(long)]
     run_dir: Option<PathBuf>,
     /// No progress bar.
@@ -299,6 +300,27 @@ fn describe(c: &TrainConfig) -> String {
     )
 }
 
+/// `runs/train-<seed>`, unless it holds another run's checkpoints: a second run with the same
+/// seed would overwrite them, so that is refused (resuming from them is not).
+fn default_run_dir(seed: u64, resume: Option<&Path>) -> Result<PathBuf> {
+    let dir = PathBuf::from(format!("runs/train-{seed}"));
+    let last = dir.join("last.safetensors");
+    if !last.exists() {
+        return Ok(dir);
+    }
+    let same = |p: &Path| std::fs::canonicalize(p).ok();
+    let resuming_it = resume.and_then(|r| same(r)?.parent().map(Path::to_path_buf)) == same(&dir);
+    if resuming_it {
+        return Ok(dir);
+    }
+    bail!(
+        "{} holds an earlier run's checkpoints and this run would overwrite them: give --run-dir DIR \
+         (a new folder, or this one to overwrite it), or --resume {} to continue it",
+        dir.display(),
+        last.display()
+    )
+}
+
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
     if a.data.is_empty() && a.synthetic.is_none() {
         bail!("give training data: --data DIR[,DIR...] or --synthetic N");
@@ -333,7 +355,10 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         },
     };
     let cfg = trainer.config.clone();
-    let run_dir = a.run_dir.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{}", cfg.seed)));
+    let run_dir = match &a.run_dir {
+        Some(d) => d.clone(),
+        None => default_run_dir(cfg.seed, a.resume.as_deref())?,
+    };
     let t_data = std::time::Instant::now();
     let (train_data, val_data, data_desc) = match a.synthetic {
         Some(n) => {

@@ -170,3 +170,31 @@ fn random_crops_and_the_decision_bias_calibration() {
     assert!(!has_key(&model));
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn a_second_run_does_not_overwrite_the_default_run_dir() {
+    let d = cavepi_testkit::temp_dir("cli-train-default-dir");
+    let run = |extra: &[&str]| {
+        let base = ["train", "--synthetic", "8", "--size", "32", "--batch", "8", "--out", "m.onnx", "-q"];
+        Command::new(env!("CARGO_BIN_EXE_cavepi"))
+            .args([&base[..], extra].concat())
+            .current_dir(&d)
+            .output()
+            .expect("run cavepi")
+    };
+    let o = run(&["--epochs", "1"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let last = d.join("runs/train-1/last.safetensors");
+    let before = std::fs::read(&last).unwrap();
+    // the same seed again: refused, naming the way out, and the checkpoints are kept
+    let o = run(&["--epochs", "1", "--loss", "ce+dice"]);
+    let t = text(&o);
+    assert!(!o.status.success(), "{t}");
+    assert!(t.contains("runs/train-1 holds an earlier run's checkpoints") && t.contains("--run-dir"), "{t}");
+    assert_eq!(std::fs::read(&last).unwrap(), before);
+    // resuming that run writes to it
+    let o = run(&["--resume", "runs/train-1/last.safetensors", "--epochs", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(csv_rows(&d.join("runs/train-1")), 2);
+    std::fs::remove_dir_all(&d).ok();
+}
