@@ -51,6 +51,11 @@ pub(crate) struct DatasetArgs {
     /// red (docs/rendering.md), 0 to 1. The images without are those of `--decoys 0`.
     #[arg(long, value_name = "FRACTION", default_value_t = 0.0)]
     decoys: f64,
+    /// Fraction of the images in which the line takes another colour of cave line (white,
+    /// yellow, orange, pink or a darker red; docs/rendering.md), 0 to 1, so that a segmenter
+    /// cannot tell the line by its red alone. The images without are those of `--line-colours 0`.
+    #[arg(long, value_name = "FRACTION", default_value_t = 0.0)]
+    line_colours: f64,
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
@@ -98,6 +103,8 @@ const AWAY_FRAC: f64 = 0.1;
 /// Seed-stream bit of the decoy draws: a generator of their own, so an image without decoys
 /// is the same as it would be without the feature.
 const DECOY_STREAM: u64 = 1 << 44;
+/// Seed-stream bit of the line-colour draws (`--line-colours`), for the same reason.
+const LINE_COLOUR_STREAM: u64 = 1 << 45;
 /// Tries to find a pose away from the line that sees no rope.
 const AWAY_TRIES: usize = 8;
 
@@ -134,6 +141,9 @@ struct Meta {
     /// The line-like colour the world's roots, moss and tank edge were painted for this
     /// image (decoys; see [`Decoys`]), or null.
     decoy_rgb: Option<[u8; 3]>,
+    /// The line's colour in this image when `--line-colours` changed it (absent: the world's).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    line_rgb: Option<[u8; 3]>,
     water: String,
     /// Daylight at the camera's depth (the surface value times exp(-Kd z), green channel).
     light_level: f64,
@@ -364,6 +374,23 @@ impl Decoys {
     }
 }
 
+/// Cave-line colours, RGB, before a jitter: white, yellow, orange, pink, a darker red. Divers
+/// lay white, yellow and orange line most; the twin's worlds use red (210, 30, 30).
+const LINE_PALETTE: [[f64; 3]; 5] =
+    [[235.0, 235.0, 225.0], [225.0, 195.0, 40.0], [235.0, 120.0, 30.0], [225.0, 110.0, 150.0], [150.0, 25.0, 30.0]];
+
+/// Image `i`'s line colour (`--line-colours F`): with probability `frac` one of
+/// [`LINE_PALETTE`], each channel jittered by up to 20, otherwise None (the world's own).
+/// Drawn from its own seed stream.
+fn draw_line_rgb(seed: u64, split: Split, i: usize, frac: f64) -> Option<[u8; 3]> {
+    let mut g = Rng::new(seed, split.stream(i) | LINE_COLOUR_STREAM);
+    if g.uniform() >= frac {
+        return None;
+    }
+    let c = LINE_PALETTE[((g.uniform() * LINE_PALETTE.len() as f64) as usize).min(LINE_PALETTE.len() - 1)];
+    Some(c.map(|v| (v + uniform(&mut g, -20.0, 20.0)).clamp(0.0, 255.0) as u8))
+}
+
 fn rope_px(mask: &cavepi_core::messages::GrayImage) -> u64 {
     mask.data.iter().filter(|&&m| m > 0).count() as u64
 }
@@ -375,6 +402,7 @@ fn sample(
     seed: u64,
     split: Split,
     decoy_frac: f64,
+    line_frac: f64,
     i: usize,
 ) -> (cavepi_sim::render::Render, Meta) {
     let mut g = Rng::new(seed, split.stream(i));
@@ -388,11 +416,21 @@ fn sample(
     let mut away = g.uniform() < AWAY_FRAC;
     let mut wi = pick_world(&mut g, worlds, split);
     let decoys = Decoys::draw(seed, split, i, decoy_frac);
-    // the world as this image sees it: painted with its decoys, if any
+    let line_rgb = draw_line_rgb(seed, split, i, line_frac);
+    // the world as this image sees it: its line recoloured and painted with its decoys, if any
+    // (a decoy "in the line's colour" takes the recoloured line's)
     let view = |wi: usize| -> (std::borrow::Cow<World>, Option<[u8; 3]>) {
-        match decoys.paint(&worlds[wi]) {
+        let base = match line_rgb {
+            Some(rgb) => {
+                let mut w = worlds[wi].clone();
+                w.caveline.color_rgb = rgb;
+                std::borrow::Cow::Owned(w)
+            }
+            None => std::borrow::Cow::Borrowed(&worlds[wi]),
+        };
+        match decoys.paint(&base) {
             Some((w, rgb)) => (std::borrow::Cow::Owned(w), Some(rgb)),
-            None => (std::borrow::Cow::Borrowed(&worlds[wi]), None),
+            None => (base, None),
         }
     };
     let mut shot = None;
@@ -460,6 +498,7 @@ fn sample(
         visible_classes,
         distractors,
         decoy_rgb,
+        line_rgb,
         water: optics.water.clone(),
         light_level: optics.daylight * (-optics.kd_per_m[1] * cam_ned.z.max(0.0)).exp(),
         turbidity_per_m: optics.beta_b_per_m[1],
@@ -491,6 +530,9 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     if !(0.0..=1.0).contains(&a.decoys) {
         bail!("--decoys {}: expected a fraction from 0 to 1", a.decoys);
     }
+    if !(0.0..=1.0).contains(&a.line_colours) {
+        bail!("--line-colours {}: expected a fraction from 0 to 1", a.line_colours);
+    }
     let names: Vec<String> = if a.worlds.is_empty() {
         BUILTIN_WORLDS.iter().map(|(n, _)| n.to_string()).collect()
     } else {
@@ -515,7 +557,7 @@ pub(crate) fn dataset(a: DatasetArgs) -> Result<()> {
     let metas: Vec<Meta> = (0..a.count)
         .into_par_iter()
         .map(|i| -> Result<Meta> {
-            let (r, meta) = sample(&worlds, &cam, a.seed, split, a.decoys, i);
+            let (r, meta) = sample(&worlds, &cam, a.seed, split, a.decoys, a.line_colours, i);
             cavepi_eval::images::save_rgb(&img_dir.join(format!("{i:06}.png")), &r.image)?;
             cavepi_eval::images::save_gray(&mask_dir.join(format!("{i:06}.png")), &r.rope_mask)?;
             cavepi_eval::images::save_gray(&class_dir.join(format!("{i:06}.png")), &r.class_mask)?;

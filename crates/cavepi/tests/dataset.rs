@@ -91,6 +91,7 @@ fn two_splits_files_meta_and_determinism() {
             // decoys only with --decoys
             assert!(m.as_object().unwrap().contains_key("decoy_rgb"));
             assert!(m["decoy_rgb"].is_null(), "{split} line {k}: decoys without --decoys");
+            assert!(m.get("line_rgb").is_none(), "{split} line {k}: a line colour without --line-colours");
         }
         if split == "challenge" {
             assert!(lines.iter().all(|m| m["water"] == "silty-cave" || m["water"] == "coastal"));
@@ -126,6 +127,36 @@ fn two_splits_files_meta_and_determinism() {
         }
     }
     assert!((2..12).contains(&painted), "{painted} of 12 with decoys");
+    // with the line recoloured: the same masks everywhere, and the images without a new
+    // colour are the files they are without --line-colours (a seed stream of their own)
+    let l = root.join("challenge-lines");
+    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
+        .args(["dataset", "--out", l.to_str().unwrap(), "--count", "12", "--seed", "7", "--size", "96x72"])
+        .args(["--split", "challenge", "--line-colours", "0.5", "--quiet"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lined: Vec<serde_json::Value> = std::fs::read_to_string(l.join("meta.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let b = files(&l.join("images"));
+    assert_eq!(files(&root.join("challenge-1").join("masks")), files(&l.join("masks")));
+    let mut recoloured = 0;
+    for (k, m) in lined.iter().enumerate() {
+        match m.get("line_rgb") {
+            None => assert_eq!(a[k], b[k], "image {k} keeps its line's colour but changed"),
+            Some(rgb) => {
+                assert_eq!(rgb.as_array().map(|v| v.len()), Some(3), "image {k}: {rgb}");
+                if m["rope_px"].as_u64() > Some(0) {
+                    assert_ne!(a[k], b[k], "image {k}: the line was recoloured but the image is the same");
+                }
+                recoloured += 1;
+            }
+        }
+    }
+    assert!((2..11).contains(&recoloured), "{recoloured} of 12 recoloured");
     // another seed, other images
     let c = root.join("train-seed8");
     let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
@@ -135,7 +166,13 @@ fn two_splits_files_meta_and_determinism() {
     assert!(o.status.success());
     assert_ne!(files(&c.join("images"))[0], files(&root.join("train-1").join("images"))[0]);
     // bad arguments are errors, not panics
-    for bad in [["--split", "test"], ["--size", "96"], ["--worlds", "nowhere"], ["--decoys", "1.5"]] {
+    for bad in [
+        ["--split", "test"],
+        ["--size", "96"],
+        ["--worlds", "nowhere"],
+        ["--decoys", "1.5"],
+        ["--line-colours", "-0.1"],
+    ] {
         let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
             .args(["dataset", "--out", root.join("bad").to_str().unwrap(), "--count", "2", "--quiet"])
             .args(bad)
