@@ -420,14 +420,10 @@ fn sample(
     // the world as this image sees it: its line recoloured and painted with its decoys, if any
     // (a decoy "in the line's colour" takes the recoloured line's)
     let view = |wi: usize| -> (std::borrow::Cow<World>, Option<[u8; 3]>) {
-        let base = match line_rgb {
-            Some(rgb) => {
-                let mut w = worlds[wi].clone();
-                w.caveline.color_rgb = rgb;
-                std::borrow::Cow::Owned(w)
-            }
-            None => std::borrow::Cow::Borrowed(&worlds[wi]),
-        };
+        let mut base = std::borrow::Cow::Borrowed(&worlds[wi]);
+        if let Some(rgb) = line_rgb {
+            base.to_mut().caveline.color_rgb = rgb;
+        }
         match decoys.paint(&base) {
             Some((w, rgb)) => (std::borrow::Cow::Owned(w), Some(rgb)),
             None => (base, None),

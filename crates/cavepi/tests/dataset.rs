@@ -15,6 +15,18 @@ fn dataset(out: &Path, split: &str, threads: &str) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
+/// The 12 `challenge` images of seed 7 with one more option, into `out`; their meta lines.
+fn challenge_with(out: &Path, option: [&str; 2]) -> Vec<serde_json::Value> {
+    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
+        .args(["dataset", "--out", out.to_str().unwrap(), "--count", "12", "--seed", "7", "--size", "96x72"])
+        .args(["--split", "challenge", "--quiet"])
+        .args(option)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    std::fs::read_to_string(out.join("meta.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
 fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
         .unwrap()
@@ -104,17 +116,7 @@ fn two_splits_files_meta_and_determinism() {
     // image without them is the file it is without --decoys (their draws have a seed stream
     // of their own)
     let z = root.join("challenge-decoys");
-    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
-        .args(["dataset", "--out", z.to_str().unwrap(), "--count", "12", "--seed", "7", "--size", "96x72"])
-        .args(["--split", "challenge", "--decoys", "0.6", "--quiet"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let with: Vec<serde_json::Value> = std::fs::read_to_string(z.join("meta.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let with = challenge_with(&z, ["--decoys", "0.6"]);
     let (a, b) = (files(&root.join("challenge-1").join("images")), files(&z.join("images")));
     let mut painted = 0;
     for (k, m) in with.iter().enumerate() {
@@ -130,17 +132,7 @@ fn two_splits_files_meta_and_determinism() {
     // with the line recoloured: the same masks everywhere, and the images without a new
     // colour are the files they are without --line-colours (a seed stream of their own)
     let l = root.join("challenge-lines");
-    let o = Command::new(env!("CARGO_BIN_EXE_cavepi"))
-        .args(["dataset", "--out", l.to_str().unwrap(), "--count", "12", "--seed", "7", "--size", "96x72"])
-        .args(["--split", "challenge", "--line-colours", "0.5", "--quiet"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let lined: Vec<serde_json::Value> = std::fs::read_to_string(l.join("meta.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lined = challenge_with(&l, ["--line-colours", "0.5"]);
     let b = files(&l.join("images"));
     assert_eq!(files(&root.join("challenge-1").join("masks")), files(&l.join("masks")));
     let mut recoloured = 0;
