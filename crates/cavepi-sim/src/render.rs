@@ -164,7 +164,12 @@ fn surface(world: &World, hit: Hit, p: &Vec3) -> Surf {
             let k = k as usize;
             if k < sc.strands.len() {
                 let st = &sc.strands[k];
-                Surf { rgb: rgb_f(st.line.color_rgb), class_id: st.class_id, normal: segment_normal(&st.line, seg, p) }
+                let normal = segment_normal(&st.line, seg, p);
+                Surf {
+                    rgb: st.albedo(seg as usize, [p.x, p.y, p.z], [normal.x, normal.y, normal.z]),
+                    class_id: st.class_id,
+                    normal,
+                }
             } else {
                 let m = &sc.markers[k - sc.strands.len()];
                 Surf { rgb: rgb_f(m.color_rgb), class_id: m.class_id, normal: Vec3::new(0.0, 0.0, -1.0) }
@@ -536,7 +541,7 @@ fn first_object(world: &World, o: &Vec3, d: &Vec3) -> Option<(f64, u32, u32)> {
         for i in 0..st.line.n_segments() {
             let (a, b) = st.line.segment(i);
             let (a, b) = (Vec3::new(a[0], a[1], a[2]), Vec3::new(b[0], b[1], b[2]));
-            if let Some(t) = ray_capsule(o, d, &a, &b, st.line.radius_m) {
+            if let Some(t) = ray_capsule(o, d, &a, &b, st.line.seg_radius(i)) {
                 if best.is_none_or(|(bt, ..)| t < bt) {
                     best = Some((t, k as u32, i as u32));
                 }
@@ -748,7 +753,7 @@ fn object_row(
     for_box_pixels(boxes, v, rays, u0, &mut out, |bx, slot, d| {
         let k = bx.tag as usize;
         let t = if k < ns {
-            ray_capsule(&o, d, &bx.a, &bx.b, sc.strands[k].line.radius_m)
+            ray_capsule(&o, d, &bx.a, &bx.b, sc.strands[k].line.seg_radius(bx.seg as usize))
         } else {
             ray_marker(&sc.markers[k - ns], &o, d)
         };

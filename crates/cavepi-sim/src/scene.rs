@@ -94,6 +94,23 @@ pub struct SceneSpec {
     /// Cracks in the floor.
     #[serde(default)]
     pub cracks: Vec<CrackSpec>,
+    /// How roots look: `bark` (the default: each root tapers from its start to 40 % of its
+    /// diameter at its tip, and its bark is furrowed along it, 0.55 to 1.15 times its colour)
+    /// or `rope` (a uniform capsule chain of one flat colour, like the caveline: the twin's
+    /// roots before 2026-12-21).
+    #[serde(default)]
+    pub root_look: RootLook,
+}
+
+/// How the scene's roots are drawn (`[scene] root_look`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RootLook {
+    /// Tapering, with furrowed bark.
+    #[default]
+    Bark,
+    /// Uniform and flat-coloured, like the caveline.
+    Rope,
 }
 
 fn default_texture_m() -> f64 {
@@ -354,10 +371,71 @@ impl SceneSpec {
 /// A distractor strand, resolved: a polyline of capsules.
 #[derive(Debug, Clone)]
 pub struct Strand {
-    /// The capsule chain (built like the caveline: draped, sagging).
+    /// The capsule chain (built like the caveline: draped, sagging; a root with bark tapers).
     pub line: Caveline,
     /// Class id.
     pub class_id: u8,
+    /// The seed of a root's bark texture; None: one flat colour.
+    pub bark_seed: Option<u64>,
+}
+
+/// A barked root's diameter at its tip, as a fraction of its diameter at its start.
+pub const ROOT_TIP_FRAC: f64 = 0.4;
+/// Bark furrows: the texture's cell along the root and around it, m.
+const BARK_ALONG_M: f64 = 0.05;
+const BARK_AROUND_M: f64 = 0.004;
+
+impl Strand {
+    /// Makes `line` a root with bark: each segment's radius falls linearly with the arc
+    /// length at its middle, from `radius_m` at the start to [`ROOT_TIP_FRAC`] of it at the
+    /// tip, and every point is lowered by what its radius lost, so a root lying on the floor
+    /// still rests on it.
+    fn bark(mut line: Caveline, class_id: u8, seed: u64) -> Self {
+        let len = line.length_m().max(1e-9);
+        let r0 = line.radius_m;
+        let f = |s: f64| 1.0 - (1.0 - ROOT_TIP_FRAC) * (s / len).clamp(0.0, 1.0);
+        line.seg_radius_m = (0..line.n_segments())
+            .map(|i| {
+                let s1 = line.s_m.get(i + 1).copied().unwrap_or(len);
+                r0 * f(0.5 * (line.s_m[i] + s1))
+            })
+            .collect();
+        for (p, &s) in line.points.iter_mut().zip(&line.s_m) {
+            p[2] += r0 * (1.0 - f(s));
+        }
+        Strand { line, class_id, bark_seed: Some(seed) }
+    }
+
+    /// Albedo (0..255 per channel) at the point `p` (NED) of segment `seg`, where the outward
+    /// normal is `normal`: the strand's colour, and for a root with bark that colour times
+    /// 0.55 to 1.15 from value noise in cells [`BARK_ALONG_M`] long and [`BARK_AROUND_M`]
+    /// around (furrows along the root).
+    pub fn albedo(&self, seg: usize, p: [f64; 3], normal: [f64; 3]) -> [f64; 3] {
+        let base = rgb_f(self.line.color_rgb);
+        let Some(seed) = self.bark_seed else { return base };
+        let (a, b) = self.line.segment(seg);
+        let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let l = (ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]).sqrt().max(1e-12);
+        let u = [ab[0] / l, ab[1] / l, ab[2] / l];
+        let t = ((p[0] - a[0]) * u[0] + (p[1] - a[1]) * u[1] + (p[2] - a[2]) * u[2]).clamp(0.0, l);
+        let along = self.line.s_m[seg] + t;
+        // the angle of the normal about the axis, from the horizontal side of the axis
+        let side = {
+            let (x, y) = (u[1], -u[0]);
+            let n = x.hypot(y);
+            if n > 1e-9 {
+                [x / n, y / n, 0.0]
+            } else {
+                [1.0, 0.0, 0.0]
+            }
+        };
+        let up = [u[1] * side[2] - u[2] * side[1], u[2] * side[0] - u[0] * side[2], u[0] * side[1] - u[1] * side[0]];
+        let dot = |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+        let angle = dot(normal, up).atan2(dot(normal, side));
+        let around = angle * self.line.seg_radius(seg);
+        let k = 0.55 + 0.6 * value_noise(seed, along / BARK_ALONG_M, around / BARK_AROUND_M);
+        base.map(|c| (c * k).min(255.0))
+    }
 }
 
 /// A flat marker lying on the rope's top.
@@ -429,6 +507,12 @@ pub struct Scene {
 /// Seed stream of `scatter` draws.
 const SCATTER_STREAM: u64 = 0x7363_6174;
 
+/// The bark texture's seed of the scene's strand number `i` (explicit strands first, then
+/// scattered ones): not drawn from the scatter stream, so the roots lie where they did.
+fn bark_seed(scene_seed: u64, i: u64) -> u64 {
+    scene_seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (0x6261_726b_0000_0000 | i)
+}
+
 impl Scene {
     /// Builds markers, strands and cracks for a world's floor and line.
     pub fn new(spec: &SceneSpec, floor: &Floor, line: &Caveline) -> Self {
@@ -460,7 +544,7 @@ impl Scene {
                 }
             })
             .collect();
-        let strand = |kind: StrandKind, points: Vec<Vec<f64>>, dia: f64, sag: f64, rgb: Option<[u8; 3]>| {
+        let strand = |kind: StrandKind, points: Vec<Vec<f64>>, dia: f64, sag: f64, rgb: Option<[u8; 3]>, seed: u64| {
             let cs = CavelineSpec {
                 points_m: points,
                 closed: false,
@@ -469,12 +553,21 @@ impl Scene {
                 sag_m: sag,
                 buried: Vec::new(),
             };
-            Strand { line: Caveline::from_spec(&cs, floor), class_id: kind.class_id() }
+            let line = Caveline::from_spec(&cs, floor);
+            if kind == StrandKind::Root && spec.root_look == RootLook::Bark {
+                Strand::bark(line, kind.class_id(), seed)
+            } else {
+                Strand { line, class_id: kind.class_id(), bark_seed: None }
+            }
         };
         let mut strands: Vec<Strand> = spec
             .strands
             .iter()
-            .map(|s| strand(s.kind, s.points_m.clone(), s.diameter_m, s.sag_m, s.color_rgb))
+            .enumerate()
+            .map(|(i, s)| {
+                let seed = bark_seed(spec.seed, i as u64);
+                strand(s.kind, s.points_m.clone(), s.diameter_m, s.sag_m, s.color_rgb, seed)
+            })
             .collect();
         for (k, sc) in spec.scatter.iter().enumerate() {
             let mut g = Rng::new(spec.seed, SCATTER_STREAM + k as u64);
@@ -495,7 +588,8 @@ impl Scene {
                     e += length / steps as f64 * heading.sin();
                     pts.push(vec![n, e]);
                 }
-                strands.push(strand(sc.kind, pts, dia, 0.0, sc.color_rgb));
+                let seed = bark_seed(spec.seed, strands.len() as u64);
+                strands.push(strand(sc.kind, pts, dia, 0.0, sc.color_rgb, seed));
             }
         }
         let cracks = spec

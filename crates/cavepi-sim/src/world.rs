@@ -728,6 +728,9 @@ pub struct Caveline {
     pub color_rgb: [u8; 3],
     /// Cumulative horizontal arc length at each point, m.
     pub s_m: Vec<f64>,
+    /// Radius of each segment where it varies (a tapering root), m; empty: `radius_m`
+    /// everywhere, and `radius_m` is never less than any of them.
+    pub seg_radius_m: Vec<f64>,
 }
 
 /// Spacing of the points of a rope draped over the floor, m.
@@ -797,7 +800,19 @@ impl Caveline {
                 }
             }
         }
-        Caveline { points: pts, closed: spec.closed, radius_m: r, color_rgb: spec.color_rgb, s_m }
+        Caveline {
+            points: pts,
+            closed: spec.closed,
+            radius_m: r,
+            color_rgb: spec.color_rgb,
+            s_m,
+            seg_radius_m: Vec::new(),
+        }
+    }
+
+    /// The radius of segment `i`, m.
+    pub fn seg_radius(&self, i: usize) -> f64 {
+        self.seg_radius_m.get(i).copied().unwrap_or(self.radius_m)
     }
 
     /// Number of segments.

@@ -310,3 +310,61 @@ fn invalid_scene_keys_name_the_key() {
         line("[[caveline.buried]]\nfrom_s_m = 1.0\nto_s_m = 0.5\nfraction = 0.5").contains("caveline.buried[0].to_s_m")
     );
 }
+
+/// A root with bark (the default `root_look`) tapers from its start to 40 % at its tip,
+/// rests on the floor along its length, and its colour varies with the furrows; with
+/// `root_look = "rope"` it is the uniform, flat-coloured capsule chain it was. The root
+/// covers fewer pixels tapered, and its class mask is still exactly its geometry
+/// (`class_mask_is_the_primary_ray_hit` renders the default look).
+#[test]
+fn roots_taper_and_have_bark() {
+    let root = "[[scene.strands]]\nkind = \"root\"\npoints_m = [[-0.6, 0.5], [-0.2, 0.55], [0.2, 0.5], [0.6, 0.55]]\n\
+                diameter_m = 0.03\ncolor_rgb = [170, 50, 40]\n";
+    let bark = busy_world("", root);
+    let rope = busy_world("", &format!("root_look = \"rope\"\n{root}"));
+    // this root is the first strand: it comes first in the file
+    let pick = |w: &World| w.scene.as_ref().unwrap().strands[0].clone();
+    let (b, r) = (pick(&bark), pick(&rope));
+    assert!(r.bark_seed.is_none() && r.line.seg_radius_m.is_empty());
+    assert!(b.bark_seed.is_some());
+    let radii: Vec<f64> = (0..b.line.n_segments()).map(|i| b.line.seg_radius(i)).collect();
+    assert!(radii.windows(2).all(|w| w[1] < w[0]), "{radii:?}");
+    assert!(radii[0] <= 0.015 && radii[0] > 0.013, "{radii:?}");
+    let tip = *radii.last().unwrap();
+    assert!(tip > 0.4 * 0.015 && tip < 0.55 * 0.015, "{radii:?}");
+    // resting on the flat floor (2 m) everywhere: the centre a radius above it
+    for (i, p) in b.line.points.iter().enumerate().skip(1).take(b.line.n_segments() - 1) {
+        let r_here = 0.5 * (radii[i - 1] + radii[i]);
+        assert!((2.0 - p[2] - r_here).abs() < 0.002, "point {i}: depth {} radius {r_here}", p[2]);
+    }
+    // the rope look: one colour; the bark: 0.55 to 1.15 of it, and not the same everywhere
+    let mut ks = Vec::new();
+    for seg in 0..b.line.n_segments() {
+        let (a, z) = b.line.segment(seg);
+        for j in 0..20 {
+            let t = j as f64 / 20.0;
+            let ang = j as f64 * 0.7;
+            let c = [a[0] + t * (z[0] - a[0]), a[1] + t * (z[1] - a[1]), a[2] + t * (z[2] - a[2])];
+            let n = [0.0, ang.cos(), -ang.sin()];
+            let rad = b.line.seg_radius(seg);
+            let p = [c[0], c[1] + rad * n[1], c[2] + rad * n[2]];
+            assert_eq!(r.albedo(seg, p, n), [170.0, 50.0, 40.0]);
+            let got = b.albedo(seg, p, n);
+            let k = got[0] / 170.0;
+            assert!((0.55..=1.15).contains(&k), "{got:?}");
+            assert!((got[1] / 50.0 - k).abs() < 1e-9 && (got[2] / 40.0 - k).abs() < 1e-9);
+            ks.push(k);
+        }
+    }
+    let (lo, hi) = ks.iter().fold((f64::INFINITY, 0.0f64), |(l, h), &k| (l.min(k), h.max(k)));
+    assert!(hi - lo > 0.25, "bark varies too little: {lo} to {hi}");
+    // fewer root pixels when tapered, seen from above
+    let cam = Pinhole::from_hfov(160, 120, 0.9);
+    let pose = down_pose(0.0, 0.5, 1.0, 0.0);
+    let count = |w: &World| {
+        let m = render(w, &cam, &pose, &Shading::default(), None).class_mask;
+        m.data.iter().filter(|&&c| c == class::ROOT).count()
+    };
+    let (nb, nr) = (count(&bark), count(&rope));
+    assert!(nr > 200 && (nb as f64) < 0.85 * nr as f64 && (nb as f64) > 0.5 * nr as f64, "bark {nb} px, rope {nr} px");
+}
