@@ -2,15 +2,16 @@
 //! network's operating point does (docs/benchmarks.md, session 10):
 //! `cargo run --release -p cavepi-train --example rebias CKPT DELTA OUT.onnx`.
 //! `DELTA` is added to the caveline logit (`l1 - l0 + DELTA > 0` is caveline; negative is
-//! stricter); the shipped model is `models/lite-default.safetensors` with -0.3. `cavepi train`
-//! chooses the bias itself (`--calibrate-bias`); this only re-exports, it trains nothing.
+//! stricter); the shipped model is `models/lite-default.safetensors` with -1.3 (session 5's,
+//! shipped before 2026-12-21 and still in git, with -0.3). `cavepi train` chooses the bias
+//! itself (`--calibrate-bias`); this only re-exports, it trains nothing.
 use cavepi_train::trainer::Trainer;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [ckpt, delta, out] = args.as_slice() else {
         return Err(
-            "usage: rebias CKPT DELTA OUT.onnx (for example models/lite-default.safetensors -0.3 m.onnx)".into()
+            "usage: rebias CKPT DELTA OUT.onnx (for example models/lite-default.safetensors -1.3 m.onnx)".into()
         );
     };
     let delta: f64 = delta.parse().map_err(|e| format!("DELTA {delta}: {e}"))?;
