@@ -65,8 +65,10 @@ pub struct SegmenterConfig {
     /// `Pad` ([`crate::rewrite_pad`]: the backbone's 5x5 dilation-2 convolutions on the 16x16
     /// map); on by default.
     pub pad_depthwise_borders: bool,
-    /// Have tract lower every non-depthwise convolution with eager im2col (a packed copy of the
-    /// patches) rather than its lazy, gather-as-you-go im2col: tract's scopable knobs
+    /// Have tract lower every non-depthwise convolution it can with eager im2col (a packed copy
+    /// of the patches) rather than its lazy, gather-as-you-go im2col (it keeps lazy im2col for
+    /// a convolution whose output channels fit in one row panel of the CPU's matrix kernel,
+    /// where both gather the same elements; some on AVX-512): tract's scopable knobs
     /// `TRACT_LAZY_IM2COL_MIN_KERNEL` and `TRACT_LAZY_IM2COL_MAX_EAGER_BYTES`, set in a
     /// [`tract_onnx::tract_core::knobs::KnobScope`] around this model's optimisation only (no
     /// process environment is touched; an explicit environment variable of the same name is

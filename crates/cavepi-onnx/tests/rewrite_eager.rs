@@ -40,9 +40,13 @@ fn check_fixture(stem: &str) {
         assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
         assert_eq!(argmax(&fast), argmax(&lazy), "{stem}: argmax differs from the lazy plan");
     }
-    // The knobs do change the plan (tract's own optimisation in the scope has no lazy im2col
-    // left), and the scope ended with the load: tract's optimisation on this thread after an
-    // eager load is the lazy one again.
+    // The knobs do change the plan (tract's own optimisation in the scope has fewer lazy
+    // im2col nodes), and the scope ended with the load: tract's optimisation on this thread
+    // after an eager load is the lazy one again. Not none: tract keeps lazy im2col, whatever
+    // the knobs, for a convolution whose output channels fit in one row panel of the CPU's
+    // matrix kernel (tract-core's `should_use_lazy`: with one panel both gather the same
+    // elements). On AVX2 that leaves none in these models; on AVX-512, whose kernels have
+    // more rows, three in the tiny one.
     let lazy_ops = || lazy_im2col_ops(&model, None);
     let before = lazy_ops();
     assert!(before > 0, "{stem}: tract's default plan has no lazy im2col to replace");
@@ -51,7 +55,9 @@ fn check_fixture(stem: &str) {
         ("TRACT_LAZY_IM2COL_MAX_EAGER_BYTES", "100000000000"),
     ])
     .unwrap();
-    assert_eq!(lazy_im2col_ops(&model, Some(&scope)), 0, "{stem}: the knobs left lazy im2col");
+    let after = lazy_im2col_ops(&model, Some(&scope));
+    println!("{stem}: lazy im2col nodes {before} by default, {after} with the knobs");
+    assert!(after < before, "{stem}: the knobs left all {before} lazy im2col nodes");
     OnnxSegmenter::load_with(&model, cfg(true, 1)).expect("load");
     assert_eq!(lazy_ops(), before, "{stem}: the eager scope leaked out of the load");
 }
