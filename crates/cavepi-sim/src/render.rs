@@ -165,11 +165,7 @@ fn surface(world: &World, hit: Hit, p: &Vec3) -> Surf {
             if k < sc.strands.len() {
                 let st = &sc.strands[k];
                 let normal = segment_normal(&st.line, seg, p);
-                Surf {
-                    rgb: st.albedo(seg as usize, [p.x, p.y, p.z], [normal.x, normal.y, normal.z]),
-                    class_id: st.class_id,
-                    normal,
-                }
+                Surf { rgb: st.albedo(seg as usize, p, &normal), class_id: st.class_id, normal }
             } else {
                 let m = &sc.markers[k - sc.strands.len()];
                 Surf { rgb: rgb_f(m.color_rgb), class_id: m.class_id, normal: Vec3::new(0.0, 0.0, -1.0) }

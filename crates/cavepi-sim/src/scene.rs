@@ -8,6 +8,7 @@
 //! only change a surface's colour and class, never where a ray hits.
 
 use crate::world::{Caveline, CavelineSpec, Floor};
+use cavepi_core::frames::Vec3;
 use cavepi_core::rng::Rng;
 use serde::{Deserialize, Serialize};
 
@@ -410,28 +411,18 @@ impl Strand {
     /// normal is `normal`: the strand's colour, and for a root with bark that colour times
     /// 0.55 to 1.15 from value noise in cells [`BARK_ALONG_M`] long and [`BARK_AROUND_M`]
     /// around (furrows along the root).
-    pub fn albedo(&self, seg: usize, p: [f64; 3], normal: [f64; 3]) -> [f64; 3] {
+    pub fn albedo(&self, seg: usize, p: &Vec3, normal: &Vec3) -> [f64; 3] {
         let base = rgb_f(self.line.color_rgb);
         let Some(seed) = self.bark_seed else { return base };
         let (a, b) = self.line.segment(seg);
-        let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let l = (ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]).sqrt().max(1e-12);
-        let u = [ab[0] / l, ab[1] / l, ab[2] / l];
-        let t = ((p[0] - a[0]) * u[0] + (p[1] - a[1]) * u[1] + (p[2] - a[2]) * u[2]).clamp(0.0, l);
-        let along = self.line.s_m[seg] + t;
+        let (a, b) = (Vec3::from(a), Vec3::from(b));
+        let l = (b - a).norm().max(1e-12);
+        let u = (b - a) / l;
+        let along = self.line.s_m[seg] + (p - a).dot(&u).clamp(0.0, l);
         // the angle of the normal about the axis, from the horizontal side of the axis
-        let side = {
-            let (x, y) = (u[1], -u[0]);
-            let n = x.hypot(y);
-            if n > 1e-9 {
-                [x / n, y / n, 0.0]
-            } else {
-                [1.0, 0.0, 0.0]
-            }
-        };
-        let up = [u[1] * side[2] - u[2] * side[1], u[2] * side[0] - u[0] * side[2], u[0] * side[1] - u[1] * side[0]];
-        let dot = |x: [f64; 3], y: [f64; 3]| x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
-        let angle = dot(normal, up).atan2(dot(normal, side));
+        let n = u.y.hypot(u.x);
+        let side = if n > 1e-9 { Vec3::new(u.y / n, -u.x / n, 0.0) } else { Vec3::x() };
+        let angle = normal.dot(&u.cross(&side)).atan2(normal.dot(&side));
         let around = angle * self.line.seg_radius(seg);
         let k = 0.55 + 0.6 * value_noise(seed, along / BARK_ALONG_M, around / BARK_AROUND_M);
         base.map(|c| (c * k).min(255.0))

@@ -345,11 +345,10 @@ fn roots_taper_and_have_bark() {
             let t = j as f64 / 20.0;
             let ang = j as f64 * 0.7;
             let c = [a[0] + t * (z[0] - a[0]), a[1] + t * (z[1] - a[1]), a[2] + t * (z[2] - a[2])];
-            let n = [0.0, ang.cos(), -ang.sin()];
-            let rad = b.line.seg_radius(seg);
-            let p = [c[0], c[1] + rad * n[1], c[2] + rad * n[2]];
-            assert_eq!(r.albedo(seg, p, n), [170.0, 50.0, 40.0]);
-            let got = b.albedo(seg, p, n);
+            let n = Vec3::new(0.0, ang.cos(), -ang.sin());
+            let p = Vec3::from(c) + n * b.line.seg_radius(seg);
+            assert_eq!(r.albedo(seg, &p, &n), [170.0, 50.0, 40.0]);
+            let got = b.albedo(seg, &p, &n);
             let k = got[0] / 170.0;
             assert!((0.55..=1.15).contains(&k), "{got:?}");
             assert!((got[1] / 50.0 - k).abs() < 1e-9 && (got[2] / 40.0 - k).abs() < 1e-9);
