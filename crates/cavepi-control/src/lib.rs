@@ -28,4 +28,4 @@ pub mod planner;
 pub use autopilot::{Autopilot, AutopilotConfig, AutopilotStatus, Phase};
 pub use follower::{FollowerCommand, FollowerConfig, FrameUpdate, GroundFollower};
 pub use pid::{Pid, PidConfig, PidTerms};
-pub use planner::{ParsePlannerKindError, Planner, PlannerConfig, PlannerKind};
+pub use planner::{ParsePlannerKindError, Planner, PlannerConfig, PlannerKind, RegionSelect};

@@ -19,6 +19,13 @@
 //!   centroids), not of its Canny edges: an edge contour of a rope is a one-pixel curve
 //!   traced out and back, whose area centroid is undefined or dominated by tiny loops. Nothing seen:
 //!   `line_seen = false`, direction [`TrackingSignal::Lost`], no waypoint, psi 0.
+//!
+//!   Which region is "farthest" is the paper's rule ([`RegionSelect::Farthest`], the default).
+//!   [`RegionSelect::Tracked`] (ours, an option to compare) keeps to the line already
+//!   followed: the region whose centroid is nearest the previous frame's waypoint, and the
+//!   farthest only when the previous frame saw nothing. A root or a painted edge that enters
+//!   a corner of the view is then not taken for the line ahead, which the farthest rule does
+//!   as soon as it is labelled line (docs/architecture.md, docs/benchmarks.md session 12).
 //! * [`PlannerKind::Deployed`], the authors' code: works on the fitted segments. One
 //!   segment: psi is the segment's own direction `atan2(-(y2 - y1), x2 - x1)` and the waypoint
 //!   its midpoint. Several: the waypoint is the midpoint of the last segment in the
@@ -97,6 +104,18 @@ impl FromStr for PlannerKind {
     }
 }
 
+/// How the paper's planner picks one region among several (the deployed planner ignores it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RegionSelect {
+    /// Algorithm 1: the region whose centroid is farthest from the image centre (default).
+    #[default]
+    Farthest,
+    /// The region whose centroid is nearest the previous frame's waypoint; the farthest when
+    /// the previous frame saw nothing.
+    Tracked,
+}
+
 /// Planner settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -107,11 +126,14 @@ pub struct PlannerConfig {
     pub turn_min_deg: f64,
     /// `|psi|` below this (exclusive) is a turn, deg. Default 155.
     pub turn_max_deg: f64,
+    /// How the paper's planner picks its region. Default [`RegionSelect::Farthest`], the
+    /// paper's.
+    pub select: RegionSelect,
 }
 
 impl Default for PlannerConfig {
     fn default() -> Self {
-        Self { kind: PlannerKind::Paper, turn_min_deg: 25.0, turn_max_deg: 155.0 }
+        Self { kind: PlannerKind::Paper, turn_min_deg: 25.0, turn_max_deg: 155.0, select: RegionSelect::Farthest }
     }
 }
 
@@ -119,6 +141,15 @@ impl PlannerConfig {
     /// The defaults with the given variant.
     pub fn with_kind(kind: PlannerKind) -> Self {
         Self { kind, ..Self::default() }
+    }
+
+    /// The planner's name for reports: the kind, and the region rule where it is not the
+    /// paper's (`paper`, `deployed`, `paper, tracked region`).
+    pub fn label(&self) -> String {
+        match (self.kind, self.select) {
+            (PlannerKind::Paper, RegionSelect::Tracked) => "paper, tracked region".to_string(),
+            (k, _) => k.as_str().to_string(),
+        }
     }
 
     /// Straight or turn for a heading error, deg.
@@ -132,7 +163,8 @@ impl PlannerConfig {
     }
 }
 
-/// The planner's state: only the deployed variant remembers anything (the last waypoint).
+/// The planner's state: the last waypoint (the deployed variant reuses it when nothing is
+/// seen; the paper's, with [`RegionSelect::Tracked`], picks the region nearest it).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Planner {
     cfg: PlannerConfig,
@@ -178,15 +210,20 @@ impl Planner {
 
     fn step_paper(&mut self, obs: &LineObservation) -> Guidance {
         let (cx, cy) = image_centre(obs.width_px, obs.height_px);
-        // Farthest centroid; the first one wins a tie (stable in the contour order).
+        // The farthest centroid from the centre, or (tracked, after a seen frame) the nearest
+        // to the previous waypoint; the first one wins a tie (stable in the contour order).
+        let (ru, rv, nearest) = match (self.cfg.select, self.prev_waypoint_px) {
+            (RegionSelect::Tracked, Some([u, v])) => (u, v, true),
+            _ => (cx, cy, false),
+        };
         let mut best: Option<([f64; 2], f64)> = None;
         for c in &obs.regions {
             let [u, v] = c.centroid_px;
             if !(u.is_finite() && v.is_finite()) {
                 continue;
             }
-            let d2 = (u - cx).powi(2) + (v - cy).powi(2);
-            if best.is_none_or(|(_, b)| d2 > b) {
+            let d2 = (u - ru).powi(2) + (v - rv).powi(2);
+            if best.is_none_or(|(_, b)| if nearest { d2 < b } else { d2 > b }) {
                 best = Some((c.centroid_px, d2));
             }
         }
@@ -195,13 +232,17 @@ impl Planner {
                 let psi = psi_from_centre_deg(wp[0], wp[1], obs.width_px, obs.height_px);
                 self.seen(obs.t_s, wp, psi)
             }
-            None => Guidance {
-                t_s: obs.t_s,
-                line_seen: false,
-                direction: TrackingSignal::Lost,
-                waypoint_px: None,
-                psi_deg: 0.0,
-            },
+            None => {
+                // Nothing to keep to: the next seen frame starts from the farthest again.
+                self.prev_waypoint_px = None;
+                Guidance {
+                    t_s: obs.t_s,
+                    line_seen: false,
+                    direction: TrackingSignal::Lost,
+                    waypoint_px: None,
+                    psi_deg: 0.0,
+                }
+            }
         }
     }
 
@@ -291,6 +332,33 @@ mod tests {
         let expected = (140.0f64).atan2(-220.0).to_degrees();
         assert!(close(g.psi_deg, expected));
         assert!(g.psi_deg > 90.0 && g.psi_deg < 180.0);
+    }
+
+    #[test]
+    fn tracked_keeps_to_the_region_nearest_the_last_waypoint() {
+        let tracked = PlannerConfig { select: RegionSelect::Tracked, ..PlannerConfig::default() };
+        let mut p = Planner::new(tracked);
+        let mut paper = Planner::new(PlannerConfig::default());
+        // First frame: only the line ahead, a little to port.
+        let line = || contour(560.0, 220.0, None);
+        for q in [&mut p, &mut paper] {
+            assert_eq!(q.step(&obs(vec![line()])).waypoint_px, Some([560.0, 220.0]));
+        }
+        // A root enters the view's corner, farther from the centre than the line's centroid.
+        let root = || contour(620.0, 460.0, None);
+        let moved = || contour(565.0, 225.0, None);
+        let g = p.step(&obs(vec![root(), moved()]));
+        assert_eq!(g.waypoint_px, Some([565.0, 225.0]));
+        assert_eq!(g.direction, TrackingSignal::Straight);
+        // The paper's rule turns to the root.
+        let g = paper.step(&obs(vec![root(), moved()]));
+        assert_eq!(g.waypoint_px, Some([620.0, 460.0]));
+        assert_eq!(g.direction, TrackingSignal::Turn);
+        // Nothing seen, then the root alone and then both: the tracked planner starts from the
+        // farthest again and keeps to it.
+        assert!(!p.step(&obs(vec![])).line_seen);
+        assert_eq!(p.step(&obs(vec![moved(), root()])).waypoint_px, Some([620.0, 460.0]));
+        assert_eq!(p.step(&obs(vec![moved(), contour(615.0, 455.0, None)])).waypoint_px, Some([615.0, 455.0]));
     }
 
     #[test]
@@ -402,5 +470,13 @@ mod tests {
         let c: PlannerConfig = serde_json::from_str(r#"{"kind": "deployed"}"#).unwrap();
         assert_eq!(c.kind, PlannerKind::Deployed);
         assert!(serde_json::from_str::<PlannerConfig>(r#"{"turn_min": 3}"#).is_err());
+        assert_eq!(c.select, RegionSelect::Farthest);
+        let c: PlannerConfig = serde_json::from_str(r#"{"select": "tracked"}"#).unwrap();
+        assert_eq!(c.select, RegionSelect::Tracked);
+        assert!(serde_json::from_str::<PlannerConfig>(r#"{"select": "nearest"}"#).is_err());
+        assert_eq!(c.label(), "paper, tracked region");
+        assert_eq!(PlannerConfig::default().label(), "paper");
+        let d = PlannerConfig { select: RegionSelect::Tracked, ..PlannerConfig::with_kind(PlannerKind::Deployed) };
+        assert_eq!(d.label(), "deployed");
     }
 }

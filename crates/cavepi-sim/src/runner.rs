@@ -353,7 +353,7 @@ pub struct Summary {
     pub completed: bool,
     /// When the follow phase started, s (None if it never did).
     pub follow_start_s: Option<f64>,
-    /// Planner used.
+    /// Planner used (`PlannerConfig::label`: the kind, and the region rule where not the paper's).
     pub planner: String,
     /// Down-camera frames rendered and processed.
     pub perception_frames: u64,
@@ -796,7 +796,7 @@ pub fn run_with(
         line_closed: line.closed,
         completed,
         follow_start_s: follow_start,
-        planner: cfg.planner.kind.as_str().to_string(),
+        planner: cfg.planner.label(),
         perception_frames: frames,
         config: serde_json::to_value(&effective).expect("config serialises"),
     };
@@ -911,6 +911,9 @@ mod tests {
         assert_eq!(c2.planner.kind, cavepi_control::planner::PlannerKind::Deployed);
         assert_eq!(c2.autopilot.straight_x, 150);
         assert_eq!(c2.duration_s, Some(12.5));
+        let c3 = c.with_overrides(&["planner.select=tracked".into()]).unwrap();
+        assert_eq!(c3.planner.select, cavepi_control::planner::RegionSelect::Tracked);
+        assert!(c.with_overrides(&["planner.select=nearest".into()]).is_err());
         let e = c.with_overrides(&["autopilot.strait_x=1".into()]).unwrap_err().to_string();
         assert!(e.contains("strait_x"), "{e}");
         let e = c.with_overrides(&["nope.x=1".into()]).unwrap_err().to_string();

@@ -26,7 +26,7 @@ pub fn run_and_report(
     eprintln!(
         "cavepi sim: world {} | seed {seed} | planner {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",
         world.spec.name,
-        cfg.planner.kind.as_str(),
+        cfg.planner.label(),
         cfg.perception_rate_hz,
         cfg.perception_latency_s,
         cfg.sensors.down_camera.width_px,
