@@ -25,7 +25,7 @@
 //!   followed: the region whose centroid is nearest the previous frame's waypoint, and the
 //!   farthest only when the previous frame saw nothing. A root or a painted edge that enters
 //!   a corner of the view is then not taken for the line ahead, which the farthest rule does
-//!   as soon as it is labelled line (docs/architecture.md, docs/benchmarks.md session 12).
+//!   as soon as it is labelled line (docs/architecture.md; measured in docs/benchmarks.md).
 //! * [`PlannerKind::Deployed`], the authors' code: works on the fitted segments. One
 //!   segment: psi is the segment's own direction `atan2(-(y2 - y1), x2 - x1)` and the waypoint
 //!   its midpoint. Several: the waypoint is the midpoint of the last segment in the

@@ -78,7 +78,7 @@ fn config(rewrite: bool) -> SegmenterConfig {
 fn check_fixture(stem: &str) {
     let dir = fixtures_for(stem);
     if !dir.join(format!("{stem}.onnx")).exists() {
-        // the rule for the full model: skip with a printed reason where ../shared is absent
+        // the full model is not in the repository: skip with a printed reason where ../shared is absent
         eprintln!("SKIPPED {stem}: {} is absent (the full model lives in ../shared, not in the repo)", dir.display());
         assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate and must be present");
         return;

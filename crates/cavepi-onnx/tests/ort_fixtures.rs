@@ -17,7 +17,7 @@ use cavepi_onnx::{load_segmenter, Backend, OrtOptions, OrtSegmenter, Provider, S
 
 mod ort_peer;
 
-/// The tolerance (fixture json `suggested_tolerance`): max abs diff <= 1e-4,
+/// The required tolerance (fixture json `suggested_tolerance`): max abs diff <= 1e-4,
 /// relative L2 <= 2e-5, identical argmax on every pixel. onnxruntime measured 5.9e-6 / 6.4e-6
 /// from PyTorch on the tiny fixture (json).
 const MAX_ABS: f32 = 1e-4;

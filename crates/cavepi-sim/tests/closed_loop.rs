@@ -120,7 +120,7 @@ fn spiral_to_the_end() {
 #[test]
 #[ignore = "long: a whole mission; the test script runs it with --release -- --include-ignored"]
 fn cave_grotto_to_the_end() {
-    // the physical model in the dark, roots, moss and arrows beside the line (issue 3)
+    // the physical model in the dark, roots, moss and arrows beside the line
     follows("cave-grotto");
 }
 

@@ -227,7 +227,8 @@ fn scene_worlds_are_deterministic() {
     }
 }
 
-/// The new worlds: what the issue asks of them.
+/// The two physical worlds: the spring's bed, daylight and current; the grotto's ceiling,
+/// darkness, roots, moss and arrows pointing to the exit; and the tanks' tiles and edge band.
 #[test]
 fn new_worlds_load_and_validate() {
     let spring = World::load("spring-current").unwrap();

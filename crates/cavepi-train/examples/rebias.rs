@@ -1,10 +1,11 @@
 //! Re-export a training checkpoint as ONNX with a decision bias of your choice, to see what a
-//! network's operating point does (docs/benchmarks.md, session 10):
+//! network's operating point does (docs/training.md, "Recipes that did worse", has a sweep):
 //! `cargo run --release -p cavepi-train --example rebias CKPT DELTA OUT.onnx`.
 //! `DELTA` is added to the caveline logit (`l1 - l0 + DELTA > 0` is caveline; negative is
-//! stricter); the shipped model is `models/lite-default.safetensors` with -1.3 (session 5's,
-//! shipped before 2026-12-21 and still in git, with -0.3). `cavepi train` chooses the bias
-//! itself (`--calibrate-bias`); this only re-exports, it trains nothing.
+//! stricter); the shipped model is `models/lite-default.safetensors` with -1.3 (the model
+//! shipped before it, `git show 7234e84:models/lite-default.safetensors`, with -0.3).
+//! `cavepi train` chooses the bias itself (`--calibrate-bias`); this only re-exports, it
+//! trains nothing.
 use cavepi_train::trainer::Trainer;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
