@@ -2,9 +2,9 @@
 # The one test command (README.md): exactly what CI runs, in tiers.
 #   0. environment: a Python virtual environment with the peers we test against
 #      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
-#      imageio-ffmpeg), created here if missing; from Debian libudev-dev (gamepads) and gcc +
-#      linux-libc-dev (the V4L2 layout test) if missing
-#   1. formatting and lints, warnings as errors
+#      imageio-ffmpeg), created here if missing; from Debian gcc + linux-libc-dev (the V4L2
+#      layout test) if missing
+#   1. formatting and lints, warnings as errors; the main job builds with no system library
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin
 # A peer test that cannot run fails; it never passes quietly.
@@ -25,11 +25,6 @@ if ! command -v cc >/dev/null 2>&1 || [ ! -f /usr/include/linux/videodev2.h ]; t
   echo "cc or linux/videodev2.h missing: installing gcc and linux-libc-dev with apt-get" >&2
   apt-get update -q && apt-get install -y -q gcc linux-libc-dev
 fi
-if ! pkg-config --exists libudev 2>/dev/null; then
-  # gilrs (cavepi teleop's gamepad) links libudev
-  echo "libudev missing: installing libudev-dev and pkg-config with apt-get" >&2
-  apt-get update -q && apt-get install -y -q libudev-dev pkg-config
-fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv || { apt-get update -q && apt-get install -y -q python3-venv && python3 -m venv .venv; }
 fi
@@ -40,6 +35,11 @@ export CAVEPI_PYTHON="$PWD/.venv/bin/python"
 echo "== tier 1: format and lints"
 cargo fmt --all --check
 cargo clippy --workspace --all-targets --release -- -D warnings
+# A fresh machine has Rust and nothing else: the binary must build with pkg-config finding no
+# library at all (no -dev package), as it does there.
+no_pc=$(mktemp -d)
+PKG_CONFIG_LIBDIR="$no_pc" PKG_CONFIG_PATH="" PKG_CONFIG_SYSROOT_DIR="" cargo build --release --locked -p cavepi --bin cavepi
+rmdir "$no_pc"
 
 echo "== tier 2: tests (release)"
 cargo test --workspace --release -- --include-ignored

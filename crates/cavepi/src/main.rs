@@ -3,6 +3,7 @@
 mod camera_stream;
 mod compare;
 mod dataset;
+mod gamepad;
 mod perception;
 mod report;
 mod run;

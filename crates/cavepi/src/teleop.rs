@@ -12,7 +12,7 @@
 //! returns the sticks to neutral. With stdin not a terminal, every byte read from stdin is a key
 //! and the end of input quits (scripts, tests).
 //!
-//! A gamepad (gilrs; any connected one) drives too: left stick up / down = z (heave), left
+//! A gamepad (the first on `/dev/input`, read through evdev: crate::gamepad) drives too: left stick up / down = z (heave), left
 //! stick left / right = r (yaw), right stick up / down = x (surge), each scaled by the power;
 //! Start arms, Select / Back disarms, D-pad up / down = power +/- 10 %, North (Y / triangle)
 //! toggles the lights, South (A / cross) = neutral. While a stick is off centre it overrides
@@ -20,6 +20,7 @@
 
 use anyhow::{Context, Result};
 use cavepi_core::messages::ManualControl;
+use crate::gamepad::{Pad, PadAxes};
 use cavepi_mavlink::{Command, LinkEvent, SubMode, Vehicle, VehicleConfig};
 use std::io::{IsTerminal, Read, Write};
 use std::sync::mpsc;
@@ -156,15 +157,6 @@ impl Keys {
 /// Dead zone of a gamepad stick, of full deflection.
 pub(crate) const STICK_DEAD_ZONE: f32 = 0.1;
 
-/// The gamepad's stick positions, each in [-1, 1] (up and right positive, as gilrs reports).
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub(crate) struct PadAxes {
-    pub left_x: f32,
-    pub left_y: f32,
-    pub right_x: f32,
-    pub right_y: f32,
-}
-
 /// The sticks a gamepad asks for at `power_pct`, or `None` while every stick is centred
 /// (then the keyboard's motion acts). Left y = heave, left x = yaw, right y = surge; no sway.
 pub(crate) fn pad_sticks(a: PadAxes, power_pct: u8) -> Option<ManualControl> {
@@ -176,62 +168,6 @@ pub(crate) fn pad_sticks(a: PadAxes, power_pct: u8) -> Option<ManualControl> {
     let p = power_pct.clamp(POWER_MIN_PCT, POWER_MAX_PCT) as f32;
     let s = |v: f32, full: f32| (v * full * p / 100.0).round() as i16;
     Some(ManualControl { x: s(x, 1000.0), y: 0, z: 500 + s(z, 500.0), r: s(r, 1000.0) })
-}
-
-/// The keyboard key a gamepad button stands for.
-pub(crate) fn pad_button_key(b: gilrs::Button) -> Option<char> {
-    use gilrs::Button;
-    Some(match b {
-        Button::Start => '1',
-        Button::Select => '0',
-        Button::DPadUp => 'r',
-        Button::DPadDown => 'v',
-        Button::North => 'l',
-        Button::South => 's',
-        _ => return None,
-    })
-}
-
-/// The first gamepad's state, read from gilrs events.
-struct Pad {
-    gilrs: gilrs::Gilrs,
-    axes: PadAxes,
-}
-
-impl Pad {
-    fn open() -> Option<Pad> {
-        match gilrs::Gilrs::new() {
-            Ok(gilrs) => {
-                for (_, g) in gilrs.gamepads() {
-                    eprint!("gamepad: {}\r\n", g.name());
-                }
-                Some(Pad { gilrs, axes: PadAxes::default() })
-            }
-            Err(e) => {
-                eprint!("no gamepad support here ({e}); keyboard only\r\n");
-                None
-            }
-        }
-    }
-
-    /// Drains the events: button presses as keys, stick moves into `axes`.
-    fn poll(&mut self, keys: &mut Vec<char>) {
-        use gilrs::{Axis, EventType};
-        while let Some(ev) = self.gilrs.next_event() {
-            match ev.event {
-                EventType::ButtonPressed(b, _) => keys.extend(pad_button_key(b)),
-                EventType::AxisChanged(axis, v, _) => match axis {
-                    Axis::LeftStickX => self.axes.left_x = v,
-                    Axis::LeftStickY => self.axes.left_y = v,
-                    Axis::RightStickX => self.axes.right_x = v,
-                    Axis::RightStickY => self.axes.right_y = v,
-                    _ => {}
-                },
-                EventType::Disconnected => self.axes = PadAxes::default(),
-                _ => {}
-            }
-        }
-    }
 }
 
 /// The keys, from a raw terminal or from a pipe.
@@ -349,10 +285,8 @@ fn drive(vehicle: &Vehicle, source: &KeySource, mut keys: Keys, tty: bool) -> Re
         let Some(mut pressed) = source.poll(next.saturating_duration_since(Instant::now()))? else {
             return Ok("end of input");
         };
-        if let Some(p) = pad.as_mut() {
-            p.poll(&mut pressed);
-        }
-        let pad_axes = pad.as_ref().map(|p| p.axes).unwrap_or_default();
+        pad.poll(&mut pressed);
+        let pad_axes = pad.axes();
         let t = t0.elapsed().as_secs_f64();
         for k in pressed {
             match keys.press(t, k) {
@@ -518,12 +452,6 @@ mod tests {
         // out-of-range axes are clamped, power is clamped
         let over = PadAxes { left_x: 3.0, left_y: 0.0, right_x: 0.0, right_y: 0.0 };
         assert_eq!(pad_sticks(over, 250).unwrap().r, 1000);
-        use gilrs::Button;
-        let want = [(Button::Start, '1'), (Button::Select, '0'), (Button::DPadUp, 'r'), (Button::DPadDown, 'v')];
-        for (b, k) in want.into_iter().chain([(Button::North, 'l'), (Button::South, 's')]) {
-            assert_eq!(pad_button_key(b), Some(k), "{b:?}");
-        }
-        assert_eq!(pad_button_key(Button::East), None);
     }
 
     #[test]
