@@ -10,8 +10,10 @@
 //!   `cv2.boundingRect` and `cv2.moments` (m00, m10, m01) for contours.
 //! * [`linefit`]: the `np.polyfit(x, y, 1)` segment per contour.
 //! * [`pipeline`]: the deployed mask -> summaries chain ([`summarise_mask`]).
-//! * [`rope`]: the digital twin's red-rope segmenter ([`rope_mask`], [`detect`]), which
-//!   stands in for the DeepLabV3 network.
+//! * [`contrast`]: the classical line detector of any colour ([`contrast_mask`]): local
+//!   contrast against the background, then only regions shaped like a line.
+//! * [`rope`]: the red-rope threshold ([`rope_mask`], [`detect`]), for red lines.
+//! * [`classical`]: which of the two makes the mask ([`ClassicalKind`]).
 //!
 //! Everything is a pure function of its inputs: no I/O, clocks or threads, so the twin
 //! stays reproducible and the functions can run inside replay and tests.
@@ -30,12 +32,16 @@
 #![deny(missing_docs)]
 
 pub mod canny;
+pub mod classical;
+pub mod contrast;
 pub mod contours;
 pub mod linefit;
 pub mod pipeline;
 pub mod rope;
 
 pub use canny::canny;
+pub use classical::{classical_mask, ClassicalDetector, ClassicalKind};
+pub use contrast::{contrast_mask, LineContrastConfig};
 pub use contours::{
     bounding_rect, find_external_contours, find_external_contours_approx, moments, ChainApprox, Contour, Moments,
 };

@@ -57,7 +57,7 @@ pub fn rope_mask(img: &RgbImage, cfg: &RopeMaskConfig) -> GrayImage {
 
 /// 3x3 majority vote on a 0/255 image with replicated borders: the 3x3 median, as
 /// `cv2.medianBlur(mask, 3)` computes it on a binary mask.
-fn majority3x3(m: &GrayImage) -> GrayImage {
+pub(crate) fn majority3x3(m: &GrayImage) -> GrayImage {
     let w = m.width as usize;
     let h = m.height as usize;
     let mut out = GrayImage { width: m.width, height: m.height, data: vec![0; w * h] };

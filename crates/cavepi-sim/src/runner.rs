@@ -34,6 +34,7 @@ use cavepi_core::rng::Rng;
 use cavepi_eval::stats::Stats;
 use cavepi_perception::pipeline::ContourConfig;
 use cavepi_perception::rope::RopeMaskConfig;
+use cavepi_perception::{ClassicalDetector, ClassicalKind, LineContrastConfig};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
@@ -41,7 +42,12 @@ use std::collections::VecDeque;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PerceptionConfig {
-    /// Colour segmentation of the rope.
+    /// Which classical detector makes the mask: `red` (the red-rope threshold of `rope`, the
+    /// default) or `contrast` (a line of any colour, with `contrast`'s parameters).
+    pub classical: ClassicalKind,
+    /// The contrast detector's parameters.
+    pub contrast: LineContrastConfig,
+    /// The red threshold's parameters (`classical = "red"`).
     pub rope: RopeMaskConfig,
     /// Edges, contours and line fits.
     pub contours: ContourConfig,
@@ -53,7 +59,20 @@ pub struct PerceptionConfig {
 
 impl Default for PerceptionConfig {
     fn default() -> Self {
-        Self { rope: RopeMaskConfig::default(), contours: ContourConfig::default(), forward_roi_frac: 0.4 }
+        Self {
+            classical: ClassicalKind::default(),
+            contrast: LineContrastConfig::default(),
+            rope: RopeMaskConfig::default(),
+            contours: ContourConfig::default(),
+            forward_roi_frac: 0.4,
+        }
+    }
+}
+
+impl PerceptionConfig {
+    /// The classical detector this configuration names, with its parameters.
+    pub fn classical_detector(&self) -> ClassicalDetector {
+        ClassicalDetector { kind: self.classical, red: self.rope, contrast: self.contrast }
     }
 }
 
@@ -215,6 +234,9 @@ impl RunConfig {
         }
         if !(0.0..=1.0).contains(&self.perception.contours.min_region_frac) {
             return bad("perception.contours.min_region_frac", "must be in [0, 1]");
+        }
+        if let Err(why) = self.perception.contrast.check() {
+            return Err(ConfigError::Invalid { key: "perception.contrast".into(), why });
         }
         if !(self.log_rate_hz > 0.0 && self.log_rate_hz <= 100.0) {
             return bad("log_rate_hz", "must be in (0, 100] Hz");
@@ -494,6 +516,7 @@ pub fn run_with(
     ap_cfg.depth_target_m = target;
     let mut autopilot = Autopilot::new(ap_cfg);
     let mut planner = Planner::new(cfg.planner);
+    let classical = cfg.perception.classical_detector();
     let ours = cfg.controller == ControllerKind::Ours;
     let mut follower = GroundFollower::new(cfg.follower);
     // the follower's IMU readings at capture have their own noise stream, so the paper's
@@ -567,7 +590,7 @@ pub fn run_with(
             let motion = Motion { vel_ned_mps: (r_nb * v_body).into(), rates_body_rps: [st.nu[3], st.nu[4], st.nu[5]] };
             let frame = render_moving(world, &cam, &pose, &shading, Some(&motion), Some(rng_cam.next_u64()));
             let mask = match segmentation.as_deref_mut() {
-                None => cavepi_perception::rope::rope_mask(&frame.image, &cfg.perception.rope),
+                None => classical.mask(&frame.image),
                 Some(s) => {
                     let m = s.segment(&frame.image).map_err(|why| ConfigError::Perception {
                         name: s.name(),

@@ -10,7 +10,7 @@ use cavepi_eval::overlay::{detection_overlay, OverlayStyle};
 use cavepi_onnx::metadata::{self, ModelInfo, Requested, Resolved};
 use cavepi_onnx::{load_segmenter, stages, Backend, Segmenter, SegmenterConfig};
 use cavepi_perception::pipeline::{observe, ContourConfig};
-use cavepi_perception::rope::{rope_mask, RopeMaskConfig};
+use cavepi_perception::{ClassicalDetector, ClassicalKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::io::{Read, Write};
@@ -18,16 +18,17 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::Instant;
 
-/// How masks are made: a network (`--model`) or the twin's classical colour detector.
+/// How masks are made: a network (`--model`) or a classical detector (`--classical`).
 #[derive(clap::Args, Clone)]
 pub(crate) struct ModelArgs {
     /// An ONNX segmentation model (1x3xHxW in, 1x2xHxW logits out), or `default`: the shipped
     /// `lite` model trained on twin data (models/lite-default.onnx, docs/training.md).
     #[arg(long, conflicts_with = "classical")]
     pub model: Option<PathBuf>,
-    /// Use the twin's classical rope detector (redness threshold) instead of a network.
-    #[arg(long)]
-    pub classical: bool,
+    /// Use a classical detector instead of a network: `red` (the red-rope threshold, the
+    /// default when the flag has no value) or `contrast` (a line of any colour; docs/perception.md).
+    #[arg(long, num_args = 0..=1, default_missing_value = "red", value_name = "KIND")]
+    pub classical: Option<ClassicalKind>,
     /// Inference backend: `tract` (pure Rust, always there) or `onnxruntime` (the shared
     /// library from $ORT_DYLIB_PATH or the `onnxruntime` Python package).
     #[arg(long, default_value = "tract")]
@@ -71,8 +72,8 @@ impl ModelArgs {
 
     /// Load what the flags ask for; `None` model and no `--classical` is an error.
     pub fn load(&self) -> Result<Detector> {
-        if self.classical {
-            return Ok(Detector::Classical(RopeMaskConfig::default()));
+        if let Some(kind) = self.classical {
+            return Ok(Detector::Classical(ClassicalDetector { kind, ..Default::default() }));
         }
         let Some(path) = &self.model else { bail!("give a model (--model M.onnx) or --classical") };
         let backend: Backend = self.backend.parse()?;
@@ -131,8 +132,8 @@ pub(crate) fn load_network(path: &Path, backend: Backend, threads: Option<usize>
 /// A loaded mask maker.
 #[derive(Debug)]
 pub(crate) enum Detector {
-    /// The classical colour detector.
-    Classical(RopeMaskConfig),
+    /// A classical detector.
+    Classical(ClassicalDetector),
     /// A network.
     Network {
         /// The model file.
@@ -169,10 +170,7 @@ impl Detector {
     /// One line for logs.
     pub fn describe(&self) -> String {
         match self {
-            Detector::Classical(c) => format!(
-                "classical rope detector (r - max(g, b) >= {}, r >= {}, majority filter {})",
-                c.min_redness, c.min_red, c.majority_filter
-            ),
+            Detector::Classical(c) => c.describe(),
             Detector::Network { path, seg, resolved } => {
                 format!("{} on {} | {}", path.display(), seg.describe(), resolved.describe())
             }
@@ -185,7 +183,7 @@ impl Detector {
             Detector::Classical(c) => {
                 stages::check_frame(frame)?;
                 let t0 = Instant::now();
-                let m = rope_mask(frame, c);
+                let m = c.mask(frame);
                 t.inference = ms(t0);
                 Ok(m)
             }
@@ -775,6 +773,65 @@ pub(crate) fn pair_files(images: &Path, masks: &Path) -> Result<Vec<(PathBuf, Pa
     Ok(pairs)
 }
 
+/// The colour group of a line colour: `white`, `yellow`, `orange`, `pink`, `red` or `other`
+/// (grey, dark, green, blue), by hue and saturation.
+pub(crate) fn colour_group(rgb: [u8; 3]) -> &'static str {
+    let [r, g, b] = rgb.map(|v| v as f64);
+    let (mx, mn) = (r.max(g).max(b), r.min(g).min(b));
+    if mx <= 0.0 || (mx - mn) / mx < 0.25 {
+        return if mn >= 150.0 { "white" } else { "other" };
+    }
+    let d = mx - mn;
+    let hue = if mx == r {
+        (60.0 * (g - b) / d).rem_euclid(360.0)
+    } else if mx == g {
+        60.0 * (b - r) / d + 120.0
+    } else {
+        60.0 * (r - g) / d + 240.0
+    };
+    match hue {
+        h if !(15.0..348.0).contains(&h) => "red",
+        h if h < 36.0 => "orange",
+        h if h < 70.0 => "yellow",
+        h if h >= 290.0 => "pink",
+        _ => "other",
+    }
+}
+
+/// Each image's line colour group (by file stem) from a data set's `meta.jsonl`: its
+/// `line_rgb`, or where that is absent its built-in world's line colour. Empty without the file.
+fn line_colour_groups(data: &Path) -> Result<std::collections::HashMap<String, &'static str>> {
+    let mut out = std::collections::HashMap::new();
+    let path = data.join("meta.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(out) };
+    let mut worlds: std::collections::HashMap<String, Option<[u8; 3]>> = Default::default();
+    for (k, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let m: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("{} line {}", path.display(), k + 1))?;
+        let Some(id) = m["id"].as_str() else { continue };
+        let rgb = match serde_json::from_value::<[u8; 3]>(m["line_rgb"].clone()) {
+            Ok(rgb) => Some(rgb),
+            Err(_) => {
+                let name = m["world"].as_str().unwrap_or_default().to_string();
+                *worlds.entry(name.clone()).or_insert_with(|| {
+                    cavepi_sim::world::World::load(&name).ok().map(|w| w.spec.caveline.color_rgb)
+                })
+            }
+        };
+        out.insert(id.to_string(), rgb.map_or("unknown", colour_group));
+    }
+    Ok(out)
+}
+
+#[derive(Serialize)]
+struct GroupScore {
+    group: &'static str,
+    images: usize,
+    iou_caveline: Option<f64>,
+    precision_caveline: Option<f64>,
+    recall_caveline: Option<f64>,
+}
+
 #[derive(Serialize)]
 struct EvalSummary {
     detector: String,
@@ -786,6 +843,8 @@ struct EvalSummary {
     precision_caveline: Option<f64>,
     recall_caveline: Option<f64>,
     totals: Confusion,
+    /// By the line's colour group, from the data set's meta.jsonl (empty without it).
+    by_line_colour: Vec<GroupScore>,
 }
 
 pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
@@ -800,6 +859,11 @@ pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
         }
     }
     let pairs = pair_files(&images, &masks)?;
+    let groups = match &a.data {
+        Some(d) => line_colour_groups(d)?,
+        None => Default::default(),
+    };
+    let mut by_group: std::collections::BTreeMap<&'static str, (usize, Confusion)> = Default::default();
     let det = a.model.load()?;
     eprintln!("cavepi eval-seg: {} | {} image/mask pairs from {}", det.describe(), pairs.len(), images.display());
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
@@ -826,6 +890,12 @@ pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
         let pred = det.mask(&frame, &mut StageMs::default()).with_context(|| ip.display().to_string())?;
         let c = Confusion::of(&pred, &truth);
         total.add(&c);
+        let stem = ip.file_stem().unwrap_or_default().to_string_lossy();
+        if let Some(g) = groups.get(stem.as_ref()) {
+            let e = by_group.entry(g).or_default();
+            e.0 += 1;
+            e.1.add(&c);
+        }
         let name = ip.file_name().unwrap_or_default().to_string_lossy();
         writeln!(
             csv,
@@ -853,6 +923,16 @@ pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
         precision_caveline: total.precision(),
         recall_caveline: total.recall(),
         totals: total,
+        by_line_colour: by_group
+            .iter()
+            .map(|(g, (n, c))| GroupScore {
+                group: g,
+                images: *n,
+                iou_caveline: c.iou_line(),
+                precision_caveline: c.precision(),
+                recall_caveline: c.recall(),
+            })
+            .collect(),
     };
     std::fs::write(a.out.join("eval-seg.json"), serde_json::to_string_pretty(&s)? + "\n")?;
     let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.4}", x));
@@ -867,6 +947,15 @@ pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
         f(s.precision_caveline),
         f(s.recall_caveline)
     );
+    if !s.by_line_colour.is_empty() {
+        println!();
+        println!("| line colour | images | IoU caveline | precision | recall |");
+        println!("|---|---:|---:|---:|---:|");
+        for g in &s.by_line_colour {
+            let (i, p, r) = (f(g.iou_caveline), f(g.precision_caveline), f(g.recall_caveline));
+            println!("| {} | {} | {i} | {p} | {r} |", g.group, g.images);
+        }
+    }
     println!("wrote {} and eval-seg.json", csv_path.display());
     Ok(())
 }
@@ -878,7 +967,7 @@ pub(crate) struct BenchArgs {
     /// ONNX models to time (repeatable).
     #[arg(long = "model", required_unless_present = "classical")]
     models: Vec<PathBuf>,
-    /// Also time the classical detector.
+    /// Also time the classical detectors (contrast and red).
     #[arg(long)]
     classical: bool,
     /// Backends, comma-separated.
@@ -1068,7 +1157,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
             Input::Video(p) => bail!("{}: bench takes image folders", p.display()),
         })
         .collect::<Result<_>>()?;
-    let configs = a.models.len() * backends.len() * threads.len() + a.classical as usize;
+    let configs = a.models.len() * backends.len() * threads.len() + 2 * a.classical as usize;
     let pb = bar((configs * frames.len() * (a.repeat + a.warmup)) as u64, "bench", a.quiet);
     let mut rows = Vec::new();
     for m in &a.models {
@@ -1082,8 +1171,11 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
         }
     }
     if a.classical {
-        let det = Detector::Classical(RopeMaskConfig::default());
-        rows.push(BenchRow::timed("classical".into(), "cavepi".into(), 1, &det, &frames, &a, &pb, 0.0)?);
+        for kind in [ClassicalKind::Contrast, ClassicalKind::Red] {
+            let det = Detector::Classical(ClassicalDetector { kind, ..Default::default() });
+            let name = format!("classical {}", kind.name());
+            rows.push(BenchRow::timed(name, "cavepi".into(), 1, &det, &frames, &a, &pb, 0.0)?);
+        }
     }
     pb.finish_and_clear();
     if let Some(peer) = &a.peer {
@@ -1129,6 +1221,37 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn line_colours_fall_into_their_groups() {
+        // the data set's palette, the twin's red lines, the gold line of spring-gold
+        let want = [
+            ([235, 235, 225], "white"),
+            ([225, 195, 40], "yellow"),
+            ([250, 200, 40], "yellow"),
+            ([235, 120, 30], "orange"),
+            ([225, 110, 150], "pink"),
+            ([150, 25, 30], "red"),
+            ([210, 30, 30], "red"),
+            ([250, 40, 20], "red"),
+            ([90, 90, 85], "other"),
+            ([30, 60, 200], "other"),
+            ([0, 0, 0], "other"),
+        ];
+        for (rgb, g) in want {
+            assert_eq!(colour_group(rgb), g, "{rgb:?}");
+        }
+        // the palette's +-20 jitter keeps each colour in its group
+        for (base, g) in [([235, 235, 225], "white"), ([225, 195, 40], "yellow"), ([235, 120, 30], "orange")] {
+            for d in [-20i32, 20] {
+                for k in 0..3 {
+                    let mut c = base.map(|v: i32| v);
+                    c[k] = (c[k] + d).clamp(0, 255);
+                    assert_eq!(colour_group(c.map(|v| v as u8)), g, "{c:?}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn ffmpeg_size_is_parsed() {

@@ -21,7 +21,7 @@ pub fn run_and_report(
     bar: bool,
     net: Option<(&mut dyn Segmentation, String)>,
 ) -> Result<()> {
-    let perception = net.as_ref().map_or_else(|| "classical rope detector".to_string(), |(_, d)| d.clone());
+    let perception = net.as_ref().map_or_else(|| cfg.perception.classical_detector().describe(), |(_, d)| d.clone());
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
     eprintln!(
         "cavepi sim: world {} | seed {seed} | planner {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",

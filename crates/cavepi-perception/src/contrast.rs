@@ -1,0 +1,491 @@
+//! A classical line detector that does not care about the line's colour.
+//!
+//! A guide line is a thin, long structure that differs from its local surroundings in
+//! brightness or colour; whether it is white, gold, orange, red or dark with biofilm does not
+//! matter. The detector measures that difference directly:
+//!
+//! 1. each pixel in an opponent colour space: brightness `L = (r + g + b) / 3`, red-green
+//!    `C1 = (r - g) / 2` and yellow-blue `C2 = (r + g - 2 b) / 4`;
+//! 2. its local background, the box mean of each channel over a square of half-width
+//!    [`LineContrastConfig::background_frac`] of the image width (integral images, exact
+//!    integer sums), so the lamp's hot spot and its fall-off, the water's colour cast and a
+//!    floor's slow shading are all background; measured twice, the second time leaving out
+//!    the first pass's candidates, so a strong line does not lift its own background;
+//! 3. its contrast, the distance from that background,
+//!    `sqrt(dL^2 + chroma_weight (dC1^2 + dC2^2))`, measured as a ridge: against each pair of
+//!    opposite halves of the square (left and right, above and below) the two differences
+//!    multiplied, the least pair kept. A line differs from the floor on both its sides in the
+//!    same way; a step or a ramp (the foot of a wall, the rim of the lamp's hot spot) does not;
+//! 4. a threshold that follows the image's own texture: `noise_factor` times the median
+//!    contrast (most of a down image is floor), and at least `min_contrast`;
+//! 5. a shape test on every 8-connected region of candidates, from its second moments: its
+//!    length (`sqrt(12 l1)`, the major axis of a bar of the same moments) at least
+//!    `min_length_frac` of the image width, its mean width (area over length) at most
+//!    `max_width_frac` of it, and length over width at least `min_elongation`. Floor
+//!    texture, snow, stones and cookies are short or round.
+//!
+//! Everything is a pure function of the image and the configuration, deterministic to the
+//! bit (integer sums, a fixed order of operations).
+//!
+//! Intentional limitations: a line thinner than about 2 px (a 2 mm line from high up) has too
+//! little contrast left after the camera's blur to stand out of the floor's texture; a long,
+//! straight, contrasting object (a root, a second rope, a painted stripe) is a line as far as
+//! this is concerned, as it would be for a diver who did not know which one to follow.
+
+use crate::rope::majority3x3;
+use cavepi_core::messages::{GrayImage, RgbImage};
+use serde::{Deserialize, Serialize};
+
+/// Parameters of the contrast detector ([`contrast_mask`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LineContrastConfig {
+    /// Half-width of the local background's square, as a fraction of the image width (0.06).
+    pub background_frac: f64,
+    /// Weight of the two chroma differences against the brightness difference (1.0).
+    pub chroma_weight: f64,
+    /// A candidate's contrast is at least this many times the image's median contrast (4.0).
+    pub noise_factor: f64,
+    /// ... and at least this, in grey levels (12).
+    pub min_contrast: f64,
+    /// A 3x3 majority vote on the candidates before the shape test (default false: it
+    /// removes lines of 1 px).
+    pub majority_filter: bool,
+    /// Least length of a kept region, fraction of the image width (0.15).
+    pub min_length_frac: f64,
+    /// Largest mean width of a kept region, fraction of the image width (0.08).
+    pub max_width_frac: f64,
+    /// Least length over mean width of a kept region (4.0).
+    pub min_elongation: f64,
+}
+
+impl Default for LineContrastConfig {
+    fn default() -> Self {
+        Self {
+            background_frac: 0.06,
+            chroma_weight: 1.0,
+            noise_factor: 4.0,
+            min_contrast: 12.0,
+            majority_filter: false,
+            min_length_frac: 0.15,
+            max_width_frac: 0.08,
+            min_elongation: 4.0,
+        }
+    }
+}
+
+impl LineContrastConfig {
+    /// Why the configuration cannot work, if it cannot.
+    pub fn check(&self) -> Result<(), String> {
+        let finite = [
+            ("background_frac", self.background_frac),
+            ("chroma_weight", self.chroma_weight),
+            ("noise_factor", self.noise_factor),
+            ("min_contrast", self.min_contrast),
+            ("min_length_frac", self.min_length_frac),
+            ("max_width_frac", self.max_width_frac),
+            ("min_elongation", self.min_elongation),
+        ];
+        for (k, v) in finite {
+            if !v.is_finite() || v < 0.0 {
+                return Err(format!("perception.contrast.{k} = {v}: expected a finite number >= 0"));
+            }
+        }
+        if !(self.background_frac > 0.0 && self.background_frac <= 0.5) {
+            return Err(format!(
+                "perception.contrast.background_frac = {}: expected a fraction of the width in (0, 0.5]",
+                self.background_frac
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Integral image of one channel: `(w + 1) x (h + 1)` sums, the first row and column 0.
+fn integral(w: usize, h: usize, v: impl Fn(usize) -> i64) -> Vec<i64> {
+    let mut s = vec![0i64; (w + 1) * (h + 1)];
+    for y in 0..h {
+        let mut row = 0i64;
+        for x in 0..w {
+            row += v(y * w + x);
+            s[(y + 1) * (w + 1) + x + 1] = s[y * (w + 1) + x + 1] + row;
+        }
+    }
+    s
+}
+
+/// The image's three opponent channels, times 3, 2 and 4 so they stay integers.
+fn channels(img: &RgbImage) -> [Vec<i64>; 3] {
+    let n = img.width as usize * img.height as usize;
+    let mut ch = [vec![0i64; n], vec![0i64; n], vec![0i64; n]];
+    for (i, p) in img.data.chunks_exact(3).take(n).enumerate() {
+        let (r, g, b) = (p[0] as i64, p[1] as i64, p[2] as i64);
+        ch[0][i] = r + g + b;
+        ch[1][i] = r - g;
+        ch[2][i] = r + g - 2 * b;
+    }
+    ch
+}
+
+/// Each pixel's contrast against its background square, as a ridge: for each pair of opposite
+/// halves of the square (left and right, above and below, each half with the pixel's own
+/// column or row), the pixel's differences from the two halves' means (of the pixels for which
+/// `keep` is true; all of the half's where none is), multiplied (a weighted dot product); the
+/// contrast is the square root of the least of the pairs' products, 0 where one is negative. A
+/// line differs from the floor on both of its sides in the same way, so the product is its
+/// squared contrast; a pixel on a step or a ramp (a wall's foot, the rim of the lamp's hot
+/// spot) is like one side or between the two, and the product is about 0 or negative. At the
+/// image's border a half keeps at least the pixel's own row or column, so a structure along
+/// the border is measured against itself and is not a line.
+fn contrast_against(ch: &[Vec<i64>; 3], w: usize, h: usize, rad: usize, cw: f64, keep: &[bool]) -> Vec<f32> {
+    let sums: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| if keep[i] { c[i] } else { 0 })).collect();
+    let counts = integral(w, h, |i| keep[i] as i64);
+    let all: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| c[i])).collect();
+    let scale = [3.0f64, 2.0, 4.0];
+    let weight = [1.0f64, cw, cw];
+    let rect = |s: &[i64], r: [usize; 4]| {
+        let [x0, x1, y0, y1] = r;
+        s[y1 * (w + 1) + x1] - s[y0 * (w + 1) + x1] - s[y1 * (w + 1) + x0] + s[y0 * (w + 1) + x0]
+    };
+    let mut out = vec![0f32; w * h];
+    for y in 0..h {
+        let (y0, y1) = (y.saturating_sub(rad), (y + rad + 1).min(h));
+        for x in 0..w {
+            let (x0, x1) = (x.saturating_sub(rad), (x + rad + 1).min(w));
+            let i = y * w + x;
+            let diff = |r: [usize; 4]| {
+                let kept = rect(&counts, r);
+                let (src, n) = if kept > 0 { (&sums, kept) } else { (&all, ((r[1] - r[0]) * (r[3] - r[2])) as i64) };
+                let mut d = [0.0f64; 3];
+                for k in 0..3 {
+                    d[k] = (ch[k][i] as f64 - rect(&src[k], r) as f64 / n as f64) / scale[k];
+                }
+                d
+            };
+            let dot = |a: [f64; 3], b: [f64; 3]| (0..3).map(|k| weight[k] * a[k] * b[k]).sum::<f64>();
+            let pairs = [
+                ([x0, x + 1, y0, y1], [x, x1, y0, y1]),
+                ([x0, x1, y0, y + 1], [x0, x1, y, y1]),
+            ];
+            let best = pairs.iter().map(|&(a, b)| dot(diff(a), diff(b)).max(0.0)).fold(f64::INFINITY, f64::min);
+            out[i] = best.sqrt() as f32;
+        }
+    }
+    out
+}
+
+/// Each pixel's contrast against its local background (see the module's doc), as f32, and
+/// the threshold a candidate passes. Two passes: the first finds the candidates against the
+/// whole square's mean; the second measures every pixel against the mean of the square's
+/// other pixels only, so a bright line does not lift its own background and light up a halo
+/// of floor beside it.
+pub fn contrast_map(img: &RgbImage, cfg: &LineContrastConfig) -> (Vec<f32>, f32) {
+    let (w, h) = (img.width as usize, img.height as usize);
+    if w == 0 || h == 0 || img.data.len() < w * h * 3 {
+        return (vec![0.0; w * h], f32::INFINITY);
+    }
+    let ch = channels(img);
+    let rad = ((cfg.background_frac * w as f64).round() as usize).max(1);
+    let thr = |c: &[f32]| (cfg.noise_factor * median(c)).max(cfg.min_contrast) as f32;
+    let first = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &vec![true; w * h]);
+    let t1 = thr(&first);
+    let background: Vec<bool> = first.iter().map(|&v| v < t1).collect();
+    let second = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &background);
+    let t2 = thr(&second);
+    (second, t2)
+}
+
+/// The median of non-negative values, to 1/8 of a grey level (a histogram up to 512).
+fn median(v: &[f32]) -> f64 {
+    const BINS: usize = 4096;
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut hist = vec![0usize; BINS];
+    for &x in v {
+        hist[((x * 8.0) as usize).min(BINS - 1)] += 1;
+    }
+    let half = v.len().div_ceil(2);
+    let mut seen = 0;
+    for (b, &c) in hist.iter().enumerate() {
+        seen += c;
+        if seen >= half {
+            return b as f64 / 8.0;
+        }
+    }
+    (BINS - 1) as f64 / 8.0
+}
+
+/// A region's shape from its pixels' moments.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RegionShape {
+    /// Pixels.
+    pub area_px: usize,
+    /// `sqrt(12 l1)`: the length of a bar with the region's second moments, px.
+    pub length_px: f64,
+    /// Area over length, px.
+    pub width_px: f64,
+}
+
+impl RegionShape {
+    /// The shape of the pixels `(x, y)`.
+    pub fn of(pts: &[(u32, u32)]) -> RegionShape {
+        let n = pts.len() as f64;
+        if pts.is_empty() {
+            return RegionShape { area_px: 0, length_px: 0.0, width_px: 0.0 };
+        }
+        let (mut sx, mut sy) = (0.0f64, 0.0f64);
+        for &(x, y) in pts {
+            sx += x as f64;
+            sy += y as f64;
+        }
+        let (mx, my) = (sx / n, sy / n);
+        let (mut cxx, mut cyy, mut cxy) = (0.0f64, 0.0f64, 0.0f64);
+        for &(x, y) in pts {
+            let (dx, dy) = (x as f64 - mx, y as f64 - my);
+            cxx += dx * dx;
+            cyy += dy * dy;
+            cxy += dx * dy;
+        }
+        // a pixel is a unit square: its own variance 1/12 along each axis
+        let (cxx, cyy, cxy) = (cxx / n + 1.0 / 12.0, cyy / n + 1.0 / 12.0, cxy / n);
+        let tr = cxx + cyy;
+        let det = cxx * cyy - cxy * cxy;
+        let l1 = tr / 2.0 + ((tr * tr / 4.0 - det).max(0.0)).sqrt();
+        let length_px = (12.0 * l1).sqrt();
+        RegionShape { area_px: pts.len(), length_px, width_px: n / length_px }
+    }
+
+    /// Whether a region of this shape in an image `width_px` wide passes `cfg`'s test.
+    pub fn is_line(&self, width_px: u32, cfg: &LineContrastConfig) -> bool {
+        let w = width_px as f64;
+        self.length_px >= cfg.min_length_frac * w
+            && self.width_px <= cfg.max_width_frac * w
+            && self.length_px >= cfg.min_elongation * self.width_px
+    }
+}
+
+/// The 8-connected regions of the non-zero pixels of `m`, each as its pixels in scan order.
+pub fn regions(m: &GrayImage) -> Vec<Vec<(u32, u32)>> {
+    let (w, h) = (m.width as usize, m.height as usize);
+    let mut seen = vec![false; w * h];
+    let mut out = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..w * h {
+        if m.data[start] == 0 || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        let mut pts = Vec::new();
+        while let Some(i) = stack.pop() {
+            let (x, y) = (i % w, i / w);
+            pts.push((x as u32, y as u32));
+            for dy in -1i64..=1 {
+                for dx in -1i64..=1 {
+                    let (nx, ny) = (x as i64 + dx, y as i64 + dy);
+                    if nx < 0 || ny < 0 || nx >= w as i64 || ny >= h as i64 {
+                        continue;
+                    }
+                    let j = ny as usize * w + nx as usize;
+                    if m.data[j] != 0 && !seen[j] {
+                        seen[j] = true;
+                        stack.push(j);
+                    }
+                }
+            }
+        }
+        pts.sort_by_key(|&(x, y)| (y, x));
+        out.push(pts);
+    }
+    out
+}
+
+/// 0/255 line mask of `img`: the candidates of high local contrast (see the module's doc), then
+/// only the regions shaped like a line. Works for any size; data shorter than `width * height
+/// * 3` gives an all-zero mask.
+pub fn contrast_mask(img: &RgbImage, cfg: &LineContrastConfig) -> GrayImage {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let mut cand = GrayImage { width: img.width, height: img.height, data: vec![0; w * h] };
+    if w == 0 || h == 0 || img.data.len() < w * h * 3 {
+        return cand;
+    }
+    let (c, thr) = contrast_map(img, cfg);
+    for (o, &v) in cand.data.iter_mut().zip(&c) {
+        if v >= thr {
+            *o = 255;
+        }
+    }
+    if cfg.majority_filter {
+        cand = majority3x3(&cand);
+    }
+    let mut out = GrayImage { width: img.width, height: img.height, data: vec![0; w * h] };
+    for r in regions(&cand) {
+        if RegionShape::of(&r).is_line(img.width, cfg) {
+            for (x, y) in r {
+                out.data[y as usize * w + x as usize] = 255;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cavepi_core::rng::Rng;
+
+    /// A textured floor (value noise in 8-px cells, +-`texture` around `floor`, plus sensor
+    /// noise of sd 2.5) with a line of colour `line`, `width` px wide, along
+    /// `y = slope x + y0`; a lamp fall-off darkens the corners to 60 %.
+    fn render(floor: [f64; 3], line: [f64; 3], width: f64, texture: f64, seed: u64) -> (RgbImage, Vec<bool>) {
+        let (w, h) = (320u32, 240u32);
+        let mut img = RgbImage::new(w, h);
+        let mut truth = vec![false; (w * h) as usize];
+        let mut rng = Rng::new(seed, 7);
+        let cells: Vec<f64> = (0..(w / 8 + 2) * (h / 8 + 2)).map(|_| rng.uniform() * 2.0 - 1.0).collect();
+        let cw = (w / 8 + 2) as usize;
+        let (slope, y0) = (0.35, 60.0);
+        for y in 0..h {
+            for x in 0..w {
+                let d = ((y as f64) - (slope * x as f64 + y0)).abs() / (1.0 + slope * slope).sqrt();
+                let on = d <= width / 2.0;
+                truth[(y * w + x) as usize] = on;
+                let (cx, cy) = (x as usize / 8, y as usize / 8);
+                let (fx, fy) = ((x % 8) as f64 / 8.0, (y % 8) as f64 / 8.0);
+                let v = cells[cy * cw + cx] * (1.0 - fx) * (1.0 - fy)
+                    + cells[cy * cw + cx + 1] * fx * (1.0 - fy)
+                    + cells[(cy + 1) * cw + cx] * (1.0 - fx) * fy
+                    + cells[(cy + 1) * cw + cx + 1] * fx * fy;
+                let r2 = ((x as f64 - 160.0) / 160.0).powi(2) + ((y as f64 - 120.0) / 120.0).powi(2);
+                let lamp = 1.0 - 0.2 * r2;
+                for k in 0..3 {
+                    let base = if on { line[k] } else { floor[k] * (1.0 + texture * v) };
+                    let val = (base * lamp + rng.gauss(2.5)).round().clamp(0.0, 255.0);
+                    img.data[((y * w + x) * 3) as usize + k] = val as u8;
+                }
+            }
+        }
+        (img, truth)
+    }
+
+    /// (true positives, false positives, false negatives) of `m` against `truth`.
+    fn score(m: &GrayImage, truth: &[bool]) -> (usize, usize, usize) {
+        let mut s = (0, 0, 0);
+        for (&p, &t) in m.data.iter().zip(truth) {
+            match (p != 0, t) {
+                (true, true) => s.0 += 1,
+                (true, false) => s.1 += 1,
+                (false, true) => s.2 += 1,
+                _ => {}
+            }
+        }
+        s
+    }
+
+    #[test]
+    fn lines_of_every_colour_and_width_on_textured_floors() {
+        let floors = [("sand", [150.0, 135.0, 105.0]), ("silt", [70.0, 66.0, 58.0]), ("grey", [110.0, 112.0, 115.0])];
+        let lines = [
+            ("white", [230.0, 225.0, 210.0]),
+            ("gold", [225.0, 180.0, 40.0]),
+            ("orange", [230.0, 115.0, 30.0]),
+            ("red", [190.0, 30.0, 30.0]),
+            ("dark", [25.0, 25.0, 22.0]),
+        ];
+        let cfg = LineContrastConfig::default();
+        for (fi, (fname, floor)) in floors.iter().enumerate() {
+            for (li, (lname, line)) in lines.iter().enumerate() {
+                if fname == &"silt" && lname == &"dark" {
+                    continue; // too little contrast to ask for
+                }
+                for (wi, width) in [3.0, 8.0, 16.0].into_iter().enumerate() {
+                    let (img, truth) = render(*floor, *line, width, 0.15, (fi * 100 + li * 10 + wi) as u64);
+                    let m = contrast_mask(&img, &cfg);
+                    let (tp, fp, fn_) = score(&m, &truth);
+                    let precision = tp as f64 / (tp + fp).max(1) as f64;
+                    let recall = tp as f64 / (tp + fn_).max(1) as f64;
+                    assert!(
+                        precision > 0.9 && recall > 0.5,
+                        "{lname} {width} px line on {fname}: precision {precision:.3}, recall {recall:.3}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn textured_floors_without_a_line_give_nothing() {
+        let cfg = LineContrastConfig::default();
+        for (i, floor) in [[150.0, 135.0, 105.0], [70.0, 66.0, 58.0], [110.0, 112.0, 115.0]].iter().enumerate() {
+            // a "line" of the floor's own colour: nothing to see
+            let (img, _) = render(*floor, *floor, 8.0, 0.25, 900 + i as u64);
+            let m = contrast_mask(&img, &cfg);
+            let on = m.data.iter().filter(|&&v| v != 0).count();
+            assert!(on < img.data.len() / 3 / 1000, "floor {floor:?}: {on} px labelled line");
+        }
+    }
+
+    #[test]
+    fn round_blobs_and_steps_are_not_lines() {
+        // a bright disc of radius 20 and a step from dark to bright at x = 200
+        let (w, h) = (320u32, 240u32);
+        let mut img = RgbImage::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let disc = (x as f64 - 80.0).powi(2) + (y as f64 - 120.0).powi(2) <= 400.0;
+                let v = if disc { 230 } else if x >= 200 { 160 } else { 70 };
+                img.data[((y * w + x) * 3) as usize..][..3].copy_from_slice(&[v, v, v]);
+            }
+        }
+        let m = contrast_mask(&img, &LineContrastConfig::default());
+        let on = m.data.iter().filter(|&&v| v != 0).count();
+        assert_eq!(on, 0, "{on} px labelled line");
+    }
+
+    #[test]
+    fn region_shapes() {
+        let bar: Vec<(u32, u32)> = (0..100).flat_map(|x| (0..4).map(move |y| (x, y))).collect();
+        let s = RegionShape::of(&bar);
+        assert_eq!(s.area_px, 400);
+        assert!((s.length_px - 100.0).abs() < 0.1, "{s:?}");
+        assert!((s.width_px - 4.0).abs() < 0.01, "{s:?}");
+        let cfg = LineContrastConfig::default();
+        assert!(s.is_line(320, &cfg));
+        assert!(!s.is_line(1000, &cfg), "too short for a 1000 px image");
+        let square: Vec<(u32, u32)> = (0..30).flat_map(|x| (0..30).map(move |y| (x, y))).collect();
+        assert!(!RegionShape::of(&square).is_line(100, &cfg));
+        assert_eq!(RegionShape::of(&[]).area_px, 0);
+        // two regions, 8-connected diagonally within one
+        let mut m = GrayImage::new(6, 4);
+        for (x, y) in [(0, 0), (1, 1), (2, 2), (5, 0)] {
+            m.data[y * 6 + x] = 255;
+        }
+        let r = regions(&m);
+        assert_eq!(r, vec![vec![(0, 0), (1, 1), (2, 2)], vec![(5, 0)]]);
+    }
+
+    #[test]
+    fn odd_images_and_config() {
+        let cfg = LineContrastConfig::default();
+        assert!(contrast_mask(&RgbImage::new(0, 0), &cfg).data.is_empty());
+        assert_eq!(contrast_mask(&RgbImage { width: 1, height: 1, data: vec![9, 9, 9] }, &cfg).data, vec![0]);
+        let short = RgbImage { width: 8, height: 4, data: vec![255; 5] };
+        assert_eq!(contrast_mask(&short, &cfg).data, vec![0; 32]);
+        let flat = RgbImage { width: 64, height: 48, data: vec![100; 64 * 48 * 3] };
+        assert!(contrast_mask(&flat, &cfg).data.iter().all(|&v| v == 0));
+        assert!(cfg.check().is_ok());
+        assert!(LineContrastConfig { noise_factor: f64::NAN, ..cfg }.check().unwrap_err().contains("noise_factor"));
+        assert!(LineContrastConfig { background_frac: 0.0, ..cfg }.check().is_err());
+        let d: LineContrastConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(d, cfg);
+        assert!(serde_json::from_str::<LineContrastConfig>(r#"{"k": 1}"#).is_err());
+    }
+
+    #[test]
+    fn deterministic() {
+        let (img, _) = render([150.0, 135.0, 105.0], [230.0, 225.0, 210.0], 6.0, 0.15, 3);
+        let cfg = LineContrastConfig::default();
+        assert_eq!(contrast_mask(&img, &cfg), contrast_mask(&img, &cfg));
+    }
+}
