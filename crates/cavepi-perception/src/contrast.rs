@@ -163,10 +163,7 @@ fn contrast_against(ch: &[Vec<i64>; 3], w: usize, h: usize, rad: usize, cw: f64,
                 d
             };
             let dot = |a: [f64; 3], b: [f64; 3]| (0..3).map(|k| weight[k] * a[k] * b[k]).sum::<f64>();
-            let pairs = [
-                ([x0, x + 1, y0, y1], [x, x1, y0, y1]),
-                ([x0, x1, y0, y + 1], [x0, x1, y, y1]),
-            ];
+            let pairs = [([x0, x + 1, y0, y1], [x, x1, y0, y1]), ([x0, x1, y0, y + 1], [x0, x1, y, y1])];
             let best = pairs.iter().map(|&(a, b)| dot(diff(a), diff(b)).max(0.0)).fold(f64::INFINITY, f64::min);
             out[i] = best.sqrt() as f32;
         }
@@ -434,7 +431,13 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 let disc = (x as f64 - 80.0).powi(2) + (y as f64 - 120.0).powi(2) <= 400.0;
-                let v = if disc { 230 } else if x >= 200 { 160 } else { 70 };
+                let v = if disc {
+                    230
+                } else if x >= 200 {
+                    160
+                } else {
+                    70
+                };
                 img.data[((y * w + x) * 3) as usize..][..3].copy_from_slice(&[v, v, v]);
             }
         }

@@ -33,18 +33,18 @@
 
 pub mod canny;
 pub mod classical;
-pub mod contrast;
 pub mod contours;
+pub mod contrast;
 pub mod linefit;
 pub mod pipeline;
 pub mod rope;
 
 pub use canny::canny;
 pub use classical::{classical_mask, ClassicalDetector, ClassicalKind};
-pub use contrast::{contrast_mask, LineContrastConfig};
 pub use contours::{
     bounding_rect, find_external_contours, find_external_contours_approx, moments, ChainApprox, Contour, Moments,
 };
+pub use contrast::{contrast_mask, LineContrastConfig};
 pub use linefit::{fit_segment, polyfit1, LineFit};
 pub use pipeline::{sorted_edge_contours, summarise_contour, summarise_mask, ContourConfig};
 pub use rope::{detect, rope_mask, RopeMaskConfig};

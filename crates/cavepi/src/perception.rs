@@ -813,9 +813,9 @@ fn line_colour_groups(data: &Path) -> Result<std::collections::HashMap<String, &
             Ok(rgb) => Some(rgb),
             Err(_) => {
                 let name = m["world"].as_str().unwrap_or_default().to_string();
-                *worlds.entry(name.clone()).or_insert_with(|| {
-                    cavepi_sim::world::World::load(&name).ok().map(|w| w.spec.caveline.color_rgb)
-                })
+                *worlds
+                    .entry(name.clone())
+                    .or_insert_with(|| cavepi_sim::world::World::load(&name).ok().map(|w| w.spec.caveline.color_rgb))
             }
         };
         out.insert(id.to_string(), rgb.map_or("unknown", colour_group));
@@ -985,7 +985,7 @@ pub(crate) struct BenchArgs {
     /// Untimed runs per frame first.
     #[arg(long, default_value_t = 3)]
     warmup: usize,
-    /// The authors' Python pipeline to time side by side (e.g. ../shared/peers/reference_pipeline.py).
+    /// The authors' Python pipeline to time side by side (e.g. tests/peers/reference_pipeline.py).
     #[arg(long)]
     peer: Option<PathBuf>,
     /// Python for --peer (default: $CAVEPI_PYTHON, else python3).

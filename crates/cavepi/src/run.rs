@@ -456,14 +456,13 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     if arm_after_s.is_nan() || arm_after_s < 0.0 {
         bail!("--arm-after {arm_after_s}: must be >= 0 s");
     }
-    let det: Detector =
-        if a.model.model.is_none() {
-            let mut c = cfg.perception.classical_detector();
-            c.kind = a.model.classical.unwrap_or(c.kind);
-            Detector::Classical(c)
-        } else {
-            a.model.load()?
-        };
+    let det: Detector = if a.model.model.is_none() {
+        let mut c = cfg.perception.classical_detector();
+        c.kind = a.model.classical.unwrap_or(c.kind);
+        Detector::Classical(c)
+    } else {
+        a.model.load()?
+    };
     let down = parse_camera(&a.down_camera, "--down-camera")?;
     let front = a.front_camera.as_deref().map(|s| parse_camera(s, "--front-camera")).transpose()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;

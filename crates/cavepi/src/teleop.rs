@@ -18,9 +18,9 @@
 //! toggles the lights, South (A / cross) = neutral. While a stick is off centre it overrides
 //! the keyboard's motion.
 
+use crate::gamepad::{Pad, PadAxes};
 use anyhow::{Context, Result};
 use cavepi_core::messages::ManualControl;
-use crate::gamepad::{Pad, PadAxes};
 use cavepi_mavlink::{Command, LinkEvent, SubMode, Vehicle, VehicleConfig};
 use std::io::{IsTerminal, Read, Write};
 use std::sync::mpsc;
