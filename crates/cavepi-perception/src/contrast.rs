@@ -29,8 +29,11 @@
 //!
 //! Intentional limitations: a line thinner than about 2 px (a 2 mm line from high up) has too
 //! little contrast left after the camera's blur to stand out of the floor's texture; a long,
-//! straight, contrasting object (a root, a second rope, a painted stripe) is a line as far as
-//! this is concerned, as it would be for a diver who did not know which one to follow.
+//! straight, contrasting object (a root, a second rope, a painted stripe, a crack, a tank's tile
+//! grout) is a line as far as this is concerned, as it would be for a diver who did not know
+//! which one to follow; a line inside the lamp's saturated hot spot has no contrast left. About
+//! 80 ms a 640 x 480 frame on one core (the red threshold: 2 ms); docs/perception.md has the
+//! measured scores.
 
 use crate::rope::majority3x3;
 use cavepi_core::messages::{GrayImage, RgbImage};

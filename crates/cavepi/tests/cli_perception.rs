@@ -247,7 +247,9 @@ fn bench_times_both_backends_beside_the_python_pipeline() {
     let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("bench.json")).unwrap()).unwrap();
     let rows = j["rows"].as_array().unwrap();
     let backends: Vec<&str> = rows.iter().map(|r| r["backend"].as_str().unwrap()).collect();
-    assert_eq!(backends, ["tract", "onnxruntime", "cavepi", "python (OpenCV + onnxruntime)"], "{text}");
+    assert_eq!(backends, ["tract", "onnxruntime", "cavepi", "cavepi", "python (OpenCV + onnxruntime)"], "{text}");
+    let classical: Vec<&str> = rows[2..4].iter().map(|r| r["model"].as_str().unwrap()).collect();
+    assert_eq!(classical, ["classical contrast", "classical red"], "{text}");
     for r in rows {
         assert!(r["total_ms"].as_f64().unwrap() > 0.0, "{r}");
         assert!(r["fps"].as_f64().unwrap() > 0.0, "{r}");
