@@ -1,7 +1,7 @@
 //! The classical detectors by name: `perception.classical = "red"` (the red-rope threshold,
 //! the default) or `"contrast"` (a line of any colour).
 
-use crate::contrast::{contrast_mask, LineContrastConfig};
+use crate::contrast::{contrast_mask, line_regions, LineColourModel, LineContrastConfig};
 use crate::rope::{rope_mask, RopeMaskConfig};
 use cavepi_core::messages::{GrayImage, RgbImage};
 use serde::{Deserialize, Serialize};
@@ -59,8 +59,9 @@ impl std::str::FromStr for ClassicalKind {
     }
 }
 
-/// A classical detector with its parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// A classical detector with its parameters, and what it learned from the frames so far (the
+/// contrast detector's [`LineColourModel`], with `track_colour`).
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct ClassicalDetector {
     /// Which detector.
     pub kind: ClassicalKind,
@@ -68,12 +69,32 @@ pub struct ClassicalDetector {
     pub red: RopeMaskConfig,
     /// The contrast detector's parameters (used by [`ClassicalKind::Contrast`]).
     pub contrast: LineContrastConfig,
+    /// The line's colour learned from the frames so far.
+    pub model: std::cell::Cell<LineColourModel>,
 }
 
 impl ClassicalDetector {
-    /// The 0/255 line mask of `img`.
+    /// A detector that has seen no frame yet.
+    pub fn new(kind: ClassicalKind, red: RopeMaskConfig, contrast: LineContrastConfig) -> Self {
+        ClassicalDetector { kind, red, contrast, model: Default::default() }
+    }
+
+    /// The 0/255 line mask of `img`, the next frame of a sequence (the contrast detector with
+    /// `track_colour` learns the line's colour from it).
     pub fn mask(&self, img: &RgbImage) -> GrayImage {
-        classical_mask(img, self.kind, &self.red, &self.contrast)
+        if self.kind != ClassicalKind::Contrast || !self.contrast.track_colour {
+            return classical_mask(img, self.kind, &self.red, &self.contrast);
+        }
+        let frame = line_regions(img, &self.contrast);
+        let mut model = self.model.get();
+        let kept = model.select(&frame, &self.contrast);
+        self.model.set(model);
+        frame.paint(&kept)
+    }
+
+    /// Forgets what the frames taught it: the next frame starts a new sequence.
+    pub fn reset(&self) {
+        self.model.set(LineColourModel::default());
     }
 
     /// One line for logs, with the parameters of the detector in use.
@@ -82,7 +103,7 @@ impl ClassicalDetector {
     }
 }
 
-/// The 0/255 line mask of `img` by the detector `kind`.
+/// The 0/255 line mask of one image by the detector `kind`, learning nothing.
 pub fn classical_mask(
     img: &RgbImage,
     kind: ClassicalKind,
@@ -124,5 +145,20 @@ mod tests {
         assert!(on(classical_mask(&band([200, 30, 30]), ClassicalKind::Contrast, &r, &c)) > 1000);
         assert_eq!(on(classical_mask(&band([230, 230, 220]), ClassicalKind::Red, &r, &c)), 0);
         assert!(on(classical_mask(&band([230, 230, 220]), ClassicalKind::Contrast, &r, &c)) > 1000);
+        // a detector learns the line's colour from its first frame, keeps it, and forgets it on reset
+        let det = ClassicalDetector::new(ClassicalKind::Contrast, r, c);
+        assert_eq!(det.model.get().colour, None);
+        assert!(on(det.mask(&band([230, 230, 220]))) > 1000);
+        let learned = det.model.get().colour.expect("learned from a line through the centre");
+        assert!(learned[0] > 0.0, "a white line is brighter than its floor: {learned:?}");
+        // a dark band of the same shape is another colour: not the line
+        assert_eq!(on(det.mask(&band([30, 30, 30]))), 0);
+        assert!(on(ClassicalDetector::new(ClassicalKind::Contrast, r, c).mask(&band([30, 30, 30]))) > 1000);
+        det.reset();
+        assert_eq!(det.model.get().colour, None);
+        // the red threshold learns nothing
+        let red = ClassicalDetector::new(ClassicalKind::Red, r, c);
+        red.mask(&band([200, 30, 30]));
+        assert_eq!(red.model.get().colour, None);
     }
 }

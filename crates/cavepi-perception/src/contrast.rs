@@ -18,11 +18,17 @@
 //!    same way; a step or a ramp (the foot of a wall, the rim of the lamp's hot spot) does not;
 //! 4. a threshold that follows the image's own texture: `noise_factor` times the median
 //!    contrast (most of a down image is floor), and at least `min_contrast`;
-//! 5. a shape test on every 8-connected region of candidates, from its second moments: its
+//! 5. a shape test on every 8-connected region of candidates (neighbours joined only where
+//!    their differences from the background point the same way, `min_colour_cos`, so a line
+//!    lying across tile grout or a root stays a region of its own), from its second moments: its
 //!    length (`sqrt(12 l1)`, the major axis of a bar of the same moments) at least
 //!    `min_length_frac` of the image width, its mean width (area over length) at most
-//!    `max_width_frac` of it, and length over width at least `min_elongation`. Floor
-//!    texture, snow, stones and cookies are short or round.
+//!    `max_width_frac` of it, length over width at least `min_elongation`, and length over
+//!    its extent across at least `min_axis_ratio`. Floor texture, snow, stones and cookies are
+//!    short or round; a grid (tile grout) or a ring is as wide across as along.
+//!
+//! Images wider than `work_width_px` (320) are averaged down by a whole factor first and the
+//! mask scaled back up: a 640 x 480 frame is measured at 320 x 240.
 //!
 //! Everything is a pure function of the image and the configuration, deterministic to the
 //! bit (integer sums, a fixed order of operations).
@@ -31,9 +37,8 @@
 //! little contrast left after the camera's blur to stand out of the floor's texture; a long,
 //! straight, contrasting object (a root, a second rope, a painted stripe, a crack, a tank's tile
 //! grout) is a line as far as this is concerned, as it would be for a diver who did not know
-//! which one to follow; a line inside the lamp's saturated hot spot has no contrast left. About
-//! 80 ms a 640 x 480 frame on one core (the red threshold: 2 ms); docs/perception.md has the
-//! measured scores.
+//! which one to follow; a line inside the lamp's saturated hot spot has no contrast left.
+//! docs/perception.md has the measured scores and speed.
 
 use crate::rope::majority3x3;
 use cavepi_core::messages::{GrayImage, RgbImage};
@@ -60,6 +65,29 @@ pub struct LineContrastConfig {
     pub max_width_frac: f64,
     /// Least length over mean width of a kept region (4.0).
     pub min_elongation: f64,
+    /// Least ratio of a kept region's extent along its major axis to its extent across it
+    /// (1.5): a straight line is far above, a right-angled corner of two equal legs 2, a grid
+    /// (tile grout) or a ring (the rim of the lamp's hot spot) about 1.
+    pub min_axis_ratio: f64,
+    /// Two neighbouring candidates belong to one region only where their differences from
+    /// the background point the same way: the cosine of the angle between them at least this
+    /// (0.8), so a red line lying across dark tile grout, or a white line across a dark root,
+    /// stays a region of its own.
+    pub min_colour_cos: f64,
+    /// Images wider than this are averaged down by a whole factor to about this width first
+    /// (320 px; 0 = always at full resolution).
+    pub work_width_px: u32,
+    /// Learn the line's colour from the frames and keep only regions of that colour
+    /// ([`LineColourModel`]; default true). A single image (`eval-seg`) has nothing to learn
+    /// from and keeps every line-shaped region.
+    pub track_colour: bool,
+    /// Until the model has a colour, it takes the one of the straightest region that comes
+    /// within this fraction of the width of the image's centre (0.2).
+    pub learn_radius_frac: f64,
+    /// Least cosine between a region's colour and the model's for the region to be the line (0.9).
+    pub track_min_cos: f64,
+    /// How far the model moves to the kept regions' colour each frame (0.1).
+    pub track_rate: f64,
 }
 
 impl Default for LineContrastConfig {
@@ -73,6 +101,13 @@ impl Default for LineContrastConfig {
             min_length_frac: 0.15,
             max_width_frac: 0.08,
             min_elongation: 4.0,
+            min_axis_ratio: 1.5,
+            min_colour_cos: 0.8,
+            work_width_px: 320,
+            track_colour: true,
+            learn_radius_frac: 0.2,
+            track_min_cos: 0.9,
+            track_rate: 0.1,
         }
     }
 }
@@ -88,11 +123,21 @@ impl LineContrastConfig {
             ("min_length_frac", self.min_length_frac),
             ("max_width_frac", self.max_width_frac),
             ("min_elongation", self.min_elongation),
+            ("min_axis_ratio", self.min_axis_ratio),
+            ("learn_radius_frac", self.learn_radius_frac),
         ];
         for (k, v) in finite {
             if !v.is_finite() || v < 0.0 {
                 return Err(format!("perception.contrast.{k} = {v}: expected a finite number >= 0"));
             }
+        }
+        for (k, v) in [("min_colour_cos", self.min_colour_cos), ("track_min_cos", self.track_min_cos)] {
+            if !(-1.0..=1.0).contains(&v) {
+                return Err(format!("perception.contrast.{k} = {v}: expected a cosine in [-1, 1]"));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.track_rate) {
+            return Err(format!("perception.contrast.track_rate = {}: expected a fraction in [0, 1]", self.track_rate));
         }
         if !(self.background_frac > 0.0 && self.background_frac <= 0.5) {
             return Err(format!(
@@ -140,7 +185,14 @@ fn channels(img: &RgbImage) -> [Vec<i64>; 3] {
 /// spot) is like one side or between the two, and the product is about 0 or negative. At the
 /// image's border a half keeps at least the pixel's own row or column, so a structure along
 /// the border is measured against itself and is not a line.
-fn contrast_against(ch: &[Vec<i64>; 3], w: usize, h: usize, rad: usize, cw: f64, keep: &[bool]) -> Vec<f32> {
+fn contrast_against(
+    ch: &[Vec<i64>; 3],
+    w: usize,
+    h: usize,
+    rad: usize,
+    cw: f64,
+    keep: &[bool],
+) -> (Vec<f32>, Vec<[f32; 3]>) {
     let sums: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| if keep[i] { c[i] } else { 0 })).collect();
     let counts = integral(w, h, |i| keep[i] as i64);
     let all: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| c[i])).collect();
@@ -151,6 +203,7 @@ fn contrast_against(ch: &[Vec<i64>; 3], w: usize, h: usize, rad: usize, cw: f64,
         s[y1 * (w + 1) + x1] - s[y0 * (w + 1) + x1] - s[y1 * (w + 1) + x0] + s[y0 * (w + 1) + x0]
     };
     let mut out = vec![0f32; w * h];
+    let mut dirs = vec![[0f32; 3]; w * h];
     for y in 0..h {
         let (y0, y1) = (y.saturating_sub(rad), (y + rad + 1).min(h));
         for x in 0..w {
@@ -169,30 +222,32 @@ fn contrast_against(ch: &[Vec<i64>; 3], w: usize, h: usize, rad: usize, cw: f64,
             let pairs = [([x0, x + 1, y0, y1], [x, x1, y0, y1]), ([x0, x1, y0, y + 1], [x0, x1, y, y1])];
             let best = pairs.iter().map(|&(a, b)| dot(diff(a), diff(b)).max(0.0)).fold(f64::INFINITY, f64::min);
             out[i] = best.sqrt() as f32;
+            dirs[i] = diff([x0, x1, y0, y1]).map(|v| v as f32);
         }
     }
-    out
+    (out, dirs)
 }
 
-/// Each pixel's contrast against its local background (see the module's doc), as f32, and
-/// the threshold a candidate passes. Two passes: the first finds the candidates against the
+/// Each pixel's contrast against its local background (see the module's doc), its
+/// difference from the background's mean (brightness, red-green, yellow-blue), and the
+/// threshold a candidate passes. Two passes: the first finds the candidates against the
 /// whole square's mean; the second measures every pixel against the mean of the square's
 /// other pixels only, so a bright line does not lift its own background and light up a halo
-/// of floor beside it.
-pub fn contrast_map(img: &RgbImage, cfg: &LineContrastConfig) -> (Vec<f32>, f32) {
+/// of floor beside it. At the image's own resolution (see [`contrast_mask`] for the working one).
+pub fn contrast_map(img: &RgbImage, cfg: &LineContrastConfig) -> (Vec<f32>, Vec<[f32; 3]>, f32) {
     let (w, h) = (img.width as usize, img.height as usize);
     if w == 0 || h == 0 || img.data.len() < w * h * 3 {
-        return (vec![0.0; w * h], f32::INFINITY);
+        return (vec![0.0; w * h], vec![[0.0; 3]; w * h], f32::INFINITY);
     }
     let ch = channels(img);
     let rad = ((cfg.background_frac * w as f64).round() as usize).max(1);
     let thr = |c: &[f32]| (cfg.noise_factor * median(c)).max(cfg.min_contrast) as f32;
-    let first = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &vec![true; w * h]);
+    let (first, _) = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &vec![true; w * h]);
     let t1 = thr(&first);
     let background: Vec<bool> = first.iter().map(|&v| v < t1).collect();
-    let second = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &background);
+    let (second, dirs) = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &background);
     let t2 = thr(&second);
-    (second, t2)
+    (second, dirs, t2)
 }
 
 /// The median of non-negative values, to 1/8 of a grey level (a histogram up to 512).
@@ -225,6 +280,9 @@ pub struct RegionShape {
     pub length_px: f64,
     /// Area over length, px.
     pub width_px: f64,
+    /// `sqrt(12 l2)`: the extent across the major axis, px (a straight bar's width; a curve's
+    /// or a grid's spread).
+    pub minor_px: f64,
 }
 
 impl RegionShape {
@@ -232,7 +290,7 @@ impl RegionShape {
     pub fn of(pts: &[(u32, u32)]) -> RegionShape {
         let n = pts.len() as f64;
         if pts.is_empty() {
-            return RegionShape { area_px: 0, length_px: 0.0, width_px: 0.0 };
+            return RegionShape { area_px: 0, length_px: 0.0, width_px: 0.0, minor_px: 0.0 };
         }
         let (mut sx, mut sy) = (0.0f64, 0.0f64);
         for &(x, y) in pts {
@@ -251,9 +309,15 @@ impl RegionShape {
         let (cxx, cyy, cxy) = (cxx / n + 1.0 / 12.0, cyy / n + 1.0 / 12.0, cxy / n);
         let tr = cxx + cyy;
         let det = cxx * cyy - cxy * cxy;
-        let l1 = tr / 2.0 + ((tr * tr / 4.0 - det).max(0.0)).sqrt();
+        let root = (tr * tr / 4.0 - det).max(0.0).sqrt();
+        let (l1, l2) = (tr / 2.0 + root, (tr / 2.0 - root).max(0.0));
         let length_px = (12.0 * l1).sqrt();
-        RegionShape { area_px: pts.len(), length_px, width_px: n / length_px }
+        RegionShape { area_px: pts.len(), length_px, width_px: n / length_px, minor_px: (12.0 * l2).sqrt() }
+    }
+
+    /// Length over the extent across: how straight the region is (a grid or a ring about 1).
+    pub fn axis_ratio(&self) -> f64 {
+        self.length_px / self.minor_px.max(1e-9)
     }
 
     /// Whether a region of this shape in an image `width_px` wide passes `cfg`'s test.
@@ -262,25 +326,39 @@ impl RegionShape {
         self.length_px >= cfg.min_length_frac * w
             && self.width_px <= cfg.max_width_frac * w
             && self.length_px >= cfg.min_elongation * self.width_px
+            && self.axis_ratio() >= cfg.min_axis_ratio
     }
 }
 
-/// The 8-connected regions of the non-zero pixels of `m`, each as its pixels in scan order.
-pub fn regions(m: &GrayImage) -> Vec<Vec<(u32, u32)>> {
-    let (w, h) = (m.width as usize, m.height as usize);
+/// The 8-connected regions of the pixels `on` of a `w x h` image, grown from each unvisited
+/// pixel in scan order: a neighbour joins the region where `joins(region_sum, j)` (`region_sum`
+/// the sum of `value` over the region's pixels so far); each region as its pixels `(x, y)` in
+/// scan order.
+pub fn regions_by(
+    w: usize,
+    h: usize,
+    on: impl Fn(usize) -> bool,
+    value: impl Fn(usize) -> [f64; 3],
+    joins: impl Fn(&[f64; 3], usize) -> bool,
+) -> Vec<Vec<(u32, u32)>> {
     let mut seen = vec![false; w * h];
     let mut out = Vec::new();
     let mut stack = Vec::new();
     for start in 0..w * h {
-        if m.data[start] == 0 || seen[start] {
+        if !on(start) || seen[start] {
             continue;
         }
         seen[start] = true;
         stack.push(start);
+        let mut sum = [0f64; 3];
         let mut pts = Vec::new();
         while let Some(i) = stack.pop() {
             let (x, y) = (i % w, i / w);
             pts.push((x as u32, y as u32));
+            let v = value(i);
+            for k in 0..3 {
+                sum[k] += v[k];
+            }
             for dy in -1i64..=1 {
                 for dx in -1i64..=1 {
                     let (nx, ny) = (x as i64 + dx, y as i64 + dy);
@@ -288,7 +366,7 @@ pub fn regions(m: &GrayImage) -> Vec<Vec<(u32, u32)>> {
                         continue;
                     }
                     let j = ny as usize * w + nx as usize;
-                    if m.data[j] != 0 && !seen[j] {
+                    if !seen[j] && on(j) && joins(&sum, j) {
                         seen[j] = true;
                         stack.push(j);
                     }
@@ -301,16 +379,107 @@ pub fn regions(m: &GrayImage) -> Vec<Vec<(u32, u32)>> {
     out
 }
 
-/// 0/255 line mask of `img`: the candidates of high local contrast (see the module's doc), then
-/// only the regions shaped like a line. Works for any size; data shorter than `width * height
-/// * 3` gives an all-zero mask.
-pub fn contrast_mask(img: &RgbImage, cfg: &LineContrastConfig) -> GrayImage {
-    let (w, h) = (img.width as usize, img.height as usize);
-    let mut cand = GrayImage { width: img.width, height: img.height, data: vec![0; w * h] };
-    if w == 0 || h == 0 || img.data.len() < w * h * 3 {
-        return cand;
+/// The 8-connected regions of the non-zero pixels of `m`, each as its pixels in scan order.
+pub fn regions(m: &GrayImage) -> Vec<Vec<(u32, u32)>> {
+    regions_by(m.width as usize, m.height as usize, |i| m.data[i] != 0, |_| [0.0; 3], |_, _| true)
+}
+
+/// `img` averaged over `f x f` blocks (the last partial row and column of blocks left out).
+fn shrink(img: &RgbImage, f: usize) -> RgbImage {
+    let (w, h) = (img.width as usize / f, img.height as usize / f);
+    let mut out = RgbImage::new(w as u32, h as u32);
+    let src_w = img.width as usize;
+    for y in 0..h {
+        for x in 0..w {
+            for k in 0..3 {
+                let mut sum = 0u32;
+                for yy in y * f..(y + 1) * f {
+                    for xx in x * f..(x + 1) * f {
+                        sum += img.data[(yy * src_w + xx) * 3 + k] as u32;
+                    }
+                }
+                let n = (f * f) as u32;
+                out.data[(y * w + x) * 3 + k] = ((sum + n / 2) / n) as u8;
+            }
+        }
     }
-    let (c, thr) = contrast_map(img, cfg);
+    out
+}
+
+/// The factor [`contrast_mask`] shrinks an image `width_px` wide by: the whole number that
+/// brings it to `work_width_px` or just above (1 for images no wider than that).
+pub fn work_factor(width_px: u32, cfg: &LineContrastConfig) -> usize {
+    if cfg.work_width_px == 0 {
+        return 1;
+    }
+    ((width_px / cfg.work_width_px) as usize).max(1)
+}
+
+/// A line-shaped region of candidates, in the working image's pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LineRegion {
+    /// Its pixels `(x, y)` in the working image, in scan order.
+    pub pts: Vec<(u32, u32)>,
+    /// Its shape there.
+    pub shape: RegionShape,
+    /// The mean of its pixels' differences from their background (brightness, red-green,
+    /// yellow-blue; the line's colour against the floor's).
+    pub colour: [f32; 3],
+}
+
+/// An image's line-shaped regions, found in its working image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LineRegions {
+    /// The regions.
+    pub regions: Vec<LineRegion>,
+    /// The factor the image was shrunk by ([`work_factor`]).
+    pub factor: usize,
+    /// The working image's size, px.
+    pub work_width: u32,
+    /// The working image's height, px.
+    pub work_height: u32,
+    /// The image's size, px.
+    pub width: u32,
+    /// The image's height, px.
+    pub height: u32,
+}
+
+impl LineRegions {
+    /// The 0/255 mask, the image's size, of `regions` (some of these).
+    pub fn paint(&self, regions: &[&LineRegion]) -> GrayImage {
+        paint(regions, self.factor, self.width, self.height)
+    }
+}
+
+/// The line-shaped regions of `img` (see the module's doc), found in its working image.
+pub fn line_regions(img: &RgbImage, cfg: &LineContrastConfig) -> LineRegions {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let mut out = LineRegions {
+        regions: Vec::new(),
+        factor: 1,
+        work_width: 0,
+        work_height: 0,
+        width: img.width,
+        height: img.height,
+    };
+    if w == 0 || h == 0 || img.data.len() < w * h * 3 {
+        return out;
+    }
+    let f = work_factor(img.width, cfg);
+    let small;
+    let work = if f > 1 {
+        small = shrink(img, f);
+        &small
+    } else {
+        img
+    };
+    let (ww, wh) = (work.width as usize, work.height as usize);
+    (out.factor, out.work_width, out.work_height) = (f, work.width, work.height);
+    if ww == 0 || wh == 0 {
+        return out;
+    }
+    let (c, dirs, thr) = contrast_map(work, cfg);
+    let mut cand = GrayImage { width: work.width, height: work.height, data: vec![0; ww * wh] };
     for (o, &v) in cand.data.iter_mut().zip(&c) {
         if v >= thr {
             *o = 255;
@@ -319,15 +488,143 @@ pub fn contrast_mask(img: &RgbImage, cfg: &LineContrastConfig) -> GrayImage {
     if cfg.majority_filter {
         cand = majority3x3(&cand);
     }
-    let mut out = GrayImage { width: img.width, height: img.height, data: vec![0; w * h] };
-    for r in regions(&cand) {
-        if RegionShape::of(&r).is_line(img.width, cfg) {
-            for (x, y) in r {
-                out.data[y as usize * w + x as usize] = 255;
+    // a neighbour joins where its colour is within `min_colour_cos` of the region's mean so
+    // far (not of its neighbour's: a gradual change along a line's edge would chain a red
+    // line to the dark grout it crosses)
+    let cos_min = cfg.min_colour_cos as f32;
+    let value = |i: usize| dirs[i].map(|v| v as f64);
+    let joins = |sum: &[f64; 3], j: usize| colour_cos(sum.map(|v| v as f32), dirs[j], cfg.chroma_weight) >= cos_min;
+    for pts in regions_by(ww, wh, |i| cand.data[i] != 0, value, joins) {
+        let shape = RegionShape::of(&pts);
+        if !shape.is_line(work.width, cfg) {
+            continue;
+        }
+        let mut colour = [0f64; 3];
+        for &(x, y) in &pts {
+            let d = dirs[y as usize * ww + x as usize];
+            for k in 0..3 {
+                colour[k] += d[k] as f64;
+            }
+        }
+        let colour = colour.map(|v| (v / pts.len() as f64) as f32);
+        out.regions.push(LineRegion { pts, shape, colour });
+    }
+    out
+}
+
+/// The cosine of the angle between two colour differences, chroma weighted by `cw`; 0 where
+/// either is zero.
+pub fn colour_cos(a: [f32; 3], b: [f32; 3], cw: f64) -> f32 {
+    let wt = [1.0f32, cw as f32, cw as f32];
+    let dot: f32 = (0..3).map(|k| wt[k] * a[k] * b[k]).sum();
+    let na: f32 = (0..3).map(|k| wt[k] * a[k] * a[k]).sum();
+    let nb: f32 = (0..3).map(|k| wt[k] * b[k] * b[k]).sum();
+    if na <= 0.0 || nb <= 0.0 {
+        return 0.0;
+    }
+    dot / (na * nb).sqrt()
+}
+
+/// The 0/255 mask, `width x height`, of `regions` found in a working image shrunk by `f`: each
+/// working pixel a block, and the columns and rows the shrinking left out taking their
+/// neighbour's value.
+pub fn paint(regions: &[&LineRegion], f: usize, width: u32, height: u32) -> GrayImage {
+    let (w, h) = (width as usize, height as usize);
+    let mut out = GrayImage { width, height, data: vec![0; w * h] };
+    if w == 0 || h == 0 {
+        return out;
+    }
+    for r in regions {
+        for &(x, y) in &r.pts {
+            let (x, y) = (x as usize * f, y as usize * f);
+            for yy in y..(y + f).min(h) {
+                out.data[yy * w + x..yy * w + (x + f).min(w)].fill(255);
+            }
+        }
+    }
+    let (cw_px, ch_px) = ((w / f) * f, (h / f) * f);
+    if f > 1 && cw_px > 0 && ch_px > 0 {
+        for y in 0..h {
+            let sy = y.min(ch_px - 1);
+            for x in 0..w {
+                if x >= cw_px || y >= ch_px {
+                    out.data[y * w + x] = out.data[sy * w + x.min(cw_px - 1)];
+                }
             }
         }
     }
     out
+}
+
+/// 0/255 line mask of `img`: the candidates of high local contrast (see the module's doc), then
+/// only the regions shaped like a line. Images wider than `work_width_px` are first averaged
+/// down by a whole factor ([`work_factor`]) and the mask is scaled back up, each working pixel
+/// a block. Works for any size; data shorter than `width * height * 3` gives an all-zero mask.
+pub fn contrast_mask(img: &RgbImage, cfg: &LineContrastConfig) -> GrayImage {
+    let frame = line_regions(img, cfg);
+    frame.paint(&frame.regions.iter().collect::<Vec<_>>())
+}
+
+/// The line's colour against the floor, learned from the frames: what keeps a line of one
+/// colour apart from the roots, grout and cracks beside it, which are line-shaped too.
+///
+/// The vehicle starts on the line (a diver puts it there), so until it has a colour the model
+/// takes the one of the straightest line-shaped region ([`RegionShape::axis_ratio`]) that comes
+/// within `learn_radius_frac` of the width of the image's centre: the line rather than a
+/// root's bend, a moss strand or a tile's grout grid beside it. From then on a frame keeps only the regions whose
+/// colour is within `track_min_cos` of the model's, and the model moves `track_rate` of the way
+/// to their area-weighted colour. With no region near the centre and no colour yet, every
+/// line-shaped region is kept.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LineColourModel {
+    /// The learned colour difference, or `None` before the first.
+    pub colour: Option<[f32; 3]>,
+}
+
+impl LineColourModel {
+    /// The regions of this frame that are the line (`frame`: [`line_regions`]'s), updating
+    /// the model.
+    pub fn select<'a>(&mut self, frame: &'a LineRegions, cfg: &LineContrastConfig) -> Vec<&'a LineRegion> {
+        let cw = cfg.chroma_weight;
+        let colour = match self.colour {
+            Some(c) => c,
+            None => {
+                let (cx, cy) = (frame.work_width as f64 / 2.0, frame.work_height as f64 / 2.0);
+                let dist = |r: &LineRegion| {
+                    r.pts
+                        .iter()
+                        .map(|&(x, y)| (x as f64 + 0.5 - cx).hypot(y as f64 + 0.5 - cy))
+                        .fold(f64::INFINITY, f64::min)
+                };
+                let near = frame
+                    .regions
+                    .iter()
+                    .filter(|r| dist(r) <= cfg.learn_radius_frac * frame.work_width as f64)
+                    .max_by(|a, b| a.shape.axis_ratio().total_cmp(&b.shape.axis_ratio()));
+                match near {
+                    Some(r) => r.colour,
+                    None => return frame.regions.iter().collect(),
+                }
+            }
+        };
+        let kept: Vec<&LineRegion> =
+            frame.regions.iter().filter(|r| colour_cos(r.colour, colour, cw) >= cfg.track_min_cos as f32).collect();
+        let area: usize = kept.iter().map(|r| r.pts.len()).sum();
+        let mut next = colour;
+        if area > 0 {
+            let mut mean = [0f64; 3];
+            for r in &kept {
+                for (m, c) in mean.iter_mut().zip(r.colour) {
+                    *m += c as f64 * r.pts.len() as f64 / area as f64;
+                }
+            }
+            for k in 0..3 {
+                next[k] = ((1.0 - cfg.track_rate) * colour[k] as f64 + cfg.track_rate * mean[k]) as f32;
+            }
+        }
+        self.colour = Some(next);
+        kept
+    }
 }
 
 #[cfg(test)]
@@ -449,6 +746,89 @@ mod tests {
         assert_eq!(on, 0, "{on} px labelled line");
     }
 
+    /// A grey tiled floor (dark grout 2 px wide every 40 px) with a `line`-coloured band 8 px
+    /// wide along `y = 0.35 x + 60`, `w x h`, sensor noise of sd 2.5.
+    fn tiles(line: [f64; 3], w: u32, h: u32, seed: u64) -> (RgbImage, Vec<bool>) {
+        let mut img = RgbImage::new(w, h);
+        let mut truth = vec![false; (w * h) as usize];
+        let mut rng = Rng::new(seed, 9);
+        let s = w as f64 / 320.0;
+        for y in 0..h {
+            for x in 0..w {
+                let d = ((y as f64) - (0.35 * x as f64 + 60.0 * s)).abs() / (1.0f64 + 0.35 * 0.35).sqrt();
+                let on = d <= 4.0 * s;
+                truth[(y * w + x) as usize] = on;
+                let grout = (x as f64 / s) as u32 % 40 == 17
+                    || (x as f64 / s) as u32 % 40 == 18
+                    || (y as f64 / s) as u32 % 40 == 7
+                    || (y as f64 / s) as u32 % 40 == 8;
+                let c = if on {
+                    line
+                } else if grout {
+                    [70.0, 75.0, 75.0]
+                } else {
+                    [160.0, 165.0, 160.0]
+                };
+                for (k, ck) in c.iter().enumerate() {
+                    let v = (ck + rng.gauss(2.5)).round().clamp(0.0, 255.0);
+                    img.data[((y * w + x) * 3) as usize + k] = v as u8;
+                }
+            }
+        }
+        (img, truth)
+    }
+
+    #[test]
+    fn the_learned_colour_keeps_the_line_apart_from_tile_grout() {
+        let cfg = LineContrastConfig::default();
+        for (name, line) in [("red", [190.0, 35.0, 30.0]), ("white", [235.0, 235.0, 225.0])] {
+            let (img, truth) = tiles(line, 320, 240, 1);
+            let frame = line_regions(&img, &cfg);
+            // without a colour the grout's grid is line-shaped too
+            let (tp, fp, fn_) = score(&frame.paint(&frame.regions.iter().collect::<Vec<_>>()), &truth);
+            assert!(tp > (tp + fn_) * 9 / 10 && fp > tp, "{name}: {tp} {fp} {fn_}");
+            // the line passes the centre: the model learns its colour, and keeps it
+            let mut model = LineColourModel::default();
+            for k in 0..3 {
+                let kept = model.select(&frame, &cfg);
+                let (tp, fp, fn_) = score(&frame.paint(&kept), &truth);
+                let (p, r) = (tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64);
+                assert!(p > 0.9 && r > 0.9, "{name} line on tiles, frame {k}: precision {p:.3}, recall {r:.3}");
+            }
+            assert!(model.colour.is_some());
+            // joined with the grout the line is no region of its own
+            let joined = LineContrastConfig { min_colour_cos: -1.0, ..cfg };
+            let (tp, _, _) = score(&contrast_mask(&img, &joined), &truth);
+            let on_line = truth.iter().filter(|&&t| t).count();
+            assert!(tp < on_line / 5, "{name}: {tp} of {on_line} line px found through the grout's grid");
+        }
+        // nothing near the centre and no colour yet: every line-shaped region is kept
+        let mut model = LineColourModel::default();
+        let (img, _) = render([110.0, 112.0, 115.0], [230.0, 225.0, 210.0], 8.0, 0.15, 5);
+        let far = LineContrastConfig { learn_radius_frac: 0.0, ..cfg };
+        let frame = line_regions(&img, &far);
+        assert_eq!(model.select(&frame, &far).len(), frame.regions.len());
+        assert_eq!(model.colour, None);
+    }
+
+    #[test]
+    fn wide_images_are_measured_at_the_working_width() {
+        let cfg = LineContrastConfig::default();
+        assert_eq!((work_factor(640, &cfg), work_factor(256, &cfg), work_factor(1280, &cfg)), (2, 1, 4));
+        assert_eq!(work_factor(640, &LineContrastConfig { work_width_px: 0, ..cfg }), 1);
+        // 641 x 481: a partial block at the right and bottom edges
+        let (img, truth) = tiles([235.0, 235.0, 225.0], 641, 481, 2);
+        let frame = line_regions(&img, &cfg);
+        assert_eq!((frame.factor, frame.work_width, frame.work_height), (2, 320, 240));
+        let m = frame.paint(&LineColourModel::default().select(&frame, &cfg));
+        assert_eq!((m.width, m.height, m.data.len()), (641, 481, 641 * 481));
+        let (tp, fp, fn_) = score(&m, &truth);
+        let (p, r) = (tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64);
+        assert!(p > 0.8 && r > 0.8, "at half resolution: precision {p:.3}, recall {r:.3}");
+        // the line reaches the right edge, so the left-out column is filled from its neighbour
+        assert!((0..481).any(|y| m.data[y * 641 + 640] != 0));
+    }
+
     #[test]
     fn region_shapes() {
         let bar: Vec<(u32, u32)> = (0..100).flat_map(|x| (0..4).map(move |y| (x, y))).collect();
@@ -483,6 +863,7 @@ mod tests {
         assert!(cfg.check().is_ok());
         assert!(LineContrastConfig { noise_factor: f64::NAN, ..cfg }.check().unwrap_err().contains("noise_factor"));
         assert!(LineContrastConfig { background_frac: 0.0, ..cfg }.check().is_err());
+        assert!(LineContrastConfig { min_colour_cos: 1.5, ..cfg }.check().unwrap_err().contains("min_colour_cos"));
         let d: LineContrastConfig = serde_json::from_str("{}").unwrap();
         assert_eq!(d, cfg);
         assert!(serde_json::from_str::<LineContrastConfig>(r#"{"k": 1}"#).is_err());

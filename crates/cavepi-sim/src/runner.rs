@@ -72,7 +72,7 @@ impl Default for PerceptionConfig {
 impl PerceptionConfig {
     /// The classical detector this configuration names, with its parameters.
     pub fn classical_detector(&self) -> ClassicalDetector {
-        ClassicalDetector { kind: self.classical, red: self.rope, contrast: self.contrast }
+        ClassicalDetector::new(self.classical, self.rope, self.contrast)
     }
 }
 

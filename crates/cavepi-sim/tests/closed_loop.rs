@@ -124,6 +124,26 @@ fn cave_grotto_to_the_end() {
     follows("cave-grotto");
 }
 
+/// A gold line in open water: the red threshold never sees it, so the vehicle never starts
+/// following; the contrast detector, which learns the line's colour at the start, follows it
+/// for metres.
+#[test]
+#[ignore = "long: two missions of 150 s; the test script runs it with --release -- --include-ignored"]
+fn a_gold_line_is_followed_by_the_contrast_detector_only() {
+    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/../../worlds/lines/spring-gold.toml");
+    let base = RunConfig { duration_s: Some(150.0), ..RunConfig::default() };
+    let red = fly(world, &base, 1);
+    eprintln!("red: {}", report(&red));
+    assert_eq!(red.summary.follow_start_s, None, "{}", report(&red));
+    assert_eq!(red.summary.progress_m, 0.0, "{}", report(&red));
+    let cfg = base.with_overrides(&["perception.classical=contrast".into()]).unwrap();
+    let o = fly(world, &cfg, 1);
+    eprintln!("contrast: {}", report(&o));
+    assert!(o.summary.follow_start_s.is_some(), "{}", report(&o));
+    assert!(o.summary.progress_m > 1.5, "{}", report(&o));
+    assert_eq!(o.summary.collisions, 0, "{}", report(&o));
+}
+
 /// An open line that ends: the camera reaches its end, the line runs out of view and the
 /// autopilot declares it lost. That last loss is the mission's end, not a line loss: it is
 /// reported apart (`lost_after_line_end_s`) and `line_lost_events` stays 0.

@@ -167,6 +167,15 @@ fn ms(t: Instant) -> f64 {
 }
 
 impl Detector {
+    /// The same detector for single, unrelated images: the classical contrast detector learns
+    /// no line colour (it keeps every line-shaped region).
+    pub fn for_single_images(mut self) -> Self {
+        if let Detector::Classical(c) = &mut self {
+            c.contrast.track_colour = false;
+        }
+        self
+    }
+
     /// One line for logs.
     pub fn describe(&self) -> String {
         match self {
@@ -864,7 +873,8 @@ pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
         None => Default::default(),
     };
     let mut by_group: std::collections::BTreeMap<&'static str, (usize, Confusion)> = Default::default();
-    let det = a.model.load()?;
+    // the images are unrelated: nothing is learned from one for the next
+    let det = a.model.load()?.for_single_images();
     eprintln!("cavepi eval-seg: {} | {} image/mask pairs from {}", det.describe(), pairs.len(), images.display());
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let csv_path = a.out.join("eval-seg.csv");
