@@ -6,8 +6,10 @@
 //!   plotters and an embedded DejaVu Sans font, so they render the same on any machine.
 //! * [`overlay`]: the detector's annotated frame (mask, fitted lines, centre, waypoint arrow).
 //! * [`images`]: PNG/JPEG in and PNG out for frames and masks.
+//! * [`confusion`]: pixel counts of a mask against the truth, and IoU, precision, recall.
 #![deny(missing_docs)]
 
+pub mod confusion;
 pub mod estimator;
 pub mod images;
 pub mod overlay;

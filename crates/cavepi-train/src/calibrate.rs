@@ -64,8 +64,8 @@ impl Calibration {
             "grid": { "min": GRID_MIN, "max": GRID_MAX, "step": GRID_STEP },
             "val_iou_caveline_before": n(self.iou_caveline_before()),
             "val_iou_caveline_after": n(self.iou_caveline_after()),
-            "val_miou_before": self.before.miou(),
-            "val_miou_after": self.after.miou(),
+            "val_miou_before": self.before.miou().unwrap_or(0.0),
+            "val_miou_after": self.after.miou().unwrap_or(0.0),
             "before": counts(&self.before),
             "after": counts(&self.after),
         })
@@ -103,7 +103,7 @@ impl BiasSweep {
     }
 
     /// Add `logits` (`[N, 2, H, W]` flattened, `per` = H x W pixels per image) against `truth`
-    /// (`[N, H, W]`, > 0 = caveline), as [`Confusion::add_logits`] takes them.
+    /// (`[N, H, W]`, > 0 = caveline), as [`crate::loss::AddLogits::add_logits`] takes them.
     pub fn add_logits(&mut self, logits: &[f32], truth: &[u8], per: usize) -> Result<()> {
         for (l0, l1, line) in crate::loss::pixel_logits(logits, truth, per, "bias sweep")? {
             self.add_margin(l1 as f64 - l0 as f64, line);
@@ -160,6 +160,7 @@ impl BiasSweep {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::loss::AddLogits;
 
     #[test]
     fn the_grid() {

@@ -21,6 +21,7 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+pub use cavepi_eval::confusion::Confusion;
 
 /// Which training loss.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -108,19 +109,6 @@ fn dice(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     Ok((1.0 - ((inter * 2.0)? + 1.0)?.div(&denom)?)?)
 }
 
-/// Pixel counts of the binary decision against the truth.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Confusion {
-    /// Caveline predicted and true.
-    pub tp: u64,
-    /// Caveline predicted, background true.
-    pub fp: u64,
-    /// Background predicted, caveline true.
-    pub fn_: u64,
-    /// Background predicted and true.
-    pub tn: u64,
-}
-
 /// Each pixel's background and caveline logits and whether it is caveline, from `logits`
 /// (`[N, 2, H, W]` flattened, `per` = H x W pixels per image) and `truth` (`[N, H, W]`, one
 /// byte per pixel, > 0 = caveline); `what` names the caller when the sizes do not match.
@@ -144,49 +132,19 @@ pub(crate) fn pixel_logits<'a>(
     }))
 }
 
-impl Confusion {
+/// Counting a network's decisions into a [`Confusion`].
+pub trait AddLogits {
     /// Add the decisions of `logits` (`[N, 2, H, W]` flattened, `per` = H x W pixels per
     /// image) against `truth` (`[N, H, W]`, one byte per pixel, > 0 = caveline).
-    pub fn add_logits(&mut self, logits: &[f32], truth: &[u8], per: usize) -> Result<()> {
+    fn add_logits(&mut self, logits: &[f32], truth: &[u8], per: usize) -> Result<()>;
+}
+
+impl AddLogits for Confusion {
+    fn add_logits(&mut self, logits: &[f32], truth: &[u8], per: usize) -> Result<()> {
         for (l0, l1, line) in pixel_logits(logits, truth, per, "confusion")? {
             self.add(l1 > l0, line);
         }
         Ok(())
-    }
-
-    /// Count one pixel.
-    pub fn add(&mut self, predicted_line: bool, true_line: bool) {
-        match (predicted_line, true_line) {
-            (true, true) => self.tp += 1,
-            (true, false) => self.fp += 1,
-            (false, true) => self.fn_ += 1,
-            (false, false) => self.tn += 1,
-        }
-    }
-
-    /// Sum of two counts.
-    pub fn merge(&mut self, o: &Confusion) {
-        self.tp += o.tp;
-        self.fp += o.fp;
-        self.fn_ += o.fn_;
-        self.tn += o.tn;
-    }
-
-    /// IoU of `[background, caveline]`; `None` for a class absent from both truth and
-    /// prediction (its IoU is undefined).
-    pub fn iou(&self) -> [Option<f64>; 2] {
-        let r = |i: u64, u: u64| (u > 0).then(|| i as f64 / u as f64);
-        [r(self.tn, self.tn + self.fp + self.fn_), r(self.tp, self.tp + self.fp + self.fn_)]
-    }
-
-    /// Mean IoU over the classes whose IoU is defined (0 when neither is).
-    pub fn miou(&self) -> f64 {
-        let v: Vec<f64> = self.iou().into_iter().flatten().collect();
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
     }
 }
 
@@ -260,12 +218,12 @@ mod tests {
         let [bg, line] = c.iou();
         assert!((line.unwrap() - 0.25).abs() < 1e-12);
         assert!((bg.unwrap() - 4.0 / 7.0).abs() < 1e-12);
-        assert!((c.miou() - (0.25 + 4.0 / 7.0) / 2.0).abs() < 1e-12);
+        assert!((c.miou().unwrap() - (0.25 + 4.0 / 7.0) / 2.0).abs() < 1e-12);
         // no caveline anywhere: its IoU is undefined, mIoU is the background's
         let mut e = Confusion::default();
         e.add(false, false);
         assert_eq!(e.iou(), [Some(1.0), None]);
-        assert_eq!(e.miou(), 1.0);
+        assert_eq!(e.miou(), Some(1.0));
     }
 
     #[test]

@@ -25,7 +25,7 @@ use crate::checkpoint;
 use crate::data::{InputConvention, SegData};
 use crate::deeplab::DeepLabConfig;
 use crate::error::{Error, Result};
-use crate::loss::{loss, Confusion, LossKind};
+use crate::loss::{loss, AddLogits, Confusion, LossKind};
 use crate::net::{size_multiple, Net};
 use crate::optim::Adam;
 use crate::schedule::CosineAnnealing;
@@ -373,7 +373,7 @@ pub fn fit(
             val_loss,
             val_iou_background: bg.unwrap_or(f64::NAN),
             val_iou_caveline: line.unwrap_or(f64::NAN),
-            val_miou: conf.miou(),
+            val_miou: conf.miou().unwrap_or(0.0),
             seconds: t0.elapsed().as_secs_f64(),
         };
         trainer.history.push(rec);

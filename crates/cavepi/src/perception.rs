@@ -5,6 +5,7 @@
 use anyhow::{bail, Context, Result};
 use cavepi_control::planner::{Planner, PlannerConfig, PlannerKind};
 use cavepi_core::messages::{GrayImage, Guidance, LineObservation, RgbImage};
+use cavepi_eval::confusion::Confusion;
 use cavepi_eval::images::{load_gray, load_rgb, save_gray, save_rgb};
 use cavepi_eval::overlay::{detection_overlay, OverlayStyle};
 use cavepi_onnx::metadata::{self, ModelInfo, Requested, Resolved};
@@ -679,67 +680,6 @@ pub(crate) struct EvalSegArgs {
     quiet: bool,
 }
 
-/// Pixel counts of one image (line = positive class).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
-pub(crate) struct Confusion {
-    pub tp: u64,
-    pub fp: u64,
-    pub fn_: u64,
-    pub tn: u64,
-}
-
-impl Confusion {
-    /// `pred` and `truth`: frame-sized; a predicted pixel is line when >= 128 (the resized
-    /// 0/255 mask), a true one when > 0.
-    pub fn of(pred: &GrayImage, truth: &GrayImage) -> Self {
-        let mut c = Confusion::default();
-        for (&p, &t) in pred.data.iter().zip(&truth.data) {
-            match (p >= 128, t > 0) {
-                (true, true) => c.tp += 1,
-                (true, false) => c.fp += 1,
-                (false, true) => c.fn_ += 1,
-                (false, false) => c.tn += 1,
-            }
-        }
-        c
-    }
-
-    pub fn add(&mut self, o: &Confusion) {
-        self.tp += o.tp;
-        self.fp += o.fp;
-        self.fn_ += o.fn_;
-        self.tn += o.tn;
-    }
-
-    fn ratio(a: u64, b: u64) -> Option<f64> {
-        (b > 0).then(|| a as f64 / b as f64)
-    }
-
-    /// IoU of the line class.
-    pub fn iou_line(&self) -> Option<f64> {
-        Self::ratio(self.tp, self.tp + self.fp + self.fn_)
-    }
-
-    /// IoU of the background class.
-    pub fn iou_background(&self) -> Option<f64> {
-        Self::ratio(self.tn, self.tn + self.fp + self.fn_)
-    }
-
-    pub fn precision(&self) -> Option<f64> {
-        Self::ratio(self.tp, self.tp + self.fp)
-    }
-
-    pub fn recall(&self) -> Option<f64> {
-        Self::ratio(self.tp, self.tp + self.fn_)
-    }
-
-    /// Mean of the classes' IoU that are defined (both, on any real set).
-    pub fn miou(&self) -> Option<f64> {
-        let v: Vec<f64> = [self.iou_background(), self.iou_line()].into_iter().flatten().collect();
-        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-    }
-}
-
 /// Image/mask pairs matched by file stem (a mask may add `_mask`, `-mask` or `_label`).
 pub(crate) fn pair_files(images: &Path, masks: &Path) -> Result<Vec<(PathBuf, PathBuf)>> {
     let list = |d: &Path| -> Result<Vec<PathBuf>> {
@@ -899,12 +839,12 @@ pub(crate) fn eval_seg(a: EvalSegArgs) -> Result<()> {
         }
         let pred = det.mask(&frame, &mut StageMs::default()).with_context(|| ip.display().to_string())?;
         let c = Confusion::of(&pred, &truth);
-        total.add(&c);
+        total.merge(&c);
         let stem = ip.file_stem().unwrap_or_default().to_string_lossy();
         if let Some(g) = groups.get(stem.as_ref()) {
             let e = by_group.entry(g).or_default();
             e.0 += 1;
-            e.1.add(&c);
+            e.1.merge(&c);
         }
         let name = ip.file_name().unwrap_or_default().to_string_lossy();
         writeln!(
@@ -1268,23 +1208,6 @@ mod tests {
         let s = "Input #0, avi, from 'a.avi':\n  Stream #0:0: Video: mjpeg (Baseline) (MJPG / 0x47504A4D), yuvj420p(pc, bt470bg/unknown/unknown), 640x480 [SAR 1:1 DAR 4:3], 30 fps";
         assert_eq!(parse_ffmpeg_size(s), Some((640, 480)));
         assert_eq!(parse_ffmpeg_size("Stream #0:0: Audio: aac, 44100 Hz"), None);
-    }
-
-    #[test]
-    fn confusion_metrics() {
-        let pred = GrayImage { width: 4, height: 1, data: vec![255, 200, 100, 0] };
-        let truth = GrayImage { width: 4, height: 1, data: vec![255, 0, 1, 0] };
-        let c = Confusion::of(&pred, &truth);
-        assert_eq!(c, Confusion { tp: 1, fp: 1, fn_: 1, tn: 1 });
-        assert_eq!(c.iou_line(), Some(1.0 / 3.0));
-        assert_eq!(c.iou_background(), Some(1.0 / 3.0));
-        assert_eq!(c.precision(), Some(0.5));
-        assert_eq!(c.recall(), Some(0.5));
-        // summed over the set, not averaged per image
-        let mut t = c;
-        t.add(&Confusion { tp: 9, fp: 0, fn_: 0, tn: 0 });
-        assert_eq!(t.iou_line(), Some(10.0 / 12.0));
-        assert_eq!(Confusion::default().miou(), None);
     }
 
     #[test]

@@ -498,8 +498,8 @@ fn export_best(t: &Trainer, files: &RunFiles, out: &Path, data: &str, calibrate:
                  {before:.4} -> {after:.4}, mIoU {:.4} -> {:.4}",
                 cal.delta,
                 val.len(),
-                cal.before.miou(),
-                cal.after.miou()
+                cal.before.miou().unwrap_or(0.0),
+                cal.after.miou().unwrap_or(0.0)
             );
             let path = files.calibration();
             let mut record = cal.to_json();
@@ -508,7 +508,7 @@ fn export_best(t: &Trainer, files: &RunFiles, out: &Path, data: &str, calibrate:
             std::fs::write(&path, serde_json::to_string_pretty(&record)?)
                 .with_context(|| format!("cannot write {}", path.display()))?;
             extra.push(("cavepi.train.val_iou_caveline_calibrated".into(), format!("{after:.4}")));
-            extra.push(("cavepi.train.val_miou_calibrated".into(), format!("{:.4}", cal.after.miou())));
+            extra.push(("cavepi.train.val_miou_calibrated".into(), format!("{:.4}", cal.after.miou().unwrap_or(0.0))));
             Some(cal.delta)
         }
         None => None,
