@@ -55,24 +55,6 @@ pub fn colour_classifier(rule: &ColourRule, hw: [usize; 2], order: ChannelOrder)
         raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
         ..Default::default()
     };
-    let value_info = |name: &str, dims: &[i64]| {
-        use pb::tensor_shape_proto::{dimension, Dimension};
-        let dim = dims
-            .iter()
-            .map(|&d| Dimension { value: Some(dimension::Value::DimValue(d)), ..Default::default() })
-            .collect();
-        pb::ValueInfoProto {
-            name: name.into(),
-            r#type: Some(pb::TypeProto {
-                value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
-                    elem_type: 1,
-                    shape: Some(pb::TensorShapeProto { dim }),
-                })),
-                ..Default::default()
-            }),
-            ..Default::default()
-        }
-    };
     let node = pb::NodeProto {
         name: "colour".into(),
         op_type: "Conv".into(),
@@ -109,6 +91,28 @@ pub fn colour_classifier(rule: &ColourRule, hw: [usize; 2], order: ChannelOrder)
         ..Default::default()
     };
     model.encode_to_vec()
+}
+
+/// A float32 tensor's `ValueInfoProto` (a graph input or output) with the given dimensions.
+pub fn value_info_dims(name: &str, dim: Vec<pb::tensor_shape_proto::Dimension>) -> pb::ValueInfoProto {
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: 1,
+                shape: Some(pb::TensorShapeProto { dim }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+/// A float32 tensor's `ValueInfoProto` of fixed dimensions.
+pub fn value_info(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
+    use pb::tensor_shape_proto::{dimension, Dimension};
+    let dim = dims.iter().map(|&d| Dimension { value: Some(dimension::Value::DimValue(d)), ..Default::default() });
+    value_info_dims(name, dim.collect())
 }
 
 #[cfg(test)]

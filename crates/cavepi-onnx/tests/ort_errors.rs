@@ -52,17 +52,7 @@ fn dim(d: &str) -> pb::tensor_shape_proto::Dimension {
 }
 
 fn value_info(name: &str, dims: &[&str]) -> pb::ValueInfoProto {
-    pb::ValueInfoProto {
-        name: name.into(),
-        r#type: Some(pb::TypeProto {
-            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
-                elem_type: 1,
-                shape: Some(pb::TensorShapeProto { dim: dims.iter().map(|d| dim(d)).collect() }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
+    cavepi_onnx::models::value_info_dims(name, dims.iter().map(|d| dim(d)).collect())
 }
 
 fn ints(name: &str, v: &[i64]) -> pb::AttributeProto {

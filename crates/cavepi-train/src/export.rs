@@ -23,6 +23,7 @@
 //! `classifier.4`'s channel 1, before the bilinear upsampling (whose weights sum to 1, so a
 //! constant passes through it unchanged). The value is recorded as [`KEY_DECISION_BIAS`].
 
+use cavepi_onnx::models::value_info;
 use prost::Message as _;
 use tract_onnx::pb;
 
@@ -81,23 +82,6 @@ fn ints(name: &str, v: &[i64]) -> pb::AttributeProto {
 
 fn string(name: &str, v: &str) -> pb::AttributeProto {
     pb::AttributeProto { name: name.into(), r#type: 3, s: v.as_bytes().to_vec(), ..Default::default() }
-}
-
-fn value_info(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
-    use pb::tensor_shape_proto::{dimension, Dimension};
-    let dim =
-        dims.iter().map(|&d| Dimension { value: Some(dimension::Value::DimValue(d)), ..Default::default() }).collect();
-    pb::ValueInfoProto {
-        name: name.into(),
-        r#type: Some(pb::TypeProto {
-            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
-                elem_type: 1,
-                shape: Some(pb::TensorShapeProto { dim }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
 }
 
 /// A square `Conv`'s kernel, stride, dilation and symmetric padding attributes.

@@ -57,20 +57,7 @@ pub fn f32_tensor(name: &str, dims: &[usize], seed: u32) -> pb::TensorProto {
 }
 
 pub fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
-    use pb::tensor_shape_proto::{dimension::Value, Dimension};
-    let dim =
-        dims.iter().map(|&d| Dimension { value: Some(Value::DimValue(d as i64)), ..Default::default() }).collect();
-    pb::ValueInfoProto {
-        name: name.into(),
-        r#type: Some(pb::TypeProto {
-            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
-                elem_type: DataType::Float as i32,
-                shape: Some(pb::TensorShapeProto { dim }),
-            })),
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
+    cavepi_onnx::models::value_info(name, &dims.iter().map(|&d| d as i64).collect::<Vec<_>>())
 }
 
 pub fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
