@@ -220,6 +220,12 @@ impl RunConfig {
     /// Checks the timing parameters (the parts' own `validate` check theirs).
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |key: &str, why: &str| Err(ConfigError::Invalid { key: key.into(), why: why.into() });
+        // no gain, time or limit may be NaN or infinite, whatever it is (TOML allows both)
+        if let Ok(tree) = toml::Value::try_from(self) {
+            if let Some((key, v)) = first_non_finite(&tree, "") {
+                return bad(&key, &format!("is {v}: must be a finite number"));
+            }
+        }
         if !(self.physics_dt_s > 0.0 && self.physics_dt_s <= 0.005) {
             return bad("physics_dt_s", "must be in (0, 0.005] s");
         }
@@ -836,6 +842,18 @@ pub struct OverrideError {
     pub why: String,
 }
 
+/// The dotted key and value of the first NaN or infinite number in `v` (depth first, in key
+/// order), if any.
+fn first_non_finite(v: &toml::Value, path: &str) -> Option<(String, f64)> {
+    let join = |k: &str| if path.is_empty() { k.to_string() } else { format!("{path}.{k}") };
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Some((path.to_string(), *f)),
+        toml::Value::Table(t) => t.iter().find_map(|(k, v)| first_non_finite(v, &join(k))),
+        toml::Value::Array(a) => a.iter().enumerate().find_map(|(i, v)| first_non_finite(v, &format!("{path}[{i}]"))),
+        _ => None,
+    }
+}
+
 impl RunConfig {
     /// Applies `key=value` overrides (dotted keys into this struct, values in TOML syntax;
     /// a bare word is taken as a string). Unknown keys and wrong types are errors.
@@ -846,9 +864,9 @@ impl RunConfig {
             let err = |why: String| OverrideError { arg: arg.clone(), why };
             let (key, raw) = arg.split_once('=').ok_or_else(|| err("expected key=value".into()))?;
             let (key, raw) = (key.trim(), raw.trim());
-            let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
-                Ok(mut t) => t.remove("v").unwrap(),
-                Err(_) => toml::Value::String(raw.to_string()),
+            let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")).map(|mut t| t.remove("v")) {
+                Ok(Some(v)) => v,
+                _ => toml::Value::String(raw.to_string()),
             };
             let parts: Vec<&str> = key.split('.').collect();
             let mut node = &mut root;
@@ -863,7 +881,10 @@ impl RunConfig {
                     let known: Vec<&String> = table.keys().collect();
                     return Err(err(format!("unknown key `{}`; known here: {known:?}", parts[..=i].join("."))));
                 }
-                node = table.get_mut(*part).unwrap();
+                node = match table.get_mut(*part) {
+                    Some(next) => next,
+                    None => return Err(err(format!("unknown key `{}`", parts[..=i].join(".")))),
+                };
             }
             // check each override as it comes, so the error names the culprit
             let _: RunConfig = root.clone().try_into().map_err(|e: toml::de::Error| err(e.message().to_string()))?;
@@ -943,6 +964,26 @@ mod tests {
         assert!(e.contains("unknown key `nope`"), "{e}");
         let e = c.with_overrides(&["physics_dt_s=fast".into()]).unwrap_err().to_string();
         assert!(e.contains("physics_dt_s"), "{e}");
+    }
+
+    #[test]
+    fn non_finite_numbers_are_refused_naming_the_key() {
+        let c = RunConfig::default();
+        assert!(c.validate().is_ok());
+        for (set, key) in [
+            ("autopilot.heading_kp=nan", "autopilot.heading_kp"),
+            ("perception.contrast.noise_factor=inf", "perception.contrast.noise_factor"),
+            ("follower.lookahead_m=-inf", "follower.lookahead_m"),
+        ] {
+            let bad = c.with_overrides(&[set.into()]).unwrap();
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains(key) && e.contains("finite"), "{set}: {e}");
+        }
+        // and a run with one is refused before it starts
+        let bad = c.with_overrides(&["autopilot.heading_kp=nan".into()]).unwrap();
+        let world = crate::world::World::load("tank-rectangle").unwrap();
+        let e = run(&world, &bad, 1, &mut |_| {}).unwrap_err().to_string();
+        assert!(e.contains("autopilot.heading_kp"), "{e}");
     }
 
     #[test]
