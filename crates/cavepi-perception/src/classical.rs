@@ -31,14 +31,18 @@ impl ClassicalKind {
     pub fn describe(self, red: &RopeMaskConfig, contrast: &LineContrastConfig) -> String {
         match self {
             ClassicalKind::Contrast => format!(
-                "classical contrast detector (background {:.3} of the width, contrast >= max({} x median, {}), \
-                 regions >= {:.2} of the width long, <= {:.3} wide, elongation >= {})",
+                "classical contrast detector (at {} px wide, background {:.3} of the width, contrast >= max({} x \
+                 median, {}), regions >= {:.2} of the width long, <= {:.3} wide, elongation >= {}, straightness >= \
+                 {}, line colour {})",
+                contrast.work_width_px,
                 contrast.background_frac,
                 contrast.noise_factor,
                 contrast.min_contrast,
                 contrast.min_length_frac,
                 contrast.max_width_frac,
-                contrast.min_elongation
+                contrast.min_elongation,
+                contrast.min_axis_ratio,
+                if contrast.track_colour { "learned" } else { "not learned" }
             ),
             ClassicalKind::Red => format!(
                 "classical red-rope detector (r - max(g, b) >= {}, r >= {}, majority filter {})",
