@@ -178,8 +178,8 @@ fn channels(img: &RgbImage) -> [Vec<i64>; 3] {
 /// Each pixel's contrast against its background square, as a ridge: for each pair of opposite
 /// halves of the square (left and right, above and below, each half with the pixel's own
 /// column or row), the pixel's differences from the two halves' means (of the pixels for which
-/// `keep` is true; all of the half's where none is), multiplied (a weighted dot product); the
-/// contrast is the square root of the least of the pairs' products, 0 where one is negative. A
+/// `keep` is true, every pixel with `None`; from `all`, the image's sums, where none is),
+/// multiplied (a weighted dot product); the contrast is the square root of the least of the pairs' products, 0 where one is negative. A
 /// line differs from the floor on both of its sides in the same way, so the product is its
 /// squared contrast; a pixel on a step or a ramp (a wall's foot, the rim of the lamp's hot
 /// spot) is like one side or between the two, and the product is about 0 or negative. At the
@@ -191,11 +191,18 @@ fn contrast_against(
     h: usize,
     rad: usize,
     cw: f64,
-    keep: &[bool],
+    all: &[Vec<i64>],
+    keep: Option<&[bool]>,
 ) -> (Vec<f32>, Vec<[f32; 3]>) {
-    let sums: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| if keep[i] { c[i] } else { 0 })).collect();
-    let counts = integral(w, h, |i| keep[i] as i64);
-    let all: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| c[i])).collect();
+    // `None` keeps every pixel: the kept sums are the whole image's
+    let kept_sums: Vec<Vec<i64>>;
+    let (sums, counts) = match keep {
+        Some(keep) => {
+            kept_sums = ch.iter().map(|c| integral(w, h, |i| if keep[i] { c[i] } else { 0 })).collect();
+            (&kept_sums[..], integral(w, h, |i| keep[i] as i64))
+        }
+        None => (all, integral(w, h, |_| 1)),
+    };
     let scale = [3.0f64, 2.0, 4.0];
     let weight = [1.0f64, cw, cw];
     let rect = |s: &[i64], r: [usize; 4]| {
@@ -242,10 +249,11 @@ pub fn contrast_map(img: &RgbImage, cfg: &LineContrastConfig) -> (Vec<f32>, Vec<
     let ch = channels(img);
     let rad = ((cfg.background_frac * w as f64).round() as usize).max(1);
     let thr = |c: &[f32]| (cfg.noise_factor * median(c)).max(cfg.min_contrast) as f32;
-    let (first, _) = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &vec![true; w * h]);
+    let all: Vec<Vec<i64>> = ch.iter().map(|c| integral(w, h, |i| c[i])).collect();
+    let (first, _) = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &all, None);
     let t1 = thr(&first);
     let background: Vec<bool> = first.iter().map(|&v| v < t1).collect();
-    let (second, dirs) = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &background);
+    let (second, dirs) = contrast_against(&ch, w, h, rad, cfg.chroma_weight, &all, Some(&background));
     let t2 = thr(&second);
     (second, dirs, t2)
 }
