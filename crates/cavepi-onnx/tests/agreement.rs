@@ -77,12 +77,11 @@ fn config(rewrite: bool) -> SegmenterConfig {
 /// Load `stem` without and with the rewrite (each once), compare with PyTorch and each other.
 fn check_fixture(stem: &str) {
     let dir = fixtures_for(stem);
-    if !dir.join(format!("{stem}.onnx")).exists() {
-        // the full model is not in the repository: skip with a printed reason where ../shared is absent
-        eprintln!("SKIPPED {stem}: {} is absent (the full model lives in ../shared, not in the repo)", dir.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate and must be present");
-        return;
-    }
+    assert!(
+        dir.join(format!("{stem}.onnx")).exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        dir.display()
+    );
     let model = dir.join(format!("{stem}.onnx"));
     let input = read_f32(&dir.join(format!("{stem}_input.f32")));
     let torch = read_f32(&dir.join(format!("{stem}_output_torch.f32")));

@@ -4,8 +4,8 @@
 //! onnxruntime is a peer (found as tests/ort_peer says): where its library cannot be found
 //! these tests FAIL with the reason (run `bash scripts/test.sh`, or set CAVEPI_PYTHON to an
 //! interpreter with `onnxruntime==1.32.0`, or ORT_DYLIB_PATH). The tiny fixture ships with the
-//! crate; the full 44 MB one is read from ../shared/fixtures beside the checkout and skipped
-//! with a printed reason where that folder is absent.
+//! crate; the full 44 MB one is read from ../shared/fixtures beside the checkout, and a
+//! missing one fails the test with its path.
 //!
 //! Run with `cargo test --release -p cavepi-onnx --test ort_fixtures -- --nocapture` to see the
 //! measured diffs.
@@ -95,11 +95,11 @@ fn ort(model: &Path, cfg: SegmenterConfig) -> OrtSegmenter {
 fn check_fixture(stem: &str) {
     let dir = fixtures_for(stem);
     let model = dir.join(format!("{stem}.onnx"));
-    if !model.exists() {
-        eprintln!("SKIPPED {stem}: {} is absent (the full model lives in ../shared, not in the repo)", dir.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate and must be present");
-        return;
-    }
+    assert!(
+        model.exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        dir.display()
+    );
     let input = read_f32(&dir.join(format!("{stem}_input.f32")));
     let torch = read_f32(&dir.join(format!("{stem}_output_torch.f32")));
     assert_eq!((input.len(), torch.len()), (3 * 256 * 256, 2 * 256 * 256));

@@ -30,11 +30,11 @@ fn cfg(saturated: bool, split: bool, threads: usize) -> SegmenterConfig {
 
 fn check_fixture(stem: &str) {
     let model = fixture(&format!("{stem}.onnx"));
-    if !model.exists() {
-        eprintln!("SKIPPED {stem}: {} is absent", model.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
-        return;
-    }
+    assert!(
+        model.exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        model.display()
+    );
     // What fires: exactly the ASPP's rate-12 3x3 at 16x16, in 9 blocks keeping 1/4.
     let mut proto = read_model_proto(&model).expect("read");
     let split = split_dilated_borders(&mut proto, &[1, 3, 256, 256], &model).expect("split");

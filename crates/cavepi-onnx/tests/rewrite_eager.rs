@@ -22,11 +22,11 @@ fn cfg(eager: bool, threads: usize) -> SegmenterConfig {
 
 fn check_fixture(stem: &str) {
     let model = fixture(&format!("{stem}.onnx"));
-    if !model.exists() {
-        eprintln!("SKIPPED {stem}: {} is absent", model.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
-        return;
-    }
+    assert!(
+        model.exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        model.display()
+    );
     let input = read_f32(&fixture(&format!("{stem}_input.f32")));
     let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
     let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();

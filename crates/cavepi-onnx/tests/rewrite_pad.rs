@@ -24,11 +24,11 @@ fn cfg(pad: bool, threads: usize) -> SegmenterConfig {
 
 fn check_fixture(stem: &str) {
     let model = fixture(&format!("{stem}.onnx"));
-    if !model.exists() {
-        eprintln!("SKIPPED {stem}: {} is absent", model.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
-        return;
-    }
+    assert!(
+        model.exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        model.display()
+    );
     // What fires: the backbone's three 5x5 dilation-2 depthwise convolutions at 16x16
     // (blocks 13, 14, 15), a quarter of whose outputs read no padding.
     let mut proto = read_model_proto(&model).expect("read");

@@ -33,11 +33,11 @@ fn cfg(resize: bool, threads: usize) -> SegmenterConfig {
 
 fn check_fixture(stem: &str) {
     let model = fixture(&format!("{stem}.onnx"));
-    if !model.exists() {
-        eprintln!("SKIPPED {stem}: {} is absent", model.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
-        return;
-    }
+    assert!(
+        model.exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        model.display()
+    );
     let mut proto = read_model_proto(&model).expect("read");
     let done = resize_as_matmuls(&mut proto, &[1, 3, 256, 256], &model).expect("rewrite");
     println!("{stem}: {done:?}");

@@ -31,11 +31,11 @@ fn cfg(taps: bool, threads: usize) -> SegmenterConfig {
 
 fn check_fixture(stem: &str) {
     let model = fixture(&format!("{stem}.onnx"));
-    if !model.exists() {
-        eprintln!("SKIPPED {stem}: {} is absent", model.display());
-        assert!(!stem.contains("tiny"), "the tiny fixture ships with the crate");
-        return;
-    }
+    assert!(
+        model.exists(),
+        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+        model.display()
+    );
     // What fires: exactly the ASPP's rate-12 3x3 at 16x16 (after the saturated rewrite, which
     // the segmenter applies first; without it rates 24/36 are one centre block and do not
     // qualify either), keeping 1/4 of the products, and the head's 3x3 at 16x16 (dilation 1,

@@ -12,9 +12,9 @@
 //! values. The script therefore reports the 1211 reply's field values in order, whatever brping
 //! names them.
 //!
-//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`. No Python at
-//! all: the test prints "SKIPPED: no python" and passes; Python without brping (or a
-//! `CAVEPI_PYTHON` that cannot be run): the test fails, saying how to install it.
+//! Python: `CAVEPI_PYTHON`, else `<workspace>/.venv/bin/python`, else `python3`
+//! (`cavepi_testkit::peer_python`). No Python, Python without brping, or a `CAVEPI_PYTHON`
+//! that cannot be run: the test fails, saying how to install it.
 
 use cavepi_ping::{EmulatorConfig, SequenceSource, UdpEmulator};
 use serde_json::Value;

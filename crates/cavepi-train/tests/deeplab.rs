@@ -17,8 +17,18 @@ use cavepi_train::loss::{loss, LossKind};
 use cavepi_train::optim::Adam;
 use cavepi_train::{fit, InputConvention, RunFiles, TrainConfig, Trainer};
 
-fn fixtures() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures")
+/// Where `stem`'s model and tensors are: the tiny model ships with cavepi-onnx's tests, the
+/// full one is one of the shared fixtures beside the repository (../shared/fixtures); a
+/// missing one fails the test with its path.
+fn fixtures_for(stem: &str) -> PathBuf {
+    let dir = if stem.contains("tiny") {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../cavepi-onnx/tests/fixtures")
+    } else {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures")
+    };
+    let model = dir.join(format!("{stem}.onnx"));
+    assert!(model.exists(), "{} is absent", model.display());
+    dir
 }
 
 fn max_abs(a: &[f32], b: &[f32]) -> f32 {
@@ -44,7 +54,7 @@ fn eval(net: &mut DeepLab, x: &[f32], hw: [usize; 2]) -> Vec<f32> {
 }
 
 fn check_fixture(stem: &str, config: DeepLabConfig, params: usize) {
-    let d = fixtures();
+    let d = fixtures_for(stem);
     let t0 = std::time::Instant::now();
     let mut net = DeepLab::from_onnx(&d.join(format!("{stem}.onnx")), &Device::Cpu).unwrap();
     let t_import = t0.elapsed().as_secs_f64();
@@ -84,7 +94,9 @@ fn images(n: usize, hw: [usize; 2], g: &mut Rng) -> Vec<f32> {
 /// norm is the identity any more.
 fn tiny_with_stats(hw: [usize; 2]) -> DeepLab {
     let dev = Device::Cpu;
-    let mut net = DeepLab::from_onnx(&fixtures().join("deeplabv3_mnv3l_w025_tiny.onnx"), &dev).unwrap();
+    let mut net =
+        DeepLab::from_onnx(&fixtures_for("deeplabv3_mnv3l_w025_tiny").join("deeplabv3_mnv3l_w025_tiny.onnx"), &dev)
+            .unwrap();
     let mut g = Rng::new(8, 8);
     // 8 images, as the fixtures' calibration (the pooling branch's batch norm sees one value per image)
     let x = images(8, hw, &mut g);
@@ -100,7 +112,13 @@ fn export_agrees_with_tract_and_onnxruntime() {
     let dir = cavepi_testkit::temp_dir("deeplab-export");
     let py = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "onnxruntime, numpy", "onnxruntime numpy");
     // the tiny network with re-estimated statistics at two sizes, and the full imported one
-    let full = || DeepLab::from_onnx(&fixtures().join("deeplabv3_mnv3l_full_bncal.onnx"), &Device::Cpu).unwrap();
+    let full = || {
+        DeepLab::from_onnx(
+            &fixtures_for("deeplabv3_mnv3l_full_bncal").join("deeplabv3_mnv3l_full_bncal.onnx"),
+            &Device::Cpu,
+        )
+        .unwrap()
+    };
     for (hw, full_width) in [([256, 256], false), ([96, 160], false), ([256, 256], true)] {
         let mut net = if full_width { full() } else { tiny_with_stats(hw) };
         let bytes = export_onnx(&net, hw, &InputConvention::imagenet_rgb(), &[]).unwrap();
