@@ -299,6 +299,13 @@ impl Vehicle {
         self.shared.core().request(command)
     }
 
+    /// Queues the lights on or off (DO_SET_SERVO on the configured `light_outputs` with
+    /// `lights_on_pwm_us` / `lights_off_pwm_us`) without waiting; [`Vehicle::set_lights`]
+    /// waits for the acknowledgements.
+    pub fn request_lights(&self, on: bool) -> [CommandId; 2] {
+        self.shared.core().request_lights(on)
+    }
+
     /// How a queued command ended, or None while pending.
     pub fn outcome(&self, id: CommandId) -> Option<CommandOutcome> {
         self.shared.core().outcome(id)

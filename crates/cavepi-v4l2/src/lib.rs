@@ -574,21 +574,21 @@ fn enum_formats(fd: BorrowedFd<'_>) -> io::Result<Vec<FormatDesc>> {
     Ok(out)
 }
 
-/// Opens `device` up to `attempts` times, `interval` apart (the authors' camera node: 10 at
-/// start, 5 after a drop), calling `on_fail(attempt, &error)` after each failure. Returns the
-/// camera and the attempt that succeeded, or the last error.
-pub fn open_with_retries(
-    device: impl AsRef<Path>,
-    cfg: &Config,
+/// The authors' retry loop for any source: calls `open(attempt)` up to `attempts` times
+/// (at least once), calling `on_fail(attempt, &error)` after each failure and sleeping
+/// `pause(attempt)` before the next attempt. Returns the value and the attempt that gave it,
+/// or the last error.
+pub fn retry<T, E>(
     attempts: u32,
-    interval: Duration,
-    mut on_fail: impl FnMut(u32, &Error),
-) -> Result<(Camera, u32), Error> {
+    pause: impl Fn(u32) -> Duration,
+    mut open: impl FnMut(u32) -> Result<T, E>,
+    mut on_fail: impl FnMut(u32, &E),
+) -> Result<(T, u32), E> {
     let attempts = attempts.max(1);
     let mut attempt = 1;
     loop {
-        match Camera::open(device.as_ref(), cfg) {
-            Ok(c) => return Ok((c, attempt)),
+        match open(attempt) {
+            Ok(v) => return Ok((v, attempt)),
             Err(e) => {
                 on_fail(attempt, &e);
                 if attempt == attempts {
@@ -596,9 +596,22 @@ pub fn open_with_retries(
                 }
             }
         }
-        std::thread::sleep(interval);
+        std::thread::sleep(pause(attempt));
         attempt += 1;
     }
+}
+
+/// Opens `device` up to `attempts` times, `interval` apart (the authors' camera node: 10 at
+/// start, 5 after a drop), calling `on_fail(attempt, &error)` after each failure. Returns the
+/// camera and the attempt that succeeded, or the last error. [`retry`] with [`Camera::open`].
+pub fn open_with_retries(
+    device: impl AsRef<Path>,
+    cfg: &Config,
+    attempts: u32,
+    interval: Duration,
+    on_fail: impl FnMut(u32, &Error),
+) -> Result<(Camera, u32), Error> {
+    retry(attempts, |_| interval, |_| Camera::open(device.as_ref(), cfg), on_fail)
 }
 
 #[cfg(test)]
@@ -644,5 +657,24 @@ mod tests {
         assert!(n.to_string().contains("640x480 YUYV") && n.to_string().contains("30.00 fps"), "{n}");
         n.time_per_frame = Some((0, 0));
         assert_eq!(n.fps(), None);
+    }
+
+    #[test]
+    fn retry_tries_until_one_works_or_the_attempts_run_out() {
+        let mut fails = Vec::new();
+        let pauses = std::cell::RefCell::new(Vec::new());
+        let pause = |n: u32| {
+            pauses.borrow_mut().push(n);
+            Duration::ZERO
+        };
+        let r = retry(5, pause, |n| if n < 3 { Err(n) } else { Ok("open") }, |n, e| fails.push((n, *e)));
+        assert_eq!(r, Ok(("open", 3)));
+        assert_eq!(fails, vec![(1, 1), (2, 2)]);
+        assert_eq!(*pauses.borrow(), vec![1, 2], "a pause after each failure but the last");
+        let r: Result<((), u32), u32> = retry(2, |_| Duration::ZERO, Err, |_, _| {});
+        assert_eq!(r, Err(2));
+        // zero attempts still tries once
+        let r: Result<((), u32), u32> = retry(0, |_| Duration::ZERO, Err, |_, _| {});
+        assert_eq!(r, Err(1));
     }
 }
