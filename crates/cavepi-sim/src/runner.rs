@@ -1,118 +1,49 @@
-//! The lockstep mission runner: the twin and the autonomy in one deterministic loop.
+//! The lockstep mission runner: [`Twin`] + the autonomy ([`cavepi_autonomy`]) + [`Scorer`]
+//! in one deterministic loop.
 //!
 //! ```text
-//!  every physics step (dt = physics_dt_s):
-//!     flight controller -> PWM -> thrusters (lag) -> tau -> RK4 -> contact
+//!  every physics step (dt = physics_dt_s):     Twin::step_once (FC -> PWM -> thrusters -> RK4 -> contact)
 //!  every perception period (1 / perception_rate_hz):
-//!     render down camera -> classical segmenter -> contours
+//!     Twin::render_down -> Perception::observe (classical detector or a Segmentation)
 //!     -> LineObservation, delivered perception_latency_s later
 //!  every control tick (control_period_s, 20 Hz):
-//!     delivered observations -> planner -> Guidance
-//!     IMU, Bar30, Ping2 -> SensorFrame -> autopilot -> ActuatorCommand -> flight controller
-//!  every log period: ground truth for the summary and the plots
+//!     delivered observations + the Twin's IMU, Bar30, Ping2 + the diver's QR
+//!     -> Autonomy::step -> ActuatorCommand -> Twin::apply
+//!  every log period: Twin::truth -> Scorer, the samples for the plots
 //! ```
 //!
-//! Time is the step counter times dt: no clock is read, so the same world, seed and config
-//! give the same result bit for bit. Wall time is the caller's business.
+//! The autonomy step is the one `cavepi run` calls on a vehicle. Time is the step counter
+//! times dt: no clock is read, so the same world, seed and config give the same result bit
+//! for bit. Wall time is the caller's business.
 
 use crate::contact::ContactParams;
-use crate::dynamics::{RigidBodyState, Vehicle};
-use crate::flight_controller::{FcParams, FlightController};
-use crate::render::{render_moving, CameraPose, Motion, Shading};
+use crate::flight_controller::FcParams;
 use crate::sensors::{self, SensorParams};
-use crate::thruster::ThrusterBank;
+use crate::twin::{Losses, Scorer, Twin};
 use crate::vehicle::VehicleParams;
 use crate::world::World;
-use cavepi_control::autopilot::{Autopilot, AutopilotConfig, Phase};
-use cavepi_control::follower::{FollowerConfig, GroundFollower};
-use cavepi_control::planner::{Planner, PlannerConfig};
+use cavepi_autonomy::{Autonomy, Observed, Perception};
+use cavepi_control::autopilot::{AutopilotConfig, Phase};
+use cavepi_control::follower::FollowerConfig;
+use cavepi_control::planner::PlannerConfig;
 use cavepi_core::frames::{Euler, Vec3};
-use cavepi_core::messages::{
-    DiverCommand, GrayImage, Guidance, LineObservation, RgbImage, SensorFrame, SonarReading, TrackingSignal,
-};
+use cavepi_core::messages::{DiverCommand, SensorFrame, SonarReading, TrackingSignal};
 use cavepi_core::rng::Rng;
 use cavepi_eval::stats::Stats;
-use cavepi_perception::pipeline::ContourConfig;
-use cavepi_perception::rope::RopeMaskConfig;
-use cavepi_perception::{ClassicalDetector, ClassicalKind, LineContrastConfig};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
+use std::sync::Arc;
 
-/// The classical perception's parameters.
+pub use cavepi_autonomy::{AutonomyConfig, ControllerKind, PerceptionConfig, Preset, Segmentation};
+
+/// Everything a run depends on besides the world and the seed: the twin's own keys and the
+/// autonomy's ([`AutonomyConfig`]). Defaults are the paper's.
+///
+/// In TOML (and `--set`) the autonomy's keys `perception`, `planner`, `autopilot`,
+/// `controller` and `follower` sit at the top level beside the twin's, as `cavepi config`
+/// prints them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct PerceptionConfig {
-    /// Which classical detector makes the mask: `red` (the red-rope threshold of `rope`, the
-    /// default) or `contrast` (a line of any colour, with `contrast`'s parameters).
-    pub classical: ClassicalKind,
-    /// The contrast detector's parameters.
-    pub contrast: LineContrastConfig,
-    /// The red threshold's parameters (`classical = "red"`).
-    pub rope: RopeMaskConfig,
-    /// Edges, contours and line fits.
-    pub contours: ContourConfig,
-    /// Fraction of the down image, from its forward edge, searched for the line (0.4: the
-    /// forward 40 %, all ahead of the camera; 1.0: the whole image, the literal Algorithm 1).
-    /// See `cavepi_perception::pipeline::forward_roi`.
-    pub forward_roi_frac: f64,
-}
-
-impl Default for PerceptionConfig {
-    fn default() -> Self {
-        Self {
-            classical: ClassicalKind::default(),
-            contrast: LineContrastConfig::default(),
-            rope: RopeMaskConfig::default(),
-            contours: ContourConfig::default(),
-            forward_roi_frac: 0.4,
-        }
-    }
-}
-
-impl PerceptionConfig {
-    /// The classical detector this configuration names, with its parameters.
-    pub fn classical_detector(&self) -> ClassicalDetector {
-        ClassicalDetector::new(self.classical, self.rope, self.contrast)
-    }
-}
-
-/// Which horizontal guidance flies the Follow phase.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ControllerKind {
-    /// The paper's: the planner's psi into the autopilot's PD heading loop, x = 190 / -30.
-    #[default]
-    Paper,
-    /// `cavepi_control::follower::GroundFollower`: ground-plane pure pursuit with latency
-    /// compensation, a current observer and model-based thrust allocation (docs/follower.md).
-    /// Depth, arming, the state machine and the lost search stay the paper's.
-    Ours,
-}
-
-impl ControllerKind {
-    /// The name used in configs and on the command line.
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            ControllerKind::Paper => "paper",
-            ControllerKind::Ours => "ours",
-        }
-    }
-}
-
-impl std::str::FromStr for ControllerKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "paper" => Ok(ControllerKind::Paper),
-            "ours" => Ok(ControllerKind::Ours),
-            _ => Err(format!("unknown controller `{s}`: expected `paper` or `ours`")),
-        }
-    }
-}
-
-/// Everything a run depends on besides the world and the seed. Defaults are the paper's.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(from = "RunConfigKeys", into = "RunConfigKeys")]
 pub struct RunConfig {
     /// Physics step, s (<= 5 ms).
     pub physics_dt_s: f64,
@@ -142,16 +73,8 @@ pub struct RunConfig {
     pub sensors: SensorParams,
     /// Hull contact.
     pub contact: ContactParams,
-    /// Classical perception.
-    pub perception: PerceptionConfig,
-    /// The planner (paper or deployed).
-    pub planner: PlannerConfig,
-    /// The autopilot.
-    pub autopilot: AutopilotConfig,
-    /// Horizontal guidance in the Follow phase: `paper` (default) or `ours`.
-    pub controller: ControllerKind,
-    /// The ground-plane follower's settings (used when `controller = "ours"`).
-    pub follower: FollowerConfig,
+    /// The autonomy: perception, planner, autopilot, controller, follower.
+    pub autonomy: AutonomyConfig,
 }
 
 impl Default for RunConfig {
@@ -171,11 +94,100 @@ impl Default for RunConfig {
             fc: FcParams::default(),
             sensors: SensorParams::default(),
             contact: ContactParams::default(),
-            perception: PerceptionConfig::default(),
-            planner: PlannerConfig::default(),
-            autopilot: AutopilotConfig::default(),
-            controller: ControllerKind::Paper,
-            follower: FollowerConfig::default(),
+            autonomy: AutonomyConfig::default(),
+        }
+    }
+}
+
+impl RunConfig {
+    /// The defaults with `preset`'s autonomy.
+    pub fn preset(preset: Preset) -> Self {
+        Self { autonomy: AutonomyConfig::preset(preset), ..Self::default() }
+    }
+}
+
+/// [`RunConfig`] as it is written: one flat table of keys.
+#[derive(Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct RunConfigKeys {
+    physics_dt_s: f64,
+    control_period_s: f64,
+    perception_rate_hz: f64,
+    perception_latency_s: f64,
+    log_rate_hz: f64,
+    arm_at_s: f64,
+    duration_s: Option<f64>,
+    target_depth_m: Option<f64>,
+    end_after_line_end_s: f64,
+    stop_after_laps: Option<u32>,
+    vehicle: VehicleParams,
+    fc: FcParams,
+    sensors: SensorParams,
+    contact: ContactParams,
+    perception: PerceptionConfig,
+    planner: PlannerConfig,
+    autopilot: AutopilotConfig,
+    controller: ControllerKind,
+    follower: FollowerConfig,
+}
+
+impl Default for RunConfigKeys {
+    fn default() -> Self {
+        RunConfig::default().into()
+    }
+}
+
+impl From<RunConfig> for RunConfigKeys {
+    fn from(c: RunConfig) -> Self {
+        let AutonomyConfig { perception, planner, autopilot, controller, follower } = c.autonomy;
+        Self {
+            physics_dt_s: c.physics_dt_s,
+            control_period_s: c.control_period_s,
+            perception_rate_hz: c.perception_rate_hz,
+            perception_latency_s: c.perception_latency_s,
+            log_rate_hz: c.log_rate_hz,
+            arm_at_s: c.arm_at_s,
+            duration_s: c.duration_s,
+            target_depth_m: c.target_depth_m,
+            end_after_line_end_s: c.end_after_line_end_s,
+            stop_after_laps: c.stop_after_laps,
+            vehicle: c.vehicle,
+            fc: c.fc,
+            sensors: c.sensors,
+            contact: c.contact,
+            perception,
+            planner,
+            autopilot,
+            controller,
+            follower,
+        }
+    }
+}
+
+impl From<RunConfigKeys> for RunConfig {
+    fn from(k: RunConfigKeys) -> Self {
+        Self {
+            physics_dt_s: k.physics_dt_s,
+            control_period_s: k.control_period_s,
+            perception_rate_hz: k.perception_rate_hz,
+            perception_latency_s: k.perception_latency_s,
+            log_rate_hz: k.log_rate_hz,
+            arm_at_s: k.arm_at_s,
+            duration_s: k.duration_s,
+            target_depth_m: k.target_depth_m,
+            end_after_line_end_s: k.end_after_line_end_s,
+            stop_after_laps: k.stop_after_laps,
+            vehicle: k.vehicle,
+            fc: k.fc,
+            sensors: k.sensors,
+            contact: k.contact,
+            autonomy: AutonomyConfig {
+                perception: k.perception,
+                planner: k.planner,
+                autopilot: k.autopilot,
+                controller: k.controller,
+                follower: k.follower,
+            },
         }
     }
 }
@@ -206,16 +218,6 @@ pub enum ConfigError {
     },
 }
 
-/// A down-camera segmenter that replaces the classical rope mask (for example a network run
-/// by `cavepi-onnx`): a frame-sized 0/255 mask per rendered frame. It must be deterministic
-/// for the twin to be (the same frame gives the same mask).
-pub trait Segmentation {
-    /// A short name for logs and errors.
-    fn name(&self) -> String;
-    /// The 0/255 mask of `image`, `image`'s size.
-    fn segment(&mut self, image: &RgbImage) -> Result<GrayImage, String>;
-}
-
 impl RunConfig {
     /// Checks the timing parameters (the parts' own `validate` check theirs).
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -238,11 +240,8 @@ impl RunConfig {
         if !(self.perception_latency_s >= 0.0 && self.perception_latency_s < 10.0) {
             return bad("perception_latency_s", "must be in [0, 10) s");
         }
-        if !(0.0..=1.0).contains(&self.perception.contours.min_region_frac) {
-            return bad("perception.contours.min_region_frac", "must be in [0, 1]");
-        }
-        if let Err(why) = self.perception.contrast.check() {
-            return Err(ConfigError::Invalid { key: "perception.contrast".into(), why });
+        if let Err((key, why)) = self.autonomy.validate() {
+            return Err(ConfigError::Invalid { key, why });
         }
         if !(self.log_rate_hz > 0.0 && self.log_rate_hz <= 100.0) {
             return bad("log_rate_hz", "must be in (0, 100] Hz");
@@ -501,9 +500,16 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     run_with(world, cfg, seed, progress, None)
 }
 
-/// [`run`] with the down camera's masks from `segmentation` instead of the classical rope
-/// mask (`cfg.perception.rope`); everything after the mask (the region of interest, contours,
-/// the estimator) is the same.
+/// [`run`] with the down camera's masks from `segmentation` instead of the classical
+/// detector (`cfg.autonomy.perception`); everything after the mask (the region of interest,
+/// contours, the estimator) is the same.
+///
+/// The mission is [`Twin`] (physics, sensors, camera) + [`Autonomy`] and [`Perception`] (the
+/// same step `cavepi run` calls on a vehicle) + [`Scorer`] (ground truth), and the twin's
+/// share of the autonomy's world: frames captured at `perception_rate_hz` and delivered
+/// `perception_latency_s` later, the diver's "arm" at `arm_at_s`, the attitude and sonar range
+/// at capture for the ground follower (an IMU sample with its own noise stream, so the
+/// paper's controller sees the same noise with or without it).
 pub fn run_with(
     world: &World,
     cfg: &RunConfig,
@@ -512,325 +518,175 @@ pub fn run_with(
     mut segmentation: Option<&mut dyn Segmentation>,
 ) -> Result<Outcome, ConfigError> {
     cfg.validate()?;
-    let vehicle = Vehicle::new(cfg.vehicle.clone())?;
-    let tp = &cfg.vehicle.thrusters;
+    let mut twin = Twin::new(Arc::new(world.clone()), cfg, seed)?;
     let dt = cfg.physics_dt_s;
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
     let target = cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m);
     let stop_after_laps = cfg.stop_after_laps.unwrap_or(world.spec.mission.stop_after_laps);
-    let mut ap_cfg = cfg.autopilot;
-    ap_cfg.depth_target_m = target;
-    let mut autopilot = Autopilot::new(ap_cfg);
-    let mut planner = Planner::new(cfg.planner);
-    let classical = cfg.perception.classical_detector();
-    let ours = cfg.controller == ControllerKind::Ours;
-    let mut follower = GroundFollower::new(cfg.follower);
+    let mut auto_cfg = cfg.autonomy.clone();
+    auto_cfg.autopilot.depth_target_m = target;
+    let cam = cfg.sensors.down_camera.pinhole();
+    let mut autonomy = Autonomy::new(&auto_cfg, cam);
+    let mut perception = Perception::new(&auto_cfg.perception);
+    let sonar_min_pct = auto_cfg.autopilot.sonar_min_confidence_pct;
+    let mut scorer = Scorer::new(world);
     // the follower's IMU readings at capture have their own noise stream, so the paper's
     // controller sees exactly the same noise whether or not this exists
     let mut rng_follow = Rng::new(seed, 6);
-    let mut fc = FlightController::new(cfg.fc.clone());
-    let mut thrusters = ThrusterBank::default();
-    let start = world.spec.vehicle.start_m;
-    let mut st = RigidBodyState {
-        eta: [start[0], start[1], start[2], 0.0, 0.0, world.spec.vehicle.start_yaw_deg.to_radians()],
-        nu: [0.0; 6],
-    };
-    let current = world.spec.water.current_mps;
-    let mut rng_imu = Rng::new(seed, 1);
-    let mut rng_press = Rng::new(seed, 2);
-    let mut rng_sonar = Rng::new(seed, 3);
-    let mut rng_cam = Rng::new(seed, 4);
     let mut rng_est = Rng::new(seed, 5);
     let mut estimator = EstimatorLog::default();
-    let cam = cfg.sensors.down_camera.pinhole();
     let cam_pos_body = Vec3::from(cfg.sensors.down_camera.pos_body_m);
-    let shading = Shading { noise_sd: cfg.sensors.down_camera.noise_sd, ..Shading::default() };
 
     let n_steps = (duration / dt).round() as u64;
     let control_every = ((cfg.control_period_s / dt).round() as u64).max(1);
     let log_every = ((1.0 / cfg.log_rate_hz / dt).round() as u64).max(1);
-    let sonar_every = ((1.0 / cfg.sensors.sonar_rate_hz.max(1e-3) / dt).round() as u64).max(1);
     let frame_period = 1.0 / cfg.perception_rate_hz;
     let mut next_frame_t = 0.0;
-    // observations in flight, with the IMU attitude and the sonar range (m) at capture
-    let mut pending: VecDeque<(LineObservation, Euler, Option<f64>)> = VecDeque::new();
-    let mut sonar: Option<SonarReading> = None;
+    // observations in flight, with what the vehicle knew at capture
+    let mut pending: VecDeque<Observed> = VecDeque::new();
     let mut armed_by_diver = false;
 
     let line = &world.caveline;
-    let line_len = line.length_m();
     let mut samples = Vec::new();
-    let mut lost_at = Vec::new();
-    let mut lost_intervals = Vec::new();
-    let mut lost_since: Option<f64> = None;
-    let (mut track_abs, mut depth_abs) = (Vec::new(), Vec::new());
-    let (mut lost_events, mut lost_time) = (0u32, 0.0);
-    // lost after the camera reached the end of an open line: the line ran out
-    let (mut lost_after_end, mut lost_after_end_s) = (false, 0.0);
-    let mut follow_start: Option<f64> = None;
-    let mut last_s: Option<f64> = None;
-    let mut progress_m = 0.0f64;
-    let mut lap_marks = Vec::new();
-    let mut collisions = 0u32;
-    let mut in_contact = false;
     let mut frames = 0u64;
-    let mut line_end_at: Option<f64> = None;
     let mut t = 0.0;
-    let mut last_tracking = autopilot.tracking();
 
     for k in 0..n_steps {
-        t = k as f64 * dt;
+        t = twin.t_s();
+        let st = *twin.state();
         let att = Euler::new(st.eta[3], st.eta[4], st.eta[5]);
-        let r_nb = att.rot_body_to_ned();
-        let pos = Vec3::new(st.eta[0], st.eta[1], st.eta[2]);
 
         // perception: capture, process, deliver later
         if t + 1e-9 >= next_frame_t {
             next_frame_t += frame_period;
-            let pose = CameraPose {
-                pos_ned_m: pos + r_nb * cam_pos_body,
-                rot_opt_to_ned: r_nb * cavepi_core::frames::rot_down_optical_to_body(),
-            };
-            // the vehicle's motion during the exposure (blurs only with `[optics] blur_subframes` > 1)
-            let v_body = Vec3::new(st.nu[0], st.nu[1], st.nu[2]);
-            let motion = Motion { vel_ned_mps: (r_nb * v_body).into(), rates_body_rps: [st.nu[3], st.nu[4], st.nu[5]] };
-            let frame = render_moving(world, &cam, &pose, &shading, Some(&motion), Some(rng_cam.next_u64()));
-            let mask = match segmentation.as_deref_mut() {
-                None => classical.mask(&frame.image),
-                Some(s) => {
-                    let m = s.segment(&frame.image).map_err(|why| ConfigError::Perception {
-                        name: s.name(),
-                        t_s: t,
-                        why,
-                    })?;
-                    if (m.width, m.height) != (frame.image.width, frame.image.height)
-                        || m.data.len() != m.width as usize * m.height as usize
-                    {
-                        let why = format!(
-                            "returned a {}x{} mask for a {}x{} frame",
-                            m.width, m.height, frame.image.width, frame.image.height
-                        );
-                        return Err(ConfigError::Perception { name: s.name(), t_s: t, why });
-                    }
-                    m
-                }
-            };
-            let contours_cfg = &cfg.perception.contours;
-            let obs = cavepi_perception::pipeline::observe(
-                &mask,
-                contours_cfg,
-                cfg.perception.forward_roi_frac,
-                t,
-                t + cfg.perception_latency_s,
-            );
-            if autopilot.phase() == Phase::Follow {
+            let frame = twin.render_down();
+            let (mask, obs) = perception
+                .observe(&frame.image, segmentation.as_deref_mut(), t, t + cfg.perception_latency_s)
+                .map_err(|e| ConfigError::Perception { name: e.name, t_s: t, why: e.why })?;
+            // a frame captured as the sonar pings sees the reading before
+            let sonar = twin.sonar_before_now().filter(|s| s.confidence_pct >= sonar_min_pct);
+            if autonomy.phase() == Phase::Follow {
                 // the paper's estimator, as the robot would compute it on board, with the
                 // IMU's attitude at capture
                 let imu_now = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_est).attitude;
-                let good_sonar = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
-                let c = pos + r_nb * cam_pos_body;
+                let c = twin.down_camera_ned_m();
                 let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
                 let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
-                let whole = cavepi_perception::pipeline::filtered_frame(&mask, contours_cfg);
-                estimator.record(&whole, &cam, imu_now, good_sonar, t_cs, truth_cm);
+                let whole = cavepi_perception::pipeline::filtered_frame(&mask, &auto_cfg.perception.contours);
+                estimator.record(&whole, &cam, imu_now, sonar, t_cs, truth_cm);
             }
-            let (att_capture, range_capture_m) = if ours {
+            let (attitude_at_capture, bottom_range_m) = if autonomy.uses_follower() {
                 let a = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_follow).attitude;
-                let s = sonar.filter(|s| s.confidence_pct >= cfg.autopilot.sonar_min_confidence_pct);
-                (a, s.map(|s| s.distance_mm as f64 / 1000.0))
+                (Some(a), sonar.map(|s| s.distance_mm as f64 / 1000.0))
             } else {
-                (Euler::default(), None)
+                (None, None)
             };
-            pending.push_back((obs, att_capture, range_capture_m));
+            pending.push_back(Observed { obs, attitude_at_capture, bottom_range_m });
             frames += 1;
-        }
-        if k % sonar_every == 0 {
-            sonar = Some(sensors::sonar(t, world, &pos, &r_nb, &cfg.sensors, &mut rng_sonar));
         }
 
         // control tick
         if k % control_every == 0 {
-            let mut guidance: Option<Guidance> = None;
-            while pending.front().is_some_and(|o| o.0.t_s <= t + 1e-9) {
-                let (obs, att_capture, range_capture_m) = pending.pop_front().unwrap();
-                let mut g = planner.step(&obs);
-                if ours {
-                    let update = follower.observe(&obs, &cam, att_capture, range_capture_m);
-                    cavepi_control::follower::merge_guidance(&mut g, autopilot.phase(), update);
-                }
-                guidance = Some(g);
-            }
-            let rates = [st.nu[3], st.nu[4], st.nu[5]];
-            let frame = SensorFrame {
-                t_s: t,
-                imu: sensors::imu(t, att, rates, &cfg.sensors, &mut rng_imu),
-                pressure: sensors::pressure(t, st.eta[2], &cfg.sensors, &mut rng_press),
-                sonar,
-            };
+            let n_due = pending.iter().take_while(|o| o.obs.t_s <= t + 1e-9).count();
+            let delivered: Vec<Observed> = pending.drain(..n_due).collect();
+            let frame = SensorFrame { t_s: t, imu: twin.imu(), pressure: twin.pressure(), sonar: twin.sonar() };
             let diver = if !armed_by_diver && t + 1e-9 >= cfg.arm_at_s {
                 armed_by_diver = true;
                 DiverCommand::Arm
             } else {
                 DiverCommand::Keep
             };
-            let mut cmd = autopilot.step(t, &frame, guidance.as_ref(), diver);
-            if ours {
-                cavepi_control::follower::steer(
-                    &mut follower,
-                    &mut cmd,
-                    &frame.imu,
-                    autopilot.phase(),
-                    autopilot.tracking(),
-                );
+            let decision = autonomy
+                .step(t, &delivered, Some(&frame), diver)
+                .map_err(|e| ConfigError::Invalid { key: "sensors.down_camera".into(), why: e.to_string() })?;
+            if let Some(cmd) = decision.command {
+                twin.apply(&cmd);
             }
-            fc.handle(t, &cmd);
-
-            // bookkeeping of the follow phase
-            let tracking = autopilot.tracking();
-            if autopilot.phase() == Phase::Follow {
-                if follow_start.is_none() {
-                    follow_start = Some(t);
-                }
-                if tracking == TrackingSignal::Lost {
-                    if last_tracking != TrackingSignal::Lost {
-                        lost_after_end = line_end_at.is_some();
-                        if !lost_after_end {
-                            lost_events += 1;
-                            let c = pos + r_nb * cam_pos_body;
-                            lost_at.push((c.x, c.y));
-                            lost_since = Some(t);
-                        }
-                    }
-                    if lost_after_end {
-                        lost_after_end_s += cfg.control_period_s;
-                    } else {
-                        lost_time += cfg.control_period_s;
-                    }
-                } else if let Some(s0) = lost_since.take() {
-                    lost_intervals.push((s0, t));
-                }
-            }
-            last_tracking = tracking;
+            let c = twin.down_camera_ned_m();
+            let following = autonomy.phase() == Phase::Follow;
+            scorer.record_tracking(t, following, autonomy.tracking(), cfg.control_period_s, [c.x, c.y]);
         }
 
         // ground truth
         if k % log_every == 0 {
-            let c = pos + r_nb * cam_pos_body;
-            let (dist, s, side) = line.nearest_horizontal(c.x, c.y);
-            let following = autopilot.phase() == Phase::Follow;
-            if following {
-                if let Some(prev) = last_s {
-                    let mut ds = s - prev;
-                    if line.closed {
-                        ds = (ds + 0.5 * line_len).rem_euclid(line_len) - 0.5 * line_len;
-                    }
-                    // a jump to another part of the line is not progress
-                    if ds.abs() < 0.5 {
-                        let before = progress_m.abs();
-                        progress_m += ds;
-                        if line.closed
-                            && progress_m.abs() >= (lap_marks.len() + 1) as f64 * line_len
-                            && before < progress_m.abs()
-                        {
-                            lap_marks.push(t);
-                        }
-                    }
-                }
-                last_s = Some(s);
-                track_abs.push(dist * 100.0);
-                depth_abs.push((st.eta[2] - target).abs() * 100.0);
-                if !line.closed && line_end_at.is_none() {
-                    let at_end = s >= line_len - 0.05 || s <= 0.05 && progress_m < -1.0;
-                    if at_end && progress_m.abs() > 0.5 * line_len {
-                        line_end_at = Some(t);
-                    }
-                }
-            }
+            let truth = twin.truth();
+            let following = autonomy.phase() == Phase::Follow;
+            scorer.record(&truth, target, following);
             samples.push(Sample {
                 t_s: t,
-                cam_n_m: c.x,
-                cam_e_m: c.y,
-                depth_m: st.eta[2],
+                cam_n_m: truth.cam_n_m,
+                cam_e_m: truth.cam_e_m,
+                depth_m: truth.depth_m,
                 depth_target_m: target,
-                tracking_error_cm: side * dist * 100.0,
-                yaw_deg: st.eta[5].to_degrees(),
-                phase: autopilot.phase(),
-                tracking: autopilot.tracking(),
-                progress_m: progress_m.abs(),
+                tracking_error_cm: truth.tracking_error_cm,
+                yaw_deg: truth.yaw_deg,
+                phase: autonomy.phase(),
+                tracking: autonomy.tracking(),
+                progress_m: scorer.progress_m(),
             });
             if k % (log_every * 50) == 0 {
                 progress(t);
             }
         }
-        if stop_after_laps > 0 && lap_marks.len() as u32 >= stop_after_laps {
+        if stop_after_laps > 0 && scorer.laps() >= stop_after_laps {
             break;
         }
-        if line_end_at.is_some_and(|te| t >= te + cfg.end_after_line_end_s) {
+        if scorer.line_end_s().is_some_and(|te| t >= te + cfg.end_after_line_end_s) {
             break;
         }
-
-        // physics
-        let depth_true = st.eta[2];
-        let pwm = fc.step(t, att, [st.nu[3], st.nu[4], st.nu[5]], depth_true, dt);
-        thrusters.step(tp, pwm, dt);
-        let tau = thrusters.tau_body(tp);
-        st = vehicle.step_rk4(&st, &tau, current, cfg.contact.buoyancy_scale(st.eta[2]), dt);
-        let contact = cfg.contact.resolve(world, &mut st.eta, &mut st.nu);
-        let touching = contact.floor || contact.wall;
-        if touching && !in_contact {
-            collisions += 1;
-        }
-        in_contact = touching;
+        twin.step_once();
     }
-    if let Some(s0) = lost_since {
-        lost_intervals.push((s0, t));
-    }
+    scorer.finish(t);
     progress(t);
-    let sim_time_s = t;
-    let mut lap_time_s = Vec::new();
-    let mut prev = follow_start.unwrap_or(0.0);
-    for &m in &lap_marks {
-        lap_time_s.push(m - prev);
-        prev = m;
-    }
-    let d = Stats::of(&depth_abs);
-    let laps = lap_marks.len() as u32;
-    let completed = if line.closed { laps >= 1 } else { line_end_at.is_some() };
-    let stalls = stall_intervals(&samples, STALL_WINDOW_S, STALL_ADVANCE_M, line_end_at.unwrap_or(f64::INFINITY));
+    let score = scorer.score();
+    let losses = score.losses.unwrap_or(Losses { events: 0, lost_s: 0.0, after_line_end_s: 0.0 });
+    let d = score.depth_error_cm;
+    let completed = if line.closed { score.laps >= 1 } else { score.line_end_s.is_some() };
+    let stalls = stall_intervals(&samples, STALL_WINDOW_S, STALL_ADVANCE_M, score.line_end_s.unwrap_or(f64::INFINITY));
     let mut effective = cfg.clone();
     effective.duration_s = Some(duration);
     effective.target_depth_m = Some(target);
     effective.stop_after_laps = Some(stop_after_laps);
-    effective.autopilot.depth_target_m = target;
+    effective.autonomy.autopilot.depth_target_m = target;
     let summary = Summary {
         world: world.spec.name.clone(),
         seed,
-        sim_time_s,
+        sim_time_s: t,
         wall_time_s: 0.0,
-        tracking_error_cm: Stats::of(&track_abs),
+        tracking_error_cm: score.tracking_error_cm,
         tracking_error_estimated_cm: Stats::of(&estimator.paper_cm),
         tracking_error_estimated_heading_frame_cm: Stats::of(&estimator.heading_cm),
         estimator_agreement_cm: estimator.agreement(),
         depth_error_cm: DepthStats { mean: d.mean, std: d.std, max: d.max, n: d.n },
-        line_lost_events: lost_events,
-        line_lost_time_s: lost_time,
-        lost_after_line_end_s: lost_after_end_s,
+        line_lost_events: losses.events,
+        line_lost_time_s: losses.lost_s,
+        lost_after_line_end_s: losses.after_line_end_s,
         stall_events: stalls.len() as u32,
         stalled_s: stalls.iter().fold(0.0, |acc, (a, b)| acc + (b - a)), // an empty f64 sum is -0.0
-        progress_m: progress_m.abs(),
-        laps,
-        lap_time_s,
-        collisions,
-        line_length_m: line_len,
+        progress_m: score.progress_m,
+        laps: score.laps,
+        lap_time_s: score.lap_time_s,
+        collisions: twin.collisions(),
+        line_length_m: line.length_m(),
         line_closed: line.closed,
         completed,
-        follow_start_s: follow_start,
-        planner: cfg.planner.label(),
+        follow_start_s: score.follow_start_s,
+        planner: auto_cfg.planner.label(),
         perception_frames: frames,
         config: serde_json::to_value(&effective).expect("config serialises"),
     };
-    Ok(Outcome { summary, samples, lost_at, lost_intervals })
+    Ok(Outcome {
+        summary,
+        samples,
+        lost_at: scorer.lost_at().to_vec(),
+        lost_intervals: scorer.lost_intervals().to_vec(),
+    })
 }
+
+/// A configuration table that does not fit [`RunConfig`] (an unknown key, a wrong type).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct KeysError(pub String);
 
 /// A `--set key=value` that could not be applied.
 #[derive(Debug, thiserror::Error)]
@@ -854,7 +710,27 @@ fn first_non_finite(v: &toml::Value, path: &str) -> Option<(String, f64)> {
     }
 }
 
+/// Puts `over`'s keys into `base`, table by table.
+fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge_tables(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 impl RunConfig {
+    /// This configuration with the keys of `table` (a configuration file, whole or in part)
+    /// in place of its own. Unknown keys and wrong types are errors naming them.
+    pub fn with_table(&self, table: toml::Table) -> Result<RunConfig, KeysError> {
+        let mut root = toml::Table::try_from(self).map_err(|e| KeysError(e.to_string()))?;
+        merge_tables(&mut root, table);
+        toml::Value::Table(root).try_into().map_err(|e: toml::de::Error| KeysError(e.message().to_string()))
+    }
+
     /// Applies `key=value` overrides (dotted keys into this struct, values in TOML syntax;
     /// a bare word is taken as a string). Unknown keys and wrong types are errors.
     pub fn with_overrides(&self, sets: &[String]) -> Result<RunConfig, OverrideError> {
@@ -952,11 +828,11 @@ mod tests {
             ])
             .unwrap();
         assert_eq!(c2.perception_rate_hz, 5.0);
-        assert_eq!(c2.planner.kind, cavepi_control::planner::PlannerKind::Deployed);
-        assert_eq!(c2.autopilot.straight_x, 150);
+        assert_eq!(c2.autonomy.planner.kind, cavepi_control::planner::PlannerKind::Deployed);
+        assert_eq!(c2.autonomy.autopilot.straight_x, 150);
         assert_eq!(c2.duration_s, Some(12.5));
         let c3 = c.with_overrides(&["planner.select=tracked".into()]).unwrap();
-        assert_eq!(c3.planner.select, cavepi_control::planner::RegionSelect::Tracked);
+        assert_eq!(c3.autonomy.planner.select, cavepi_control::planner::RegionSelect::Tracked);
         assert!(c.with_overrides(&["planner.select=nearest".into()]).is_err());
         let e = c.with_overrides(&["autopilot.strait_x=1".into()]).unwrap_err().to_string();
         assert!(e.contains("strait_x"), "{e}");
@@ -987,6 +863,36 @@ mod tests {
     }
 
     #[test]
+    fn a_partial_file_replaces_only_its_keys() {
+        let cavepi = RunConfig::preset(Preset::Cavepi);
+        let t: toml::Table = toml::from_str("perception_rate_hz = 5\n[autopilot]\nheading_kp = 2.5").unwrap();
+        let c = cavepi.with_table(t).unwrap();
+        assert_eq!((c.perception_rate_hz, c.autonomy.autopilot.heading_kp), (5.0, 2.5));
+        // the preset's other keys stay
+        assert_eq!(c.autonomy.controller, ControllerKind::Ours);
+        assert_eq!(c.autonomy.perception.contours.min_region_frac, 0.2);
+        // a whole file (as `cavepi config` prints it) gives itself back
+        let whole: toml::Table = toml::from_str(&toml::to_string(&RunConfig::default()).unwrap()).unwrap();
+        assert_eq!(cavepi.with_table(whole).unwrap(), RunConfig::default());
+        let bad: toml::Table = toml::from_str("[planner]\nselekt = \"tracked\"").unwrap();
+        assert!(cavepi.with_table(bad).unwrap_err().to_string().contains("selekt"));
+    }
+
+    #[test]
+    fn the_keys_are_flat_and_the_same_as_ever() {
+        let t = toml::Table::try_from(RunConfig::default()).unwrap();
+        let keys: Vec<&str> = t.keys().map(|k| k.as_str()).collect();
+        for k in ["perception", "planner", "autopilot", "controller", "follower", "physics_dt_s", "sensors"] {
+            assert!(keys.contains(&k), "{k} missing from {keys:?}");
+        }
+        assert!(!keys.contains(&"autonomy"), "{keys:?}");
+        let back: RunConfig = toml::Value::Table(t).try_into().unwrap();
+        assert_eq!(back, RunConfig::default());
+        let e = toml::from_str::<RunConfig>("autonomy = 1").unwrap_err().to_string();
+        assert!(e.contains("autonomy"), "{e}");
+    }
+
+    #[test]
     fn bad_timing_is_refused() {
         let c = RunConfig { physics_dt_s: 0.01, ..RunConfig::default() };
         assert!(c.validate().unwrap_err().to_string().contains("physics_dt_s"));
@@ -995,14 +901,20 @@ mod tests {
     #[test]
     fn region_filter_is_read_and_checked() {
         let c = RunConfig::default();
-        assert_eq!((c.perception.contours.min_region_px, c.perception.contours.min_region_frac), (0, 0.0));
+        assert_eq!(
+            (c.autonomy.perception.contours.min_region_px, c.autonomy.perception.contours.min_region_frac),
+            (0, 0.0)
+        );
         let o = c
             .with_overrides(&[
                 "perception.contours.min_region_px=200".into(),
                 "perception.contours.min_region_frac=0.2".into(),
             ])
             .unwrap();
-        assert_eq!((o.perception.contours.min_region_px, o.perception.contours.min_region_frac), (200, 0.2));
+        assert_eq!(
+            (o.autonomy.perception.contours.min_region_px, o.autonomy.perception.contours.min_region_frac),
+            (200, 0.2)
+        );
         assert!(o.validate().is_ok());
         for bad in ["1.5", "-0.1"] {
             let b = c.with_overrides(&[format!("perception.contours.min_region_frac={bad}")]).unwrap();

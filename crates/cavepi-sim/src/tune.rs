@@ -209,12 +209,12 @@ impl TuneSpec {
         let mut c = self.base.clone();
         match pair.loop_kind {
             Loop::Heading => {
-                c.autopilot.heading_kp = pair.kp;
-                c.autopilot.heading_kd = pair.kd;
+                c.autonomy.autopilot.heading_kp = pair.kp;
+                c.autonomy.autopilot.heading_kd = pair.kd;
             }
             Loop::Depth => {
-                c.autopilot.depth_kp = pair.kp;
-                c.autopilot.depth_kd = pair.kd;
+                c.autonomy.autopilot.depth_kp = pair.kp;
+                c.autonomy.autopilot.depth_kd = pair.kd;
             }
         }
         c

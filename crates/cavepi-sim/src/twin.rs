@@ -1,4 +1,5 @@
-//! A steppable twin: the vehicle side of [`crate::runner`] without the autonomy, for SITL.
+//! The steppable twin: the vehicle and its world without the autonomy. The lockstep runner
+//! ([`crate::runner`]) and `cavepi sitl` both drive it.
 //!
 //! [`Twin`] holds the world, the Fossen state, the thruster bank, the ArduSub-like
 //! [`FlightController`] and the sensors' noise streams. The caller drives it:
@@ -11,15 +12,15 @@
 //!   truth()                     ground truth: camera position, depth, signed distance to the line
 //! ```
 //!
-//! It composes the same parts as [`crate::runner::run_with`] in the same order within a step
-//! (sensors sampled at `t = k dt`, then the physics step from `t` to `t + dt`), with the same
-//! noise streams per seed (IMU 1, pressure 2, sonar 3, camera 4). Time is the step counter
-//! times `dt`; nothing reads a clock, so the same seed and the same commands at the same
-//! times give the same trajectory bit for bit. Pacing against the wall clock is the caller's
-//! (`cavepi sitl`).
+//! Within a step the sensors are sampled at `t = k dt`, then the physics runs from `t` to
+//! `t + dt`, with one noise stream per source and seed (IMU 1, pressure 2, sonar 3, camera 4).
+//! Time is the step counter times `dt`; nothing reads a clock, so the same seed and the same
+//! commands at the same times give the same trajectory bit for bit. Pacing against the wall
+//! clock is the caller's (`cavepi sitl`).
 //!
-//! [`Scorer`] turns [`Truth`] samples into the runner's summary numbers (tracking error,
-//! depth error, progress along the line, laps) with the runner's definitions.
+//! [`Scorer`] turns [`Truth`] samples and the autonomy's tracking signal into the summary's
+//! numbers (tracking error, depth error, progress along the line, laps, the end of an open
+//! line, line losses); the runner and `cavepi sitl` both score with it.
 
 use crate::dynamics::{RigidBodyState, Vehicle};
 use crate::flight_controller::FlightController;
@@ -29,7 +30,7 @@ use crate::sensors;
 use crate::thruster::ThrusterBank;
 use crate::world::World;
 use cavepi_core::frames::{Euler, Vec3};
-use cavepi_core::messages::{ActuatorCommand, ImuReading, PressureReading, SonarReading};
+use cavepi_core::messages::{ActuatorCommand, ImuReading, PressureReading, SonarReading, TrackingSignal};
 use cavepi_core::rng::Rng;
 use cavepi_core::units::FlightMode;
 use cavepi_eval::stats::Stats;
@@ -126,6 +127,9 @@ pub struct Twin {
     imu: ImuReading,
     pressure: PressureReading,
     sonar: Option<SonarReading>,
+    /// The reading before `sonar`, and the step `sonar` was taken at.
+    sonar_prev: Option<SonarReading>,
+    sonar_k: u64,
     collisions: u32,
     in_contact: bool,
     lights_on: bool,
@@ -166,6 +170,8 @@ impl Twin {
             imu: ImuReading { t_s: 0.0, attitude: Euler::default(), rates_body_rps: [0.0; 3] },
             pressure: PressureReading { t_s: 0.0, press_abs_hpa: 0.0 },
             sonar: None,
+            sonar_prev: None,
+            sonar_k: 0,
             collisions: 0,
             in_contact: false,
             lights_on: false,
@@ -258,6 +264,7 @@ impl Twin {
         let att = self.attitude();
         if self.k == self.next_sonar_k {
             self.next_sonar_k += self.sonar_every;
+            (self.sonar_prev, self.sonar_k) = (self.sonar, self.k);
             let pos = Vec3::new(self.st.eta[0], self.st.eta[1], self.st.eta[2]);
             let r_nb = att.rot_body_to_ned();
             self.sonar = Some(sensors::sonar(t, &self.world, &pos, &r_nb, &self.cfg.sensors, &mut self.rng_sonar));
@@ -267,6 +274,11 @@ impl Twin {
             self.imu = sensors::imu(t, att, self.rates(), &self.cfg.sensors, &mut self.rng_imu);
             self.pressure = sensors::pressure(t, self.st.eta[2], &self.cfg.sensors, &mut self.rng_press);
         }
+    }
+
+    /// One physics step from `t` to `t + dt`, then the sensors due at the new time.
+    pub fn step_once(&mut self) {
+        self.physics_step();
     }
 
     /// One physics step from `t` to `t + dt`, then the sensors due at the new time.
@@ -305,6 +317,24 @@ impl Twin {
         self.sonar
     }
 
+    /// The latest Ping2 reading taken before now: at an instant at which a new reading was
+    /// just taken, the one before it (a camera frame captured at that instant does not see it
+    /// yet; the lockstep runner's estimator and follower read the sonar this way).
+    pub fn sonar_before_now(&self) -> Option<SonarReading> {
+        if self.sonar_k == self.k {
+            self.sonar_prev
+        } else {
+            self.sonar
+        }
+    }
+
+    /// The down camera's optical centre now, NED m.
+    pub fn down_camera_ned_m(&self) -> Vec3 {
+        let r_nb = self.attitude().rot_body_to_ned();
+        let pos = Vec3::new(self.st.eta[0], self.st.eta[1], self.st.eta[2]);
+        pos + r_nb * Vec3::from(self.cfg.sensors.down_camera.pos_body_m)
+    }
+
     /// The pose of `camera` now, with the next frame's noise seed (from the camera stream).
     pub fn camera_snapshot(&mut self, camera: CameraKind) -> CameraSnapshot {
         CameraSnapshot {
@@ -330,10 +360,7 @@ impl Twin {
 
     /// Ground truth now.
     pub fn truth(&self) -> Truth {
-        let att = self.attitude();
-        let r_nb = att.rot_body_to_ned();
-        let pos = Vec3::new(self.st.eta[0], self.st.eta[1], self.st.eta[2]);
-        let c = pos + r_nb * Vec3::from(self.cfg.sensors.down_camera.pos_body_m);
+        let c = self.down_camera_ned_m();
         let (dist, s, side) = self.world.caveline.nearest_horizontal(c.x, c.y);
         Truth {
             t_s: self.t_s(),
@@ -361,16 +388,38 @@ pub struct Score {
     pub progress_m: f64,
     /// Completed laps of a closed line.
     pub laps: u32,
-    /// Duration of each lap, s (the first from the first scored sample).
+    /// Duration of each lap, s (the first from the start of following, or from the first
+    /// scored sample where no tracking was recorded).
     pub lap_time_s: Vec<f64>,
     /// When scoring started, s.
     pub scored_from_s: Option<f64>,
     /// Scored samples.
     pub samples: usize,
+    /// Open line: when the camera reached its end, s.
+    pub line_end_s: Option<f64>,
+    /// When the follow phase started, s (with [`Scorer::record_tracking`]).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub follow_start_s: Option<f64>,
+    /// Line losses (with [`Scorer::record_tracking`]).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub losses: Option<Losses>,
+}
+
+/// The line losses of a scored run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Losses {
+    /// Times the tracking signal became lost while following, before the line's end.
+    pub events: u32,
+    /// Time spent lost in those losses, s.
+    pub lost_s: f64,
+    /// Time spent lost after the camera reached the end of an open line, s.
+    pub after_line_end_s: f64,
 }
 
 /// Accumulates [`Truth`] samples into a [`Score`] (progress: differences of the nearest arc
-/// length between scored samples, jumps over 0.5 m not counted; laps: whole line lengths).
+/// length between scored samples, jumps over 0.5 m not counted; laps: whole line lengths; an
+/// open line's end: the camera within 5 cm of an end after covering half the line), and the
+/// autonomy's tracking signal into line losses.
 #[derive(Debug, Clone)]
 pub struct Scorer {
     line_len_m: f64,
@@ -381,6 +430,18 @@ pub struct Scorer {
     track_abs_cm: Vec<f64>,
     depth_abs_cm: Vec<f64>,
     start_s: Option<f64>,
+    line_end_s: Option<f64>,
+    follow_start_s: Option<f64>,
+    /// The last tracking signal recorded (None: no tracking recorded).
+    last_tracking: Option<TrackingSignal>,
+    /// The current loss started after the line's end.
+    lost_after_end: bool,
+    lost_since: Option<f64>,
+    lost_events: u32,
+    lost_time_s: f64,
+    lost_after_end_s: f64,
+    lost_at: Vec<(f64, f64)>,
+    lost_intervals: Vec<(f64, f64)>,
 }
 
 impl Scorer {
@@ -395,6 +456,16 @@ impl Scorer {
             track_abs_cm: Vec::new(),
             depth_abs_cm: Vec::new(),
             start_s: None,
+            line_end_s: None,
+            follow_start_s: None,
+            last_tracking: None,
+            lost_after_end: false,
+            lost_since: None,
+            lost_events: 0,
+            lost_time_s: 0.0,
+            lost_after_end_s: 0.0,
+            lost_at: Vec::new(),
+            lost_intervals: Vec::new(),
         }
     }
 
@@ -405,12 +476,13 @@ impl Scorer {
         }
         self.start_s.get_or_insert(truth.t_s);
         let s = truth.line_s_m;
+        let len = self.line_len_m;
         if let Some(prev) = self.last_s {
             let mut ds = s - prev;
-            let len = self.line_len_m;
             if self.closed {
                 ds = (ds + 0.5 * len).rem_euclid(len) - 0.5 * len;
             }
+            // a jump to another part of the line is not progress
             if ds.abs() < 0.5 {
                 let before = self.progress_m.abs();
                 self.progress_m += ds;
@@ -425,12 +497,84 @@ impl Scorer {
         self.last_s = Some(s);
         self.track_abs_cm.push(truth.tracking_error_cm.abs());
         self.depth_abs_cm.push((truth.depth_m - depth_target_m).abs() * 100.0);
+        if !self.closed && self.line_end_s.is_none() {
+            let at_end = s >= len - 0.05 || s <= 0.05 && self.progress_m < -1.0;
+            if at_end && self.progress_m.abs() > 0.5 * len {
+                self.line_end_s = Some(truth.t_s);
+            }
+        }
+    }
+
+    /// One control tick of the autonomy: whether it is following, its tracking signal, the
+    /// tick's length (s) and where the down camera is (north, east, m). A loss that starts
+    /// after an open line's end is the line running out and is counted apart.
+    pub fn record_tracking(
+        &mut self,
+        t_s: f64,
+        following: bool,
+        tracking: TrackingSignal,
+        period_s: f64,
+        camera_ne_m: [f64; 2],
+    ) {
+        if following {
+            self.follow_start_s.get_or_insert(t_s);
+            if tracking == TrackingSignal::Lost {
+                if self.last_tracking != Some(TrackingSignal::Lost) {
+                    self.lost_after_end = self.line_end_s.is_some();
+                    if !self.lost_after_end {
+                        self.lost_events += 1;
+                        self.lost_at.push((camera_ne_m[0], camera_ne_m[1]));
+                        self.lost_since = Some(t_s);
+                    }
+                }
+                if self.lost_after_end {
+                    self.lost_after_end_s += period_s;
+                } else {
+                    self.lost_time_s += period_s;
+                }
+            } else if let Some(s0) = self.lost_since.take() {
+                self.lost_intervals.push((s0, t_s));
+            }
+        }
+        self.last_tracking = Some(tracking);
+    }
+
+    /// Ends the run at `t_s`: a loss still open is closed there.
+    pub fn finish(&mut self, t_s: f64) {
+        if let Some(s0) = self.lost_since.take() {
+            self.lost_intervals.push((s0, t_s));
+        }
+    }
+
+    /// Open line: when the camera reached its end, s.
+    pub fn line_end_s(&self) -> Option<f64> {
+        self.line_end_s
+    }
+
+    /// Completed laps so far.
+    pub fn laps(&self) -> u32 {
+        self.lap_marks.len() as u32
+    }
+
+    /// Where each counted loss started (camera north, east), m.
+    pub fn lost_at(&self) -> &[(f64, f64)] {
+        &self.lost_at
+    }
+
+    /// The counted losses as (start, end) s.
+    pub fn lost_intervals(&self) -> &[(f64, f64)] {
+        &self.lost_intervals
+    }
+
+    /// Progress along the line so far, m.
+    pub fn progress_m(&self) -> f64 {
+        self.progress_m.abs()
     }
 
     /// The numbers so far.
     pub fn score(&self) -> Score {
         let mut lap_time_s = Vec::new();
-        let mut prev = self.start_s.unwrap_or(0.0);
+        let mut prev = self.follow_start_s.or(self.start_s).unwrap_or(0.0);
         for &m in &self.lap_marks {
             lap_time_s.push(m - prev);
             prev = m;
@@ -443,6 +587,13 @@ impl Scorer {
             lap_time_s,
             scored_from_s: self.start_s,
             samples: self.track_abs_cm.len(),
+            line_end_s: self.line_end_s,
+            follow_start_s: self.follow_start_s,
+            losses: self.last_tracking.map(|_| Losses {
+                events: self.lost_events,
+                lost_s: self.lost_time_s,
+                after_line_end_s: self.lost_after_end_s,
+            }),
         }
     }
 }
@@ -565,5 +716,38 @@ mod tests {
         assert!((score.progress_m - len * (n + 19) as f64 / n as f64).abs() < 1e-6, "{score:?}");
         assert!((score.tracking_error_cm.mean - 3.0).abs() < 1e-9);
         assert!((score.depth_error_cm.mean - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn scorer_finds_an_open_lines_end_and_counts_losses_before_it_only() {
+        let world = World::load("lawnmower").unwrap();
+        assert!(!world.caveline.closed);
+        let len = world.caveline.length_m();
+        let mut sc = Scorer::new(&world);
+        let base = Twin::new(Arc::new(world.clone()), &RunConfig::default(), 1).unwrap().truth();
+        assert_eq!(sc.score().losses, None, "no tracking recorded");
+        // 0.05 m per tick along the line; lost from tick 100 to 110, then again after the end
+        let n = (len / 0.05) as usize;
+        for i in 0..n + 40 {
+            let t = i as f64 * 0.05;
+            let s = (i as f64 * 0.05).min(len);
+            let lost = (100..110).contains(&i) || i > n + 10;
+            let tracking = if lost { TrackingSignal::Lost } else { TrackingSignal::Straight };
+            sc.record_tracking(t, i >= 5, tracking, 0.05, [0.0, i as f64]);
+            let truth = Truth { t_s: t, line_s_m: s, ..base };
+            sc.record(&truth, 0.35, i >= 5);
+        }
+        sc.finish(100.0);
+        let score = sc.score();
+        let end = score.line_end_s.expect("the end is reached");
+        assert!((end - (len - 0.05) / 0.05 * 0.05).abs() < 0.06, "end at {end}");
+        assert_eq!(score.follow_start_s, Some(0.25));
+        let l = score.losses.unwrap();
+        assert_eq!(l.events, 1);
+        assert!((l.lost_s - 0.5).abs() < 1e-9, "{l:?}");
+        assert!((l.after_line_end_s - 29.0 * 0.05).abs() < 1e-9, "{l:?}");
+        assert_eq!(sc.lost_at(), &[(0.0, 100.0)]);
+        assert_eq!(sc.lost_intervals().len(), 1);
+        assert!((sc.lost_intervals()[0].0 - 5.0).abs() < 1e-9 && (sc.lost_intervals()[0].1 - 5.5).abs() < 1e-9);
     }
 }

@@ -27,13 +27,13 @@ fn report(o: &Outcome) -> String {
 #[test]
 fn controller_is_the_papers_by_default_and_set_by_overrides() {
     let c = RunConfig::default();
-    assert_eq!(c.controller, ControllerKind::Paper);
+    assert_eq!(c.autonomy.controller, ControllerKind::Paper);
     let o = c
         .with_overrides(&["controller=ours".into(), "follower.lookahead_m=0.4".into(), "follower.max_r=500".into()])
         .unwrap();
-    assert_eq!(o.controller, ControllerKind::Ours);
-    assert_eq!(o.follower.lookahead_m, 0.4);
-    assert_eq!(o.follower.max_r, 500.0);
+    assert_eq!(o.autonomy.controller, ControllerKind::Ours);
+    assert_eq!(o.autonomy.follower.lookahead_m, 0.4);
+    assert_eq!(o.autonomy.follower.max_r, 500.0);
     assert!(c.with_overrides(&["controller=mine".into()]).is_err());
     assert!(c.with_overrides(&["follower.lookahed_m=0.4".into()]).is_err());
 }
@@ -44,7 +44,8 @@ fn controller_is_the_papers_by_default_and_set_by_overrides() {
 fn ours_laps_the_tank_closer_to_the_line_than_the_papers() {
     let w = World::load("tank-rectangle").unwrap();
     let paper_cfg = RunConfig { stop_after_laps: Some(1), duration_s: Some(170.0), ..RunConfig::default() };
-    let ours_cfg = RunConfig { controller: ControllerKind::Ours, ..paper_cfg.clone() };
+    let mut ours_cfg = paper_cfg.clone();
+    ours_cfg.autonomy.controller = ControllerKind::Ours;
     let (p, o) = (fly(&w, &paper_cfg, 1), fly(&w, &ours_cfg, 1));
     eprintln!("paper: {}\nours:  {}", report(&p), report(&o));
     let (ps, os) = (&p.summary, &o.summary);
@@ -67,7 +68,8 @@ fn ours_laps_the_tank_in_a_cross_current_where_the_papers_does_not() {
     spec.water.current_mps = [0.0, 0.1, 0.0];
     let w = World::new(spec);
     let paper_cfg = RunConfig { duration_s: Some(140.0), ..RunConfig::default() };
-    let ours_cfg = RunConfig { controller: ControllerKind::Ours, ..paper_cfg.clone() };
+    let mut ours_cfg = paper_cfg.clone();
+    ours_cfg.autonomy.controller = ControllerKind::Ours;
     let (p, o) = (fly(&w, &paper_cfg, 1), fly(&w, &ours_cfg, 1));
     eprintln!("paper: {}\nours:  {}", report(&p), report(&o));
     assert_eq!(p.summary.laps, 0, "{}", report(&p));

@@ -1,6 +1,5 @@
 //! `cavepi`: the command-line program. Thin glue over the library crates.
 
-mod camera_stream;
 mod compare;
 mod dataset;
 mod gamepad;
@@ -13,7 +12,7 @@ mod train;
 mod tune;
 
 use anyhow::{bail, Context, Result};
-use cavepi_sim::runner::RunConfig;
+use cavepi_sim::runner::{Preset, RunConfig};
 use cavepi_sim::world::{World, WorldSpec, BUILTIN_WORLDS, DEFAULT_WORLD};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -40,8 +39,12 @@ enum Cmd {
         #[command(subcommand)]
         cmd: WorldCmd,
     },
-    /// Print the default run configuration (every key `--set` accepts) as TOML.
-    Config,
+    /// Print a preset's run configuration (every key `--set` accepts) as TOML.
+    Config {
+        /// `paper` (the paper's algorithm and gains) or `cavepi` (our best measured combination).
+        #[arg(long, default_value = DEFAULT_PRESET)]
+        preset: Preset,
+    },
     /// Grid-search controller gains in the twin (default: the paper's ten heading and ten
     /// depth pairs on tank-rectangle, 3 seeds each) and print tables like the paper's.
     ///
@@ -174,10 +177,19 @@ struct SimArgs {
     quiet: bool,
 }
 
-/// The run configuration flags `sim` and `tune` share.
+/// The preset every command starts from.
+pub(crate) const DEFAULT_PRESET: &str = "paper";
+
+/// The run configuration flags the commands share.
 #[derive(clap::Args)]
 pub(crate) struct ConfigArgs {
-    /// A run configuration TOML file (as printed by `cavepi config`); --set applies on top.
+    /// The autonomy to start from: `paper` (the paper's algorithm and gains) or `cavepi` (our
+    /// ground follower with the tracked-region rule and region filter); --config and --set
+    /// apply on top.
+    #[arg(long, default_value = DEFAULT_PRESET)]
+    pub(crate) preset: Preset,
+    /// A run configuration TOML file (all keys, as printed by `cavepi config`, or some of
+    /// them); its keys replace the preset's, --set applies on top.
     #[arg(long)]
     config: Option<PathBuf>,
     /// Override one configuration key, e.g. `--set autopilot.heading_kp=3.0`
@@ -187,15 +199,14 @@ pub(crate) struct ConfigArgs {
 }
 
 impl ConfigArgs {
-    /// The file (or the defaults), then `first` (what other flags imply), then the --set overrides.
+    /// The preset, the file's keys, then `first` (what other flags imply), then the --set overrides.
     pub(crate) fn load(&self, first: &[String]) -> Result<RunConfig> {
-        let base = match &self.config {
-            Some(p) => {
-                let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-                toml::from_str::<RunConfig>(&text).with_context(|| format!("{}", p.display()))?
-            }
-            None => RunConfig::default(),
-        };
+        let mut base = RunConfig::preset(self.preset);
+        if let Some(p) = &self.config {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            let table: toml::Table = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
+            base = base.with_table(table).with_context(|| format!("{}", p.display()))?;
+        }
         let sets: Vec<String> = first.iter().chain(&self.sets).cloned().collect();
         Ok(base.with_overrides(&sets)?)
     }
@@ -254,8 +265,8 @@ fn real_main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Config => {
-            print!("{}", toml::to_string_pretty(&RunConfig::default())?);
+        Cmd::Config { preset } => {
+            print!("{}", toml::to_string_pretty(&RunConfig::preset(preset))?);
             Ok(())
         }
         Cmd::Snapshot(a) => snapshot(a),

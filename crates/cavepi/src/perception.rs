@@ -233,7 +233,7 @@ impl Detector {
 /// same mask).
 pub(crate) struct SimSegmentation<'a>(pub &'a Detector);
 
-impl cavepi_sim::runner::Segmentation for SimSegmentation<'_> {
+impl cavepi_autonomy::Segmentation for SimSegmentation<'_> {
     fn name(&self) -> String {
         match self.0 {
             Detector::Classical(_) => "classical".into(),
@@ -243,6 +243,19 @@ impl cavepi_sim::runner::Segmentation for SimSegmentation<'_> {
 
     fn segment(&mut self, image: &RgbImage) -> std::result::Result<GrayImage, String> {
         self.0.mask(image, &mut StageMs::default()).map_err(|e| format!("{e:#}"))
+    }
+}
+
+/// A network the perception thread of `cavepi run` owns.
+pub(crate) struct OwnedSegmentation(pub Detector);
+
+impl cavepi_autonomy::Segmentation for OwnedSegmentation {
+    fn name(&self) -> String {
+        SimSegmentation(&self.0).name()
+    }
+
+    fn segment(&mut self, image: &RgbImage) -> std::result::Result<GrayImage, String> {
+        SimSegmentation(&self.0).segment(image)
     }
 }
 
@@ -262,8 +275,8 @@ pub(crate) fn measure_chain_s(
             let t0 = Instant::now();
             det.observe(
                 &f.image,
-                &cfg.perception.contours,
-                cfg.perception.forward_roi_frac,
+                &cfg.autonomy.perception.contours,
+                cfg.autonomy.perception.forward_roi_frac,
                 0.0,
                 &mut StageMs::default(),
             )?;

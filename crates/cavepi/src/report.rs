@@ -21,22 +21,23 @@ pub fn run_and_report(
     bar: bool,
     net: Option<(&mut dyn Segmentation, String)>,
 ) -> Result<()> {
-    let perception = net.as_ref().map_or_else(|| cfg.perception.classical_detector().describe(), |(_, d)| d.clone());
+    let perception =
+        net.as_ref().map_or_else(|| cfg.autonomy.perception.classical_detector().describe(), |(_, d)| d.clone());
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
     eprintln!(
         "cavepi sim: world {} | seed {seed} | planner {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",
         world.spec.name,
-        cfg.planner.label(),
+        cfg.autonomy.planner.label(),
         cfg.perception_rate_hz,
         cfg.perception_latency_s,
         cfg.sensors.down_camera.width_px,
         cfg.sensors.down_camera.height_px,
-        cfg.autopilot.heading_kp,
-        cfg.autopilot.heading_ki,
-        cfg.autopilot.heading_kd,
-        cfg.autopilot.depth_kp,
-        cfg.autopilot.depth_ki,
-        cfg.autopilot.depth_kd,
+        cfg.autonomy.autopilot.heading_kp,
+        cfg.autonomy.autopilot.heading_ki,
+        cfg.autonomy.autopilot.heading_kd,
+        cfg.autonomy.autopilot.depth_kp,
+        cfg.autonomy.autopilot.depth_ki,
+        cfg.autonomy.autopilot.depth_kd,
         cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m),
     );
     eprintln!("perception: {perception}");

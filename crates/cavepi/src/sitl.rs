@@ -12,13 +12,13 @@
 //! of twin time to `sitl-truth.csv`; `sitl-summary.json` is written at Ctrl-C (SIGINT/SIGTERM)
 //! or after `--duration` twin seconds.
 
-use crate::camera_stream::CameraServer;
 use crate::ConfigArgs;
 use anyhow::{bail, Context, Result};
 use cavepi_core::units::FlightMode;
 use cavepi_mavlink::{EmulatorConfig, EmulatorEvent, SubState, UdpSub};
 use cavepi_sim::twin::{CameraKind, Score, Scorer, Twin};
 use cavepi_sim::world::{World, DEFAULT_WORLD};
+use cavepi_vehicle::camera_stream::CameraServer;
 use serde::Serialize;
 use std::io::Write;
 use std::path::PathBuf;
@@ -164,7 +164,7 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         bail!("--camera-fps {fps}: must be in (0, 60]");
     }
     let target_depth_m = cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m);
-    let settle_s = cfg.autopilot.heading_enable_after_depth_hold_s;
+    let settle_s = cfg.autonomy.autopilot.heading_enable_after_depth_hold_s;
     let twin = Arc::new(Mutex::new(Twin::new(world.clone(), &cfg, a.seed)?));
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let csv_path = a.out.join("sitl-truth.csv");

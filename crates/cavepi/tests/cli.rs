@@ -102,6 +102,55 @@ fn worlds_are_listed_and_shown() {
 }
 
 /// The default config printed by `cavepi config` is a valid config file.
+/// `--preset` names a whole autonomy; a partial `--config` file replaces only its keys.
+#[test]
+fn presets_are_printed_and_a_partial_file_goes_on_top() {
+    let out = |args: &[&str]| {
+        let st = cavepi().args(args).output().unwrap();
+        assert!(st.status.success(), "{args:?}: {}", String::from_utf8_lossy(&st.stderr));
+        String::from_utf8(st.stdout).unwrap()
+    };
+    let default = out(&["config"]);
+    assert_eq!(default, out(&["config", "--preset", "paper"]), "paper is the default");
+    let cavepi = out(&["config", "--preset", "cavepi"]);
+    let ours: toml::Table = toml::from_str(&cavepi).unwrap();
+    assert_eq!(ours["controller"].as_str(), Some("ours"));
+    assert_eq!(ours["planner"]["select"].as_str(), Some("tracked"));
+    assert_eq!(ours["perception"]["contours"]["min_region_frac"].as_float(), Some(0.2));
+    let paper: toml::Table = toml::from_str(&default).unwrap();
+    assert_eq!(paper["controller"].as_str(), Some("paper"));
+    let st = cavepi().args(["config", "--preset", "best"]).output().unwrap();
+    assert!(!st.status.success());
+    let e = String::from_utf8_lossy(&st.stderr);
+    assert!(e.contains("paper") && e.contains("cavepi"), "{e}");
+
+    // a file with two keys over the cavepi preset: the run echoes both and keeps the preset's
+    let dir = tmp("preset");
+    let f = dir.join("part.toml");
+    std::fs::write(&f, "perception_rate_hz = 2.0\n[autopilot]\nheading_kd = 0.5\n").unwrap();
+    let run = dir.join("run");
+    let st = cavepi()
+        .args(["sim", "--quiet", "--no-plots", "--duration", "3", "--preset", "cavepi", "--config"])
+        .arg(&f)
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    let c = &summary["config"];
+    assert_eq!((c["perception_rate_hz"].as_f64(), c["autopilot"]["heading_kd"].as_f64()), (Some(2.0), Some(0.5)));
+    assert_eq!(c["controller"], "ours");
+    assert_eq!(c["planner"]["select"], "tracked");
+    std::fs::write(&f, "[planner]\nselekt = \"tracked\"\n").unwrap();
+    let st = cavepi().args(["sim", "--quiet", "--config"]).arg(&f).output().unwrap();
+    assert!(!st.status.success());
+    let e = String::from_utf8_lossy(&st.stderr);
+    assert!(e.contains("part.toml") && e.contains("selekt"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn config_round_trips() {
     let dir = tmp("config");

@@ -23,15 +23,15 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// The magic that starts every frame.
-pub(crate) const MAGIC: [u8; 4] = *b"CPF1";
+pub const MAGIC: [u8; 4] = *b"CPF1";
 /// Header length, bytes.
-pub(crate) const HEADER_LEN: usize = 16;
+pub const HEADER_LEN: usize = 16;
 /// Largest side accepted, px.
-pub(crate) const MAX_SIDE_PX: u32 = 4096;
+pub const MAX_SIDE_PX: u32 = 4096;
 
 /// A frame's header.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) struct FrameHeader {
+pub struct FrameHeader {
     /// Width, px.
     pub width: u32,
     /// Height, px.
@@ -67,7 +67,7 @@ impl FrameHeader {
 }
 
 /// Writes one frame.
-pub(crate) fn write_frame(w: &mut impl Write, t_us: u64, img: &RgbImage) -> io::Result<()> {
+pub fn write_frame(w: &mut impl Write, t_us: u64, img: &RgbImage) -> io::Result<()> {
     if img.width == 0 || img.height == 0 || img.width > MAX_SIDE_PX || img.height > MAX_SIDE_PX {
         return Err(io::Error::new(io::ErrorKind::InvalidInput, format!("frame {}x{}", img.width, img.height)));
     }
@@ -81,7 +81,7 @@ pub(crate) fn write_frame(w: &mut impl Write, t_us: u64, img: &RgbImage) -> io::
 }
 
 /// Reads one frame; `Ok(None)` at a clean end of stream (between frames).
-pub(crate) fn read_frame(r: &mut impl Read) -> Result<Option<(FrameHeader, RgbImage)>> {
+pub fn read_frame(r: &mut impl Read) -> Result<Option<(FrameHeader, RgbImage)>> {
     let mut hb = [0u8; HEADER_LEN];
     let mut got = 0;
     while got < HEADER_LEN {
@@ -100,7 +100,7 @@ pub(crate) fn read_frame(r: &mut impl Read) -> Result<Option<(FrameHeader, RgbIm
 }
 
 /// The server side: accepts clients on a thread and sends frames to all of them.
-pub(crate) struct CameraServer {
+pub struct CameraServer {
     local: SocketAddr,
     clients: Arc<Mutex<Vec<TcpStream>>>,
     accept: Option<std::thread::JoinHandle<()>>,

@@ -1,0 +1,58 @@
+//! The perception thread: the latest down-camera frame through the autonomy's
+//! [`Perception`] (with an external segmenter, such as a network, or the classical detector),
+//! each result to the control loop.
+
+use crate::camera::Latest;
+use crate::clock::SharedClock;
+use crate::control::Perceived;
+use anyhow::Result;
+use cavepi_autonomy::{Perception, Segmentation};
+use serde_json::json;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// A segmenter the perception thread can own.
+pub type BoxedSegmentation = Box<dyn Segmentation + Send>;
+
+/// Spawns the thread `perception`: each new frame of `latest` (stamped on receipt) becomes a
+/// [`Perceived`] on `tx`, with the mask's and the contours' wall times; a segmenter error is
+/// sent as `Err` and ends the thread. It ends when `stop` is set, the camera ends, or the
+/// receiver is gone.
+pub fn start_perception(
+    latest: Arc<Latest>,
+    mut perception: Perception,
+    mut segmenter: Option<BoxedSegmentation>,
+    clock: SharedClock,
+    tx: mpsc::Sender<Result<Perceived, String>>,
+    stop: Arc<AtomicBool>,
+) -> Result<()> {
+    std::thread::Builder::new().name("perception".into()).spawn(move || {
+        let mut last = 0u64;
+        while !stop.load(Ordering::Relaxed) {
+            let Some(f) = latest.take_newer(last, Duration::from_millis(100)) else {
+                if latest.ended().is_some() {
+                    return;
+                }
+                continue;
+            };
+            last = f.seq;
+            let t0 = Instant::now();
+            let seg = segmenter.as_mut().map(|s| s.as_mut() as &mut dyn Segmentation);
+            let res = perception.mask(&f.image, seg).map(|mask| {
+                let mask_ms = t0.elapsed().as_secs_f64() * 1e3;
+                let t1 = Instant::now();
+                let obs = perception.observe_mask(&mask, f.t_recv_s, clock.now_s());
+                let contours_ms = t1.elapsed().as_secs_f64() * 1e3;
+                let stages_ms = json!({ "mask": mask_ms, "contours": contours_ms, "total": mask_ms + contours_ms });
+                Perceived { obs, seq: f.seq, src_t_us: f.src_t_us, stages_ms }
+            });
+            let failed = res.is_err();
+            if tx.send(res.map_err(|e| e.to_string())).is_err() || failed {
+                return;
+            }
+        }
+    })?;
+    Ok(())
+}
