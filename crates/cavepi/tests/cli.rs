@@ -112,8 +112,8 @@ fn presets_are_printed_and_a_partial_file_goes_on_top() {
     };
     let default = out(&["config"]);
     assert_eq!(default, out(&["config", "--preset", "paper"]), "paper is the default");
-    let cavepi = out(&["config", "--preset", "cavepi"]);
-    let ours: toml::Table = toml::from_str(&cavepi).unwrap();
+    let cavepi_toml = out(&["config", "--preset", "cavepi"]);
+    let ours: toml::Table = toml::from_str(&cavepi_toml).unwrap();
     assert_eq!(ours["controller"].as_str(), Some("ours"));
     assert_eq!(ours["planner"]["select"].as_str(), Some("tracked"));
     assert_eq!(ours["perception"]["contours"]["min_region_frac"].as_float(), Some(0.2));
