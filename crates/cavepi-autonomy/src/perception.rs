@@ -96,12 +96,23 @@ impl Perception {
     }
 
     /// The mask of `image`: `segmenter`'s, checked to be the frame's size, or the classical
-    /// detector's.
+    /// detector's. A frame whose pixels do not fill its size is refused.
     pub fn mask(
         &mut self,
         image: &RgbImage,
         segmenter: Option<&mut (dyn Segmentation + '_)>,
     ) -> Result<GrayImage, PerceptionError> {
+        let expected = image.width as usize * image.height as usize * 3;
+        if image.width == 0 || image.height == 0 || image.data.len() != expected {
+            let why = format!(
+                "a {}x{} RGB frame needs {expected} bytes, got {}",
+                image.width,
+                image.height,
+                image.data.len()
+            );
+            let name = segmenter.map_or_else(|| self.classical.kind.name().to_string(), |s| s.name());
+            return Err(PerceptionError { name, why });
+        }
         let Some(s) = segmenter else {
             return Ok(self.classical.mask(image));
         };
@@ -194,5 +205,11 @@ mod tests {
         }
         let e = p.observe(&img, Some(&mut Failing), 0.0, 0.0).unwrap_err();
         assert_eq!(e, PerceptionError { name: "net".into(), why: "out of memory".into() });
+        // a frame short of its pixels is refused before any detector sees it
+        let short = RgbImage { width: 160, height: 120, data: vec![0; 100] };
+        let e = p.observe(&short, None, 0.0, 0.0).unwrap_err();
+        assert!(e.to_string().contains("160x120 RGB frame needs 57600 bytes, got 100"), "{e}");
+        let empty = RgbImage { width: 0, height: 0, data: vec![] };
+        assert!(p.observe(&empty, Some(&mut zero), 0.0, 0.0).is_err());
     }
 }
