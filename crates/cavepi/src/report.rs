@@ -25,9 +25,10 @@ pub fn run_and_report(
         net.as_ref().map_or_else(|| cfg.autonomy.perception.classical_detector().describe(), |(_, d)| d.clone());
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);
     eprintln!(
-        "cavepi sim: world {} | seed {seed} | planner {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",
+        "cavepi sim: world {} | seed {seed} | planner {} | controller {} | {duration:.0} s | perception {:.1} Hz, latency {:.3} s | camera {}x{} | heading PID ({}, {}, {}) | depth PID ({}, {}, {}) | target {:.3} m",
         world.spec.name,
         cfg.autonomy.planner.label(),
+        cfg.autonomy.controller.as_str(),
         cfg.perception_rate_hz,
         cfg.perception_latency_s,
         cfg.sensors.down_camera.width_px,
