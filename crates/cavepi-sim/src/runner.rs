@@ -517,7 +517,7 @@ pub fn run_with(
     progress: &mut dyn FnMut(f64),
     mut segmentation: Option<&mut dyn Segmentation>,
 ) -> Result<Outcome, ConfigError> {
-    cfg.validate()?;
+    // Twin::new validates the configuration
     let mut twin = Twin::new(Arc::new(world.clone()), cfg, seed)?;
     let dt = cfg.physics_dt_s;
     let duration = cfg.duration_s.unwrap_or(world.spec.mission.duration_s);

@@ -575,12 +575,12 @@ fn enum_formats(fd: BorrowedFd<'_>) -> io::Result<Vec<FormatDesc>> {
 }
 
 /// The authors' retry loop for any source: calls `open(attempt)` up to `attempts` times
-/// (at least once), calling `on_fail(attempt, &error)` after each failure and sleeping
-/// `pause(attempt)` before the next attempt. Returns the value and the attempt that gave it,
-/// or the last error.
+/// (at least once), calling `on_fail(attempt, &error)` after each failure and `wait(attempt)`
+/// (which sleeps as long as the caller wants) before the next attempt. Returns the value and
+/// the attempt that gave it, or the last error.
 pub fn retry<T, E>(
     attempts: u32,
-    pause: impl Fn(u32) -> Duration,
+    mut wait: impl FnMut(u32),
     mut open: impl FnMut(u32) -> Result<T, E>,
     mut on_fail: impl FnMut(u32, &E),
 ) -> Result<(T, u32), E> {
@@ -596,7 +596,7 @@ pub fn retry<T, E>(
                 }
             }
         }
-        std::thread::sleep(pause(attempt));
+        wait(attempt);
         attempt += 1;
     }
 }
@@ -611,7 +611,7 @@ pub fn open_with_retries(
     interval: Duration,
     on_fail: impl FnMut(u32, &Error),
 ) -> Result<(Camera, u32), Error> {
-    retry(attempts, |_| interval, |_| Camera::open(device.as_ref(), cfg), on_fail)
+    retry(attempts, |_| std::thread::sleep(interval), |_| Camera::open(device.as_ref(), cfg), on_fail)
 }
 
 #[cfg(test)]
@@ -662,19 +662,15 @@ mod tests {
     #[test]
     fn retry_tries_until_one_works_or_the_attempts_run_out() {
         let mut fails = Vec::new();
-        let pauses = std::cell::RefCell::new(Vec::new());
-        let pause = |n: u32| {
-            pauses.borrow_mut().push(n);
-            Duration::ZERO
-        };
-        let r = retry(5, pause, |n| if n < 3 { Err(n) } else { Ok("open") }, |n, e| fails.push((n, *e)));
+        let mut pauses = Vec::new();
+        let r = retry(5, |n| pauses.push(n), |n| if n < 3 { Err(n) } else { Ok("open") }, |n, e| fails.push((n, *e)));
         assert_eq!(r, Ok(("open", 3)));
         assert_eq!(fails, vec![(1, 1), (2, 2)]);
-        assert_eq!(*pauses.borrow(), vec![1, 2], "a pause after each failure but the last");
-        let r: Result<((), u32), u32> = retry(2, |_| Duration::ZERO, Err, |_, _| {});
+        assert_eq!(pauses, vec![1, 2], "a pause after each failure but the last");
+        let r: Result<((), u32), u32> = retry(2, |_| {}, Err, |_, _| {});
         assert_eq!(r, Err(2));
         // zero attempts still tries once
-        let r: Result<((), u32), u32> = retry(0, |_| Duration::ZERO, Err, |_, _| {});
+        let r: Result<((), u32), u32> = retry(0, |_| {}, Err, |_, _| {});
         assert_eq!(r, Err(1));
     }
 }

@@ -225,10 +225,7 @@ fn stream_frames(src: &CameraSource, latest: &Latest, clock: &SharedClock, stop:
         let pause = |n: u32| if reopen { CAMERA_REOPEN_BACKOFF * n } else { CAMERA_OPEN_BACKOFF };
         let opened = cavepi_v4l2::retry(
             attempts,
-            |n| {
-                sleep_unless(stop, pause(n));
-                Duration::ZERO
-            },
+            |n| sleep_unless(stop, pause(n)),
             |_| if stop.load(Ordering::Relaxed) { Err(anyhow!("stopped")) } else { Stream::open(src) },
             |attempt, e| {
                 if !stop.load(Ordering::Relaxed) {
@@ -359,7 +356,7 @@ mod tests {
     }
 
     #[test]
-    fn a_stream_is_read_and_a_dead_one_given_up_after_its_attempts() {
+    fn a_cpf1_stream_is_read_and_its_opening_noted() {
         let stop = Arc::new(AtomicBool::new(false));
         let server = CameraServer::bind("127.0.0.1:0", stop.clone()).unwrap();
         let addr = server.local_addr().to_string();

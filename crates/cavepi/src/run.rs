@@ -132,12 +132,11 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     }
     let mut classical = cfg.autonomy.perception.classical_detector();
     classical.kind = a.model.classical.unwrap_or(classical.kind);
-    let (detector, segmenter) = match a.model.model.is_some() {
-        false => (classical.describe(), None),
-        true => {
-            let det = a.model.load()?;
-            (det.describe(), Some(Box::new(crate::perception::OwnedSegmentation(det)) as _))
-        }
+    let (detector, segmenter) = if a.model.model.is_some() {
+        let det = a.model.load()?;
+        (det.describe(), Some(Box::new(crate::perception::OwnedSegmentation(det)) as _))
+    } else {
+        (classical.describe(), None)
     };
     let perception = Perception::with_classical(&cfg.autonomy.perception, classical);
     let down = parse_camera(&a.down_camera, "--down-camera")?;
