@@ -97,7 +97,8 @@ pub enum Preset {
     Paper,
     /// Our best measured combination: the ground-plane follower (`controller = "ours"`), the
     /// tracked-region rule (`planner.select = "tracked"`) with the relative region filter
-    /// (`perception.contours.min_region_frac = 0.2`); the paper's autopilot and depth loop.
+    /// (`perception.contours.min_region_frac = 0.2`), and depth held from arming
+    /// (`autopilot.acquire_hold_depth`); otherwise the paper's autopilot and depth loop.
     Cavepi,
 }
 
@@ -117,9 +118,12 @@ impl Preset {
     pub fn overrides(self) -> &'static [&'static str] {
         match self {
             Preset::Paper => &[],
-            Preset::Cavepi => {
-                &["controller=\"ours\"", "planner.select=\"tracked\"", "perception.contours.min_region_frac=0.2"]
-            }
+            Preset::Cavepi => &[
+                "controller=\"ours\"",
+                "planner.select=\"tracked\"",
+                "perception.contours.min_region_frac=0.2",
+                "autopilot.acquire_hold_depth=true",
+            ],
         }
     }
 }
@@ -148,6 +152,7 @@ impl AutonomyConfig {
             c.controller = ControllerKind::Ours;
             c.planner.select = RegionSelect::Tracked;
             c.perception.contours.min_region_frac = 0.2;
+            c.autopilot.acquire_hold_depth = true;
         }
         c
     }
@@ -183,11 +188,13 @@ mod tests {
         assert_eq!(c.controller, ControllerKind::Ours);
         assert_eq!(c.planner.select, RegionSelect::Tracked);
         assert_eq!(c.perception.contours.min_region_frac, 0.2);
+        assert!(c.autopilot.acquire_hold_depth);
         // nothing else moves: the autopilot, follower gains and detector are the paper's defaults
         let mut back = c.clone();
         back.controller = ControllerKind::Paper;
         back.planner.select = RegionSelect::default();
         back.perception.contours.min_region_frac = 0.0;
+        back.autopilot.acquire_hold_depth = false;
         assert_eq!(back, AutonomyConfig::default());
         assert!(c.validate().is_ok());
     }

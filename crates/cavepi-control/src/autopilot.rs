@@ -12,6 +12,10 @@
 //!        +------- QR "0" from any phase: lights off, disarm, MANUAL -- Follow
 //! ```
 //!
+//! With `acquire_hold_depth` (ours; the `cavepi` preset) Acquire asks for ALT_HOLD instead of
+//! STABILIZE, so the flight controller holds the depth at which the diver let go while the
+//! line is acquired; DepthHold then asks for no mode change.
+//!
 //! In Follow the tracking signal comes from the planner, with the command table
 //!
 //! | tracking | x | r |
@@ -254,7 +258,7 @@ impl Autopilot {
 
         if self.phase == Phase::Arming {
             self.phase = Phase::Acquire;
-            cmd.mode = Some(FlightMode::Stabilize);
+            cmd.mode = Some(if self.cfg.acquire_hold_depth { FlightMode::AltHold } else { FlightMode::Stabilize });
         }
 
         if self.phase == Phase::Acquire {
@@ -264,7 +268,9 @@ impl Autopilot {
                 self.depth_hold_since_s = Some(t_s);
                 self.depth.reset();
                 self.depth_last_s = None;
-                cmd.mode = Some(FlightMode::AltHold);
+                if !self.cfg.acquire_hold_depth {
+                    cmd.mode = Some(FlightMode::AltHold);
+                }
             } else {
                 return self.finish(t_s, cmd);
             }

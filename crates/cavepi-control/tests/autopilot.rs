@@ -161,6 +161,28 @@ fn depth_hold_after_5_s_in_view_with_alt_hold_requested_once() {
 }
 
 #[test]
+fn acquire_hold_depth_asks_for_alt_hold_at_once_and_only_once() {
+    let cfg = AutopilotConfig { acquire_hold_depth: true, ..AutopilotConfig::paper() };
+    let mut h = H::new(cfg);
+    let c = h.tick_with(G::None, DiverCommand::Arm);
+    assert_eq!((c.arm, c.mode), (Some(true), Some(FlightMode::Manual)));
+    let c = h.tick(G::None);
+    assert_eq!(h.ap.phase(), Phase::Acquire);
+    assert_eq!(c.mode, Some(FlightMode::AltHold));
+    // neutral sticks: ArduSub's ALT_HOLD keeps the depth where the throttle is centred
+    assert_eq!(c.manual, ManualControl::NEUTRAL);
+    let t0 = h.t();
+    let mut modes = 0;
+    while h.t() - t0 < 8.0 {
+        let c = h.tick(G::Seen(0.0));
+        modes += usize::from(c.mode.is_some());
+    }
+    // the same 5 s acquisition, then depth hold with no second mode request
+    assert_eq!(h.ap.phase(), Phase::DepthHold);
+    assert_eq!(modes, 0);
+}
+
+#[test]
 fn acquisition_restarts_when_the_line_drops_out() {
     let mut h = H::new(AutopilotConfig::paper());
     h.arm();

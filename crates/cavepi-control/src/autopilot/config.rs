@@ -43,6 +43,10 @@ pub struct AutopilotConfig {
     pub sonar_min_confidence_pct: u8,
     /// Line in view continuously this long before depth hold starts, s. Default 5.
     pub depth_hold_after_in_view_s: f64,
+    /// Hold the depth at which the vehicle was armed while acquiring the line (ALT_HOLD with
+    /// neutral throttle) instead of the paper's STABILIZE, in which a buoyant vehicle drifts up
+    /// and a thin line shrinks out of view. Default false (the paper).
+    pub acquire_hold_depth: bool,
     /// Depth hold alone this long before following starts, s. Paper 10 (following 15 s after
     /// the first sighting); deployed code 5 (10 s after it).
     pub heading_enable_after_depth_hold_s: f64,
@@ -89,6 +93,7 @@ impl AutopilotConfig {
             bottom_clearance_m: 0.3,
             sonar_min_confidence_pct: 90,
             depth_hold_after_in_view_s: 5.0,
+            acquire_hold_depth: false,
             heading_enable_after_depth_hold_s: 10.0,
             lost_grace_s: 5.0,
             straight_confirmations: 3,
