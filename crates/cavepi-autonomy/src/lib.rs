@@ -23,9 +23,11 @@
 //! defaults of every part), and `cavepi`, our best measured combination.
 
 mod perception;
+pub mod safety;
 mod step;
 
 pub use perception::{Perception, PerceptionConfig, PerceptionError, Segmentation};
+pub use safety::{Event, EventKind, SafetyConfig};
 pub use step::{Autonomy, AutonomyError, Decision, GuidanceStep, Observed};
 
 use cavepi_control::autopilot::AutopilotConfig;
@@ -71,7 +73,7 @@ impl std::str::FromStr for ControllerKind {
 /// controller, with their parameters. Defaults are the paper's ([`Preset::Paper`]).
 ///
 /// In a run configuration these are the top-level keys `perception`, `planner`, `autopilot`,
-/// `controller` and `follower` (`cavepi config` lists them; `--set planner.select=tracked`).
+/// `controller`, `follower` and `safety` (`cavepi config` lists them; `--set planner.select=tracked`).
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct AutonomyConfig {
@@ -85,6 +87,8 @@ pub struct AutonomyConfig {
     pub controller: ControllerKind,
     /// The ground-plane follower's settings (used when `controller = "ours"`).
     pub follower: FollowerConfig,
+    /// The safety layer: sensor checks and the safe stop (the same in both presets).
+    pub safety: SafetyConfig,
 }
 
 /// A named autonomy configuration.
@@ -169,7 +173,7 @@ impl AutonomyConfig {
         if let Err(why) = self.perception.contrast.check() {
             return bad("perception.contrast", &why);
         }
-        Ok(())
+        self.safety.check()
     }
 }
 

@@ -1,6 +1,7 @@
 //! The control tick: delivered observations, the latest sensor frame and the diver's command
 //! in; the command for the flight controller and what was decided out.
 
+use crate::safety::{Event, EventKind, Safety};
 use crate::{AutonomyConfig, ControllerKind};
 use cavepi_control::autopilot::{Autopilot, AutopilotStatus, Phase};
 use cavepi_control::follower::{self, FrameUpdate, GroundFollower};
@@ -42,6 +43,8 @@ pub struct Decision {
     pub command: Option<ActuatorCommand>,
     /// The autopilot after the tick.
     pub status: AutopilotStatus,
+    /// What the safety layer noticed in this tick (rejected readings, a safe stop).
+    pub events: Vec<Event>,
 }
 
 /// An input the autonomy cannot use.
@@ -73,6 +76,7 @@ pub struct Autonomy {
     /// The ground follower, with `controller = "ours"`.
     follower: Option<GroundFollower>,
     camera: Pinhole,
+    safety: Safety,
 }
 
 impl Autonomy {
@@ -83,7 +87,14 @@ impl Autonomy {
             autopilot: Autopilot::new(cfg.autopilot),
             follower: (cfg.controller == ControllerKind::Ours).then(|| GroundFollower::new(cfg.follower)),
             camera,
+            safety: Safety::new(cfg.safety),
         }
+    }
+
+    /// Why the safety layer stopped the vehicle, while the stop holds (until the diver arms
+    /// again).
+    pub fn safe_stop(&self) -> Option<EventKind> {
+        self.safety.stopped()
     }
 
     /// The autopilot's phase.
@@ -145,15 +156,34 @@ impl Autonomy {
             }
             steps.push(GuidanceStep { guidance: g, follower: update });
         }
-        let command = sensors.map(|frame| {
+        if !delivered.is_empty() {
+            self.safety.frames(t_s);
+        }
+        let mut events = Vec::new();
+        let command = sensors.map(|raw| {
+            let frame = self.safety.check(t_s, raw, &mut events);
+            let was_disarmed = self.autopilot.phase() == Phase::Disarmed;
+            if !was_disarmed && diver != DiverCommand::Disarm {
+                if let Some((kind, why)) = self.safety.must_stop(t_s) {
+                    events.push(Event { t_s, kind, detail: why });
+                    events.push(Event { t_s, kind: EventKind::SafeStop, detail: "disarm, MANUAL, lights off".into() });
+                    self.safety.stop(kind);
+                    return self.autopilot.step(t_s, &frame, None, DiverCommand::Disarm);
+                }
+            }
             let guidance = steps.last().map(|s| &s.guidance);
-            let mut cmd = self.autopilot.step(t_s, frame, guidance, diver);
+            let mut cmd = self.autopilot.step(t_s, &frame, guidance, diver);
+            match (was_disarmed, self.autopilot.phase() == Phase::Disarmed) {
+                (true, false) => self.safety.armed(t_s),
+                (_, true) => self.safety.disarmed(),
+                _ => {}
+            }
             if let Some(f) = self.follower.as_mut() {
                 follower::steer(f, &mut cmd, &frame.imu, self.autopilot.phase(), self.autopilot.tracking());
             }
             cmd
         });
-        Ok(Decision { guidance: steps, command, status: self.autopilot.status() })
+        Ok(Decision { guidance: steps, command, status: self.autopilot.status(), events })
     }
 }
 
@@ -211,6 +241,131 @@ mod tests {
             out.push(d.command.unwrap());
         }
         out
+    }
+
+    /// [`fly`] with frames only where `camera(t)` and the sensor frame `sensors_at(t)`;
+    /// returns every decision.
+    fn fly_with(
+        a: &mut Autonomy,
+        p: &mut Perception,
+        secs: f64,
+        camera: impl Fn(f64) -> bool,
+        sensors_at: impl Fn(f64) -> SensorFrame,
+    ) -> Vec<Decision> {
+        let mut pending: Vec<Observed> = Vec::new();
+        let mut out = Vec::new();
+        for k in 0..(secs * 20.0) as u32 {
+            let t = k as f64 * 0.05;
+            if k % 5 == 0 && camera(t) {
+                let (_, obs) = p.observe(&frame(0), None, t, t + 0.25).unwrap();
+                pending.push(Observed { obs, attitude_at_capture: Some(Euler::default()), bottom_range_m: Some(1.0) });
+            }
+            let due: Vec<Observed> = pending.iter().filter(|o| o.obs.t_s <= t + 1e-9).cloned().collect();
+            pending.retain(|o| o.obs.t_s > t + 1e-9);
+            let diver = if k == 20 { DiverCommand::Arm } else { DiverCommand::Keep };
+            out.push(a.step(t, &due, Some(&sensors_at(t)), diver).unwrap());
+        }
+        out
+    }
+
+    /// The events' kinds, with their times to the tick (50 ms).
+    fn kinds(ds: &[Decision]) -> Vec<(f64, crate::EventKind)> {
+        ds.iter().flat_map(|d| d.events.iter().map(|e| ((e.t_s * 20.0).round() / 20.0, e.kind))).collect()
+    }
+
+    #[test]
+    fn a_camera_that_stops_while_armed_ends_in_a_safe_stop() {
+        use crate::EventKind::*;
+        let cfg = AutonomyConfig::default();
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        let depth = cfg.autopilot.depth_target_m;
+        // frames until 30 s (the last delivered at 30.0 s), then none
+        let ds = fly_with(&mut a, &mut p, 40.0, |t| t < 29.9, |t| sensors(t, depth));
+        assert_eq!(kinds(&ds), vec![(33.0, CameraTimeout), (33.0, SafeStop)]);
+        let stop = ds.iter().find(|d| !d.events.is_empty()).unwrap().command.unwrap();
+        assert_eq!((stop.arm, stop.mode, stop.lights_on), (Some(false), Some(FlightMode::Manual), Some(false)));
+        // then disarmed with neutral sticks and no further requests
+        assert_eq!(a.phase(), Phase::Disarmed);
+        assert_eq!(a.safe_stop(), Some(CameraTimeout));
+        let after: Vec<_> = ds.iter().filter(|d| d.status.t_s > 33.0).map(|d| d.command.unwrap()).collect();
+        assert!(after.iter().all(|c| c.manual == cavepi_core::messages::ManualControl::NEUTRAL && c.arm.is_none()));
+        // a camera that never delivered anything after arming stops too, 3 s after the arming
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        let ds = fly_with(&mut a, &mut p, 10.0, |_| false, |t| sensors(t, depth));
+        assert_eq!(kinds(&ds), vec![(4.0, CameraTimeout), (4.0, SafeStop)]);
+        // while disarmed nothing is timed
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        for k in 0..200 {
+            let t = f64::from(k) * 0.05;
+            let d = a.step(t, &[], Some(&sensors(t, depth)), DiverCommand::Keep).unwrap();
+            assert!(d.events.is_empty());
+        }
+        let _ = &mut p;
+    }
+
+    #[test]
+    fn invalid_readings_never_reach_the_autopilot_and_a_lasting_one_stops_the_vehicle() {
+        use crate::EventKind::*;
+        let cfg = AutonomyConfig::default();
+        let depth = cfg.autopilot.depth_target_m;
+        // NaN pressure for 0.5 s (shorter than the 1 s timeout): the last good depth is kept
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        let nan = |t: f64, from: f64, to: f64| {
+            let mut f = sensors(t, depth);
+            if t >= from && t < to {
+                f.pressure.press_abs_hpa = f64::NAN;
+                f.imu.rates_body_rps[2] = f64::INFINITY;
+            }
+            f
+        };
+        let ds = fly_with(&mut a, &mut p, 40.0, |_| true, |t| nan(t, 30.0, 30.5));
+        let k = kinds(&ds);
+        assert_eq!(k, vec![(30.0, PressureInvalid), (30.0, ImuInvalid), (30.5, PressureBack), (30.5, ImuBack)]);
+        assert_eq!(a.phase(), Phase::Follow);
+        assert!(ds.iter().all(|d| d.status.depth_m.is_finite()));
+        // for 2 s: a safe stop 1 s after the first bad reading
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        let ds = fly_with(&mut a, &mut p, 40.0, |_| true, |t| nan(t, 30.0, 32.0));
+        let k = kinds(&ds);
+        assert_eq!(&k[2..4], &[(31.0, SensorTimeout), (31.0, SafeStop)], "{k:?}");
+        assert_eq!(a.phase(), Phase::Disarmed);
+        // an absurd depth and a jump are rejected as well
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        let ds = fly_with(
+            &mut a,
+            &mut p,
+            12.0,
+            |_| true,
+            |t| {
+                let mut f = sensors(t, depth);
+                if (10.0..10.2).contains(&t) {
+                    f.pressure.press_abs_hpa = 0.0; // -10 m
+                }
+                if (11.0..11.2).contains(&t) {
+                    f.pressure = sensors(t, depth + 3.0).pressure; // 3 m in 50 ms
+                }
+                f
+            },
+        );
+        let k = kinds(&ds);
+        assert_eq!(
+            k,
+            vec![(10.0, PressureInvalid), (10.2, PressureBack), (11.0, PressureInvalid), (11.2, PressureBack)]
+        );
+        assert!(ds.iter().all(|d| (d.status.depth_m - depth).abs() < 0.01));
+    }
+
+    #[test]
+    fn the_diver_can_arm_again_after_a_safe_stop() {
+        let cfg = AutonomyConfig::default();
+        let (mut a, mut p) = (Autonomy::new(&cfg, cam()), Perception::new(&cfg.perception));
+        let depth = cfg.autopilot.depth_target_m;
+        fly_with(&mut a, &mut p, 10.0, |_| false, |t| sensors(t, depth));
+        assert!(a.safe_stop().is_some());
+        let d = a.step(10.0, &[], Some(&sensors(10.0, depth)), DiverCommand::Arm).unwrap();
+        assert_eq!(d.command.unwrap().arm, Some(true));
+        assert_eq!(a.safe_stop(), None);
+        assert_ne!(a.phase(), Phase::Disarmed);
     }
 
     #[test]

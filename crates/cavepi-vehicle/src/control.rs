@@ -305,6 +305,12 @@ pub fn control_loop(
             }
             log.put(t, "guidance", serde_json::to_value(g.guidance)?);
         }
+        for e in &decision.events {
+            log.put(t, "safety_event", serde_json::to_value(e)?);
+            if !cfg.quiet && e.kind == cavepi_autonomy::EventKind::SafeStop {
+                eprintln!("run: safe stop at t {t:.1} s: {}", decision.events[0].detail);
+            }
+        }
         let Some(cmd) = decision.command else {
             link.set_manual(ManualControl::NEUTRAL);
             continue;

@@ -320,3 +320,26 @@ fn a_perception_error_stops_the_loop_with_it() {
     let e = rig.run(Preset::Paper, &link, cfg(5.0)).unwrap_err();
     assert!(e.to_string().contains("perception failed: the network ran out of memory"), "{e}");
 }
+
+#[test]
+fn no_down_camera_frame_for_3_s_after_arming_is_a_safe_stop() {
+    let rig = Rig::new();
+    let link = Scripted::new(rig.clock.clone(), 0.0);
+    assert_eq!(rig.run(Preset::Paper, &link, cfg(8.0)).unwrap(), End::Duration);
+    let sent = link.sent.borrow();
+    let arms: Vec<(f64, bool)> = sent
+        .iter()
+        .filter_map(|s| if let Sent::Request(t, Command::Arm(a)) = s { Some((*t, *a)) } else { None })
+        .collect();
+    // armed by the diver at 1 s, disarmed by the safety layer 3 s later, once
+    assert_eq!(arms.len(), 2, "{arms:?}");
+    assert!(arms[0].1 && !arms[1].1);
+    assert!((arms[1].0 - arms[0].0 - 3.0).abs() < 0.06, "{arms:?}");
+    assert!(sent.contains(&Sent::Lights(arms[1].0, false)));
+    // neutral sticks after the stop
+    assert!(sent.iter().all(|s| !matches!(s, Sent::Manual(t, m) if *t > arms[1].0 && *m != ManualControl::NEUTRAL)));
+    let log = rig.log.lines();
+    let kinds: Vec<&str> =
+        log.iter().filter(|v| v["hop"] == "safety_event").map(|v| v["data"]["kind"].as_str().unwrap()).collect();
+    assert_eq!(kinds, ["camera_timeout", "safe_stop"]);
+}
