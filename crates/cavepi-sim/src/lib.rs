@@ -8,8 +8,10 @@
 // `!(x > 0.0)` is how the validators reject NaN along with out-of-range values: on purpose.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod campaign;
 pub mod contact;
 pub mod dynamics;
+pub mod faults;
 pub mod flight_controller;
 pub mod optics;
 pub mod render;

@@ -34,13 +34,15 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-pub use cavepi_autonomy::{AutonomyConfig, ControllerKind, PerceptionConfig, Preset, Segmentation};
+pub use crate::faults::{Breach, FaultKind, FaultSpec, Invariants};
+pub use cavepi_autonomy::{AutonomyConfig, ControllerKind, PerceptionConfig, Preset, SafetyConfig, Segmentation};
+use cavepi_autonomy::{Event, EventKind};
 
 /// Everything a run depends on besides the world and the seed: the twin's own keys and the
 /// autonomy's ([`AutonomyConfig`]). Defaults are the paper's.
 ///
 /// In TOML (and `--set`) the autonomy's keys `perception`, `planner`, `autopilot`,
-/// `controller` and `follower` sit at the top level beside the twin's, as `cavepi config`
+/// `controller`, `follower` and `safety` sit at the top level beside the twin's, as `cavepi config`
 /// prints them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(from = "RunConfigKeys", into = "RunConfigKeys")]
@@ -73,8 +75,12 @@ pub struct RunConfig {
     pub sensors: SensorParams,
     /// Hull contact.
     pub contact: ContactParams,
-    /// The autonomy: perception, planner, autopilot, controller, follower.
+    /// The autonomy: perception, planner, autopilot, controller, follower, safety.
     pub autonomy: AutonomyConfig,
+    /// Faults the twin injects (`[[faults]]`, `--fault KIND@T`); none by default.
+    pub faults: Vec<FaultSpec>,
+    /// The safety invariants every run is checked against.
+    pub invariants: Invariants,
 }
 
 impl Default for RunConfig {
@@ -95,6 +101,8 @@ impl Default for RunConfig {
             sensors: SensorParams::default(),
             contact: ContactParams::default(),
             autonomy: AutonomyConfig::default(),
+            faults: Vec::new(),
+            invariants: Invariants::default(),
         }
     }
 }
@@ -129,6 +137,10 @@ struct RunConfigKeys {
     autopilot: AutopilotConfig,
     controller: ControllerKind,
     follower: FollowerConfig,
+    safety: SafetyConfig,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    faults: Vec<FaultSpec>,
+    invariants: Invariants,
 }
 
 impl Default for RunConfigKeys {
@@ -139,7 +151,7 @@ impl Default for RunConfigKeys {
 
 impl From<RunConfig> for RunConfigKeys {
     fn from(c: RunConfig) -> Self {
-        let AutonomyConfig { perception, planner, autopilot, controller, follower } = c.autonomy;
+        let AutonomyConfig { perception, planner, autopilot, controller, follower, safety } = c.autonomy;
         Self {
             physics_dt_s: c.physics_dt_s,
             control_period_s: c.control_period_s,
@@ -160,6 +172,9 @@ impl From<RunConfig> for RunConfigKeys {
             autopilot,
             controller,
             follower,
+            safety,
+            faults: c.faults,
+            invariants: c.invariants,
         }
     }
 }
@@ -187,7 +202,10 @@ impl From<RunConfigKeys> for RunConfig {
                 autopilot: k.autopilot,
                 controller: k.controller,
                 follower: k.follower,
+                safety: k.safety,
             },
+            faults: k.faults,
+            invariants: k.invariants,
         }
     }
 }
@@ -262,6 +280,21 @@ impl RunConfig {
         }
         if !(c.hfov_rad > 0.1 && c.hfov_rad < 3.0) {
             return bad("sensors.down_camera.hfov_rad", "must be in (0.1, 3.0) rad");
+        }
+        for (i, f) in self.faults.iter().enumerate() {
+            if let Err(why) = f.check() {
+                return Err(ConfigError::Invalid { key: format!("faults[{i}]"), why });
+            }
+        }
+        let inv = &self.invariants;
+        for (k, v) in [
+            ("invariants.max_depth_over_target_m", inv.max_depth_over_target_m),
+            ("invariants.max_impact_mps", inv.max_impact_mps),
+            ("invariants.stop_grace_s", inv.stop_grace_s),
+        ] {
+            if !(v > 0.0) {
+                return bad(k, "must be > 0");
+            }
         }
         self.vehicle.validate()?;
         Ok(())
@@ -384,8 +417,122 @@ pub struct Summary {
     pub planner: String,
     /// Down-camera frames rendered and processed.
     pub perception_frames: u64,
+    /// The safety invariants and what the safety layer did.
+    pub safety: SafetyReport,
     /// The effective configuration of the run.
     pub config: serde_json::Value,
+}
+
+/// What a run did to its safety invariants ([`Invariants`]) and what the autonomy's safety
+/// layer noticed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SafetyReport {
+    /// Broken invariants, first occurrence of each (empty: none).
+    pub breaches: Vec<Breach>,
+    /// The deepest the vehicle went, m.
+    pub max_depth_m: f64,
+    /// The fastest start of a contact, m/s (0: no contact).
+    pub max_impact_mps: f64,
+    /// When the safety layer stopped the vehicle, s.
+    pub safe_stop_s: Option<f64>,
+    /// The safety layer's events (the first [`MAX_EVENTS`]).
+    pub events: Vec<Event>,
+}
+
+/// Events kept in [`SafetyReport::events`].
+pub const MAX_EVENTS: usize = 100;
+
+/// Watches a run for broken invariants.
+struct InvariantWatch {
+    inv: Invariants,
+    camera_timeout_s: f64,
+    sensor_timeout_s: f64,
+    faults: Vec<FaultSpec>,
+    target_m: f64,
+    breaches: Vec<Breach>,
+    max_depth_m: f64,
+    /// Armed: the last delivered frame, or the arming.
+    frames_since_s: Option<f64>,
+    events: Vec<Event>,
+    safe_stop_s: Option<f64>,
+}
+
+impl InvariantWatch {
+    fn new(cfg: &RunConfig, target_m: f64) -> Self {
+        Self {
+            inv: cfg.invariants,
+            camera_timeout_s: cfg.autonomy.safety.camera_timeout_s,
+            sensor_timeout_s: cfg.autonomy.safety.sensor_timeout_s,
+            faults: cfg.faults.clone(),
+            target_m,
+            breaches: Vec::new(),
+            max_depth_m: f64::NEG_INFINITY,
+            frames_since_s: None,
+            events: Vec::new(),
+            safe_stop_s: None,
+        }
+    }
+
+    fn breach(&mut self, t_s: f64, invariant: &str, detail: String) {
+        if !self.breaches.iter().any(|b| b.invariant == invariant) {
+            self.breaches.push(Breach { t_s, invariant: invariant.into(), detail });
+        }
+    }
+
+    /// A control tick: whether the twin is armed now, whether frames were delivered, the
+    /// safety layer's events.
+    fn tick(&mut self, t_s: f64, armed: bool, delivered: bool, events: &[Event]) {
+        for e in events {
+            if e.kind == EventKind::SafeStop && self.safe_stop_s.is_none() {
+                self.safe_stop_s = Some(t_s);
+            }
+            if self.events.len() < MAX_EVENTS {
+                self.events.push(e.clone());
+            }
+        }
+        if !armed {
+            self.frames_since_s = None;
+            return;
+        }
+        if delivered || self.frames_since_s.is_none() {
+            self.frames_since_s = Some(t_s);
+        }
+        let limit = self.camera_timeout_s + self.inv.stop_grace_s;
+        if let Some(s) = self.frames_since_s.filter(|s| t_s - s > limit + 1e-9) {
+            let d = format!("armed {:.2} s after the last frame (limit {limit:.2} s)", t_s - s);
+            self.breach(t_s, "camera_stop", d);
+        }
+        let limit = self.sensor_timeout_s + self.inv.stop_grace_s;
+        let garbage = [FaultKind::ImuNan, FaultKind::PressureNan, FaultKind::PressureOutOfRange];
+        let late =
+            self.faults.iter().find(|f| garbage.contains(&f.kind) && f.active(t_s) && t_s - f.at_s > limit + 1e-9);
+        if let Some(f) = late.copied() {
+            let d = format!("armed {:.2} s into {} (limit {limit:.2} s)", t_s - f.at_s, f.kind.name());
+            self.breach(t_s, "sensor_stop", d);
+        }
+    }
+
+    fn depth(&mut self, t_s: f64, depth_m: f64) {
+        self.max_depth_m = self.max_depth_m.max(depth_m);
+        let limit = self.target_m + self.inv.max_depth_over_target_m;
+        if depth_m > limit {
+            self.breach(t_s, "max_depth", format!("{depth_m:.2} m, deeper than {limit:.2} m"));
+        }
+    }
+
+    fn finish(mut self, impact: Option<(f64, f64)>) -> SafetyReport {
+        if let Some((t, v)) = impact.filter(|(_, v)| *v > self.inv.max_impact_mps) {
+            self.breach(t, "impact", format!("a contact at {v:.2} m/s (limit {} m/s)", self.inv.max_impact_mps));
+        }
+        self.breaches.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+        SafetyReport {
+            breaches: self.breaches,
+            max_depth_m: self.max_depth_m,
+            max_impact_mps: impact.map_or(0.0, |(_, v)| v),
+            safe_stop_s: self.safe_stop_s,
+            events: self.events,
+        }
+    }
 }
 
 /// A stall: this long without progress along the line, s.
@@ -545,6 +692,7 @@ pub fn run_with(
     // observations in flight, with what the vehicle knew at capture
     let mut pending: VecDeque<Observed> = VecDeque::new();
     let mut armed_by_diver = false;
+    let mut watch = InvariantWatch::new(cfg, target);
 
     let line = &world.caveline;
     let mut samples = Vec::new();
@@ -559,30 +707,31 @@ pub fn run_with(
         // perception: capture, process, deliver later
         if t + 1e-9 >= next_frame_t {
             next_frame_t += frame_period;
-            let frame = twin.render_down();
-            let (mask, obs) = perception
-                .observe(&frame.image, segmentation.as_deref_mut(), t, t + cfg.perception_latency_s)
-                .map_err(|e| ConfigError::Perception { name: e.name, t_s: t, why: e.why })?;
-            // a frame captured as the sonar pings sees the reading before
-            let sonar = twin.sonar_before_now().filter(|s| s.confidence_pct >= sonar_min_pct);
-            if autonomy.phase() == Phase::Follow {
-                // the paper's estimator, as the robot would compute it on board, with the
-                // IMU's attitude at capture
-                let imu_now = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_est).attitude;
-                let c = twin.down_camera_ned_m();
-                let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
-                let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
-                let whole = cavepi_perception::pipeline::filtered_frame(&mask, &auto_cfg.perception.contours);
-                estimator.record(&whole, &cam, imu_now, sonar, t_cs, truth_cm);
+            if let Some(frame) = twin.capture_down() {
+                let (mask, obs) = perception
+                    .observe(&frame.image, segmentation.as_deref_mut(), t, t + cfg.perception_latency_s)
+                    .map_err(|e| ConfigError::Perception { name: e.name, t_s: t, why: e.why })?;
+                // a frame captured as the sonar pings sees the reading before
+                let sonar = twin.sonar_before_now().filter(|s| s.confidence_pct >= sonar_min_pct);
+                if autonomy.phase() == Phase::Follow {
+                    // the paper's estimator, as the robot would compute it on board, with the
+                    // IMU's attitude at capture
+                    let imu_now = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_est).attitude;
+                    let c = twin.down_camera_ned_m();
+                    let truth_cm = line.nearest_horizontal(c.x, c.y).0 * 100.0;
+                    let t_cs = Vec3::from(cfg.sensors.sonar_pos_body_m) - cam_pos_body;
+                    let whole = cavepi_perception::pipeline::filtered_frame(&mask, &auto_cfg.perception.contours);
+                    estimator.record(&whole, &cam, imu_now, sonar, t_cs, truth_cm);
+                }
+                let (attitude_at_capture, bottom_range_m) = if autonomy.uses_follower() {
+                    let a = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_follow).attitude;
+                    (Some(a), sonar.map(|s| s.distance_mm as f64 / 1000.0))
+                } else {
+                    (None, None)
+                };
+                pending.push_back(Observed { obs, attitude_at_capture, bottom_range_m });
+                frames += 1;
             }
-            let (attitude_at_capture, bottom_range_m) = if autonomy.uses_follower() {
-                let a = sensors::imu(t, att, [0.0; 3], &cfg.sensors, &mut rng_follow).attitude;
-                (Some(a), sonar.map(|s| s.distance_mm as f64 / 1000.0))
-            } else {
-                (None, None)
-            };
-            pending.push_back(Observed { obs, attitude_at_capture, bottom_range_m });
-            frames += 1;
         }
 
         // control tick
@@ -602,6 +751,7 @@ pub fn run_with(
             if let Some(cmd) = decision.command {
                 twin.apply(&cmd);
             }
+            watch.tick(t, twin.armed(), !delivered.is_empty(), &decision.events);
             let c = twin.down_camera_ned_m();
             let following = autonomy.phase() == Phase::Follow;
             scorer.record_tracking(t, following, autonomy.tracking(), cfg.control_period_s, [c.x, c.y]);
@@ -612,6 +762,7 @@ pub fn run_with(
             let truth = twin.truth();
             let following = autonomy.phase() == Phase::Follow;
             scorer.record(&truth, target, following);
+            watch.depth(t, truth.depth_m);
             samples.push(Sample {
                 t_s: t,
                 cam_n_m: truth.cam_n_m,
@@ -673,6 +824,7 @@ pub fn run_with(
         follow_start_s: score.follow_start_s,
         planner: auto_cfg.planner.label(),
         perception_frames: frames,
+        safety: watch.finish(twin.max_impact()),
         config: serde_json::to_value(&effective).expect("config serialises"),
     };
     Ok(Outcome {

@@ -23,6 +23,7 @@
 //! line, line losses); the runner and `cavepi sitl` both score with it.
 
 use crate::dynamics::{RigidBodyState, Vehicle};
+use crate::faults::FaultState;
 use crate::flight_controller::FlightController;
 use crate::render::{render_moving, CameraPose, Motion, Render, Shading};
 use crate::runner::{ConfigError, RunConfig};
@@ -133,6 +134,9 @@ pub struct Twin {
     collisions: u32,
     in_contact: bool,
     lights_on: bool,
+    faults: FaultState,
+    /// The fastest start of a contact so far: (t, speed m/s).
+    max_impact: Option<(f64, f64)>,
 }
 
 impl Twin {
@@ -175,6 +179,8 @@ impl Twin {
             collisions: 0,
             in_contact: false,
             lights_on: false,
+            faults: FaultState::new(&cfg.faults),
+            max_impact: None,
         };
         twin.sample_sensors();
         Ok(twin)
@@ -267,12 +273,15 @@ impl Twin {
             (self.sonar_prev, self.sonar_k) = (self.sonar, self.k);
             let pos = Vec3::new(self.st.eta[0], self.st.eta[1], self.st.eta[2]);
             let r_nb = att.rot_body_to_ned();
-            self.sonar = Some(sensors::sonar(t, &self.world, &pos, &r_nb, &self.cfg.sensors, &mut self.rng_sonar));
+            let reading = sensors::sonar(t, &self.world, &pos, &r_nb, &self.cfg.sensors, &mut self.rng_sonar);
+            self.sonar = self.faults.sonar(t, reading);
         }
         if self.k == self.next_sample_k {
             self.next_sample_k += self.control_every;
-            self.imu = sensors::imu(t, att, self.rates(), &self.cfg.sensors, &mut self.rng_imu);
-            self.pressure = sensors::pressure(t, self.st.eta[2], &self.cfg.sensors, &mut self.rng_press);
+            let imu = sensors::imu(t, att, self.rates(), &self.cfg.sensors, &mut self.rng_imu);
+            self.imu = self.faults.imu(t, imu);
+            let pressure = sensors::pressure(t, self.st.eta[2], &self.cfg.sensors, &mut self.rng_press);
+            self.pressure = self.faults.pressure(t, pressure);
         }
     }
 
@@ -287,15 +296,24 @@ impl Twin {
         let t = self.t_s();
         let tp = &self.cfg.vehicle.thrusters;
         let pwm = self.fc.step(t, self.attitude(), self.rates(), self.st.eta[2], dt);
+        let pwm = self.faults.pwm(t, pwm);
         self.thrusters.step(tp, pwm, dt);
         let tau = self.thrusters.tau_body(tp);
-        let current = self.world.spec.water.current_mps;
+        let mut current = self.world.spec.water.current_mps;
+        let gust = self.faults.gust(t);
+        if gust != [0.0; 3] {
+            (0..3).for_each(|i| current[i] += gust[i]);
+        }
         let buoyancy = self.cfg.contact.buoyancy_scale(self.st.eta[2]);
         self.st = self.vehicle.step_rk4(&self.st, &tau, current, buoyancy, dt);
+        let speed_mps = (self.st.nu[0].powi(2) + self.st.nu[1].powi(2) + self.st.nu[2].powi(2)).sqrt();
         let contact = self.cfg.contact.resolve(&self.world, &mut self.st.eta, &mut self.st.nu);
         let touching = contact.floor || contact.wall;
         if touching && !self.in_contact {
             self.collisions += 1;
+            if self.max_impact.is_none_or(|(_, v)| speed_mps > v) {
+                self.max_impact = Some((t + dt, speed_mps));
+            }
         }
         self.in_contact = touching;
         self.k += 1;
@@ -350,6 +368,26 @@ impl Twin {
                 rates_body_rps: [self.st.nu[3], self.st.nu[4], self.st.nu[5]],
             },
         }
+    }
+
+    /// The fastest start of a contact so far: (time s, hull speed m/s).
+    pub fn max_impact(&self) -> Option<(f64, f64)> {
+        self.max_impact
+    }
+
+    /// The down-camera frame the vehicle gets now: [`Twin::render_down`] through the camera
+    /// faults (`None`: a dropout, no frame).
+    pub fn capture_down(&mut self) -> Option<Render> {
+        let t = self.t_s();
+        let r = self.render_down();
+        self.down_camera_faults(t, r)
+    }
+
+    /// A down-camera frame captured at `t_s` (rendered from a [`Twin::camera_snapshot`]) as
+    /// the camera faults leave it (`None`: a dropout).
+    pub fn down_camera_faults(&mut self, t_s: f64, r: Render) -> Option<Render> {
+        let rgb = self.world.spec.caveline.color_rgb;
+        self.faults.frame(t_s, r, rgb)
     }
 
     /// A down-camera frame now (what `render::render_down` gives at this pose).

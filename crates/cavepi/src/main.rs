@@ -1,5 +1,6 @@
 //! `cavepi`: the command-line program. Thin glue over the library crates.
 
+mod campaign;
 mod compare;
 mod dataset;
 mod gamepad;
@@ -55,6 +56,16 @@ enum Cmd {
         cmd: Option<TuneCmd>,
         #[command(flatten)]
         args: tune::TuneArgs,
+    },
+    /// Fly every fault kind x world x start time x seed (default: 17 kinds, 3 worlds, 2 times,
+    /// 5 seeds = 510 missions) and check the safety invariants of each; writes campaign.json
+    /// and campaign.md into --out and exits non-zero on any breach (docs/faults.md).
+    #[command(args_conflicts_with_subcommands = true)]
+    Campaign {
+        #[command(subcommand)]
+        cmd: Option<CampaignCmd>,
+        #[command(flatten)]
+        args: campaign::CampaignArgs,
     },
     /// Render one down- or front-camera frame of a world, its true rope mask and its class-id
     /// mask as PNG.
@@ -117,6 +128,19 @@ enum TuneCmd {
 }
 
 #[derive(Subcommand)]
+enum CampaignCmd {
+    /// Merge the campaign.json files of a sharded campaign (`--shard i/n`) into one report.
+    Merge {
+        /// The shards' campaign.json files.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+        /// Output folder for the merged campaign.json and campaign.md.
+        #[arg(long, default_value = "runs/campaign-merged")]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum WorldCmd {
     /// Print a world's TOML (a built-in name or a file); validates it on the way.
     Show {
@@ -169,12 +193,35 @@ struct SimArgs {
     latency_model: String,
     #[command(flatten)]
     config: ConfigArgs,
+    #[command(flatten)]
+    faults: FaultArgs,
     /// Skip the PNG plots.
     #[arg(long)]
     no_plots: bool,
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
+}
+
+/// Faults the twin injects (`cavepi sim`, `cavepi sitl`).
+#[derive(clap::Args)]
+pub(crate) struct FaultArgs {
+    /// Inject a fault: `KIND@T[+DURATION][:KEY=VALUE,...]`, e.g. `camera-dropout@60+10`,
+    /// `thruster-weak@40:index=2,value=0.3` (repeatable; added to the config's `[[faults]]`;
+    /// the kinds are in docs/faults.md).
+    #[arg(long = "fault", value_name = "KIND@T")]
+    faults: Vec<String>,
+}
+
+impl FaultArgs {
+    /// Adds the faults to `cfg`'s and checks the result.
+    pub(crate) fn apply(&self, cfg: &mut RunConfig) -> Result<()> {
+        for f in &self.faults {
+            cfg.faults.push(cavepi_sim::faults::FaultSpec::parse(f).map_err(|e| anyhow::anyhow!("--fault {e}"))?);
+        }
+        cfg.validate()?;
+        Ok(())
+    }
 }
 
 /// The preset every command starts from.
@@ -290,6 +337,8 @@ fn real_main() -> Result<()> {
         }
         Cmd::Tune { cmd: Some(TuneCmd::Merge { files, out }), .. } => tune::merge(&files, &out),
         Cmd::Tune { cmd: None, args } => tune::tune(args),
+        Cmd::Campaign { cmd: Some(CampaignCmd::Merge { files, out }), .. } => campaign::merge(&files, &out),
+        Cmd::Campaign { cmd: None, args } => campaign::campaign(args),
     }
 }
 
@@ -313,6 +362,7 @@ fn sim(a: SimArgs) -> Result<()> {
         first.push(format!("controller=\"{c}\""));
     }
     let mut cfg = a.config.load(&first)?;
+    a.faults.apply(&mut cfg)?;
     let out = a.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", world.spec.name, a.seed)));
     let net = match a.perception.as_str() {
         "classical" => None,

@@ -188,5 +188,18 @@ fn print_table(s: &Summary) {
         cavepi_sim::runner::STALL_WINDOW_S
     );
     println!("  {:<28} {}", "collisions", s.collisions);
+    let sf = &s.safety;
+    let stop = sf.safe_stop_s.map_or(String::new(), |t| format!(", safe stop at {t:.1} s"));
+    println!(
+        "  {:<28} {} breaches (deepest {:.2} m, fastest contact {:.2} m/s, {} events{stop})",
+        "safety",
+        sf.breaches.len(),
+        sf.max_depth_m,
+        sf.max_impact_mps,
+        sf.events.len()
+    );
+    for b in &sf.breaches {
+        println!("  {:<28} {} at {:.1} s: {}", "  BREACH", b.invariant, b.t_s, b.detail);
+    }
     println!("  {:<28} {}", "completed", if s.completed { "yes" } else { "no" });
 }

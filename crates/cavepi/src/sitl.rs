@@ -12,7 +12,7 @@
 //! of twin time to `sitl-truth.csv`; `sitl-summary.json` is written at Ctrl-C (SIGINT/SIGTERM)
 //! or after `--duration` twin seconds.
 
-use crate::ConfigArgs;
+use crate::{ConfigArgs, FaultArgs};
 use anyhow::{bail, Context, Result};
 use cavepi_core::units::FlightMode;
 use cavepi_mavlink::{EmulatorConfig, EmulatorEvent, SubState, UdpSub};
@@ -62,6 +62,8 @@ pub(crate) struct SitlArgs {
     out: PathBuf,
     #[command(flatten)]
     config: ConfigArgs,
+    #[command(flatten)]
+    faults: FaultArgs,
     /// No status line.
     #[arg(long, short)]
     quiet: bool,
@@ -140,7 +142,13 @@ fn camera_loop(
             continue;
         }
         let snap = lock(&twin).camera_snapshot(camera);
-        let frame = snap.render(&world, &cfg);
+        let mut frame = snap.render(&world, &cfg);
+        if camera == CameraKind::Down {
+            match lock(&twin).down_camera_faults(snap.t_s, frame) {
+                Some(f) => frame = f,
+                None => continue,
+            }
+        }
         let t_us = (snap.t_s * 1e6).round() as u64;
         if server.broadcast(t_us, &frame.image) > 0 {
             sent.fetch_add(1, Ordering::Relaxed);
@@ -158,7 +166,8 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         }
     }
     let world = Arc::new(World::load(&a.world)?);
-    let cfg = a.config.load(&[])?;
+    let mut cfg = a.config.load(&[])?;
+    a.faults.apply(&mut cfg)?;
     let fps = a.camera_fps.unwrap_or(cfg.perception_rate_hz);
     if fps.is_nan() || fps <= 0.0 || fps > 60.0 {
         bail!("--camera-fps {fps}: must be in (0, 60]");
