@@ -1,0 +1,125 @@
+//! The topics the nodes publish and read, with their ROS 2 types, and the DDS entities behind
+//! them (ros2-client over RustDDS: no ROS install needed).
+//!
+//! Every topic is reliable, volatile, keep-last 10 (the authors' queue depth). On the DDS wire a
+//! topic `/ns/name` is `rt/ns/name` and a type `pkg/Name` is `pkg::msg::dds_::Name_`.
+
+use crate::msg::RosType;
+use anyhow::{Context as _, Result};
+use ros2_client::{
+    Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile, Subscription,
+};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+/// A topic: namespace (`/` for the root) and name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Topic {
+    /// `/` or `/down_camera`.
+    pub namespace: &'static str,
+    /// The base name (no slash).
+    pub name: &'static str,
+}
+
+impl Topic {
+    const fn root(name: &'static str) -> Self {
+        Self { namespace: "/", name }
+    }
+
+    /// The ROS 2 name, `/name` or `/ns/name`.
+    pub fn ros_name(&self) -> String {
+        if self.namespace == "/" {
+            format!("/{}", self.name)
+        } else {
+            format!("{}/{}", self.namespace, self.name)
+        }
+    }
+
+    /// The DDS topic name, `rt/...`.
+    pub fn dds_name(&self) -> String {
+        format!("rt{}", self.ros_name())
+    }
+}
+
+/// The down camera's frames, `sensor_msgs/Image` rgb8, at the camera's rate (perception node).
+pub const DOWN_IMAGE: Topic = Topic { namespace: "/down_camera", name: "image_raw" };
+/// The camera frame with the detected mask and line segments drawn, `sensor_msgs/Image` bgr8,
+/// once per perceived frame (perception node; the authors' `map`).
+pub const MAP: Topic = Topic::root("map");
+/// The fitted line segments, `std_msgs/Float32MultiArray`, x1 y1 x2 y2 per line, px (perception).
+pub const DETECTED_LINES: Topic = Topic::root("detected_lines");
+/// The line pixel nearest the image centre, `geometry_msgs/Point` (u, v, 0) px (perception).
+pub const CLOSEST_POINT: Topic = Topic::root("closest_point");
+/// The whole observation with its capture stamp, `std_msgs/String` JSON
+/// ([`crate::observation::StampedObservation`]); the control node's input.
+pub const LINE_OBSERVATION: Topic = Topic::root("line_observation");
+/// The planner's heading error psi, deg, `std_msgs/Float32` (control node).
+pub const ANGLE: Topic = Topic::root("angle");
+/// The planner's direction, `std_msgs/String` `straight` / `turn` / `lost` (control node).
+pub const STATE: Topic = Topic::root("state");
+/// The planner's next waypoint, `geometry_msgs/Point` (u, v, 0) px (control node).
+pub const WAYPOINTS: Topic = Topic::root("waypoints");
+/// The autopilot's phase, `std_msgs/String` (`disarmed`, `arming`, `acquire`, `depth_hold`,
+/// `follow`) (control node).
+pub const PHASE: Topic = Topic::root("phase");
+/// Depth from the pressure sensor, m, positive down, `std_msgs/Float32` (control node).
+pub const DEPTH_M: Topic = Topic::root("depth_m");
+/// Absolute pressure, Pa, `sensor_msgs/FluidPressure` (control node).
+pub const PRESSURE: Topic = Topic::root("pressure");
+/// The sonar's accepted bottom range, m, `sensor_msgs/Range` (control node).
+pub const SONAR: Topic = Topic::root("sonar");
+/// Attitude (body FRD relative to NED) and body rates, `sensor_msgs/Imu` (control node).
+pub const IMU: Topic = Topic::root("imu");
+
+/// The authors' queue depth.
+pub const QUEUE_DEPTH: usize = 10;
+
+/// The QoS of every topic.
+pub fn qos() -> QosProfile {
+    use ros2_client::qos::{Durability, History, WhenFull};
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: QUEUE_DEPTH })
+}
+
+/// A ROS 2 node on a DDS domain.
+pub struct RosNode {
+    node: Node,
+}
+
+impl RosNode {
+    /// A node `/name` on `domain_id`.
+    pub fn new(name: &str, domain_id: u16) -> Result<Self> {
+        let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id))
+            .with_context(|| format!("cannot start DDS on domain {domain_id}"))?;
+        let node = ctx
+            .new_node(NodeName::new("/", name)?, NodeOptions::new().enable_rosout(false))
+            .with_context(|| format!("cannot create the ROS 2 node {name}"))?;
+        Ok(Self { node })
+    }
+
+    fn topic<M: RosType>(&self, t: Topic) -> Result<ros2_client::dds::rustdds::Topic> {
+        let name = Name::new(t.namespace, t.name).with_context(|| format!("topic name {}", t.ros_name()))?;
+        self.node
+            .create_topic(&name, MessageTypeName::new(M::PACKAGE, M::NAME), &qos())
+            .with_context(|| format!("cannot create the topic {}", t.ros_name()))
+    }
+
+    /// A publisher on `t`.
+    pub fn publisher<M: RosType + Serialize>(&mut self, t: Topic) -> Result<Publisher<M>> {
+        let topic = self.topic::<M>(t)?;
+        self.node.create_publisher(&topic, None).with_context(|| format!("cannot publish {}", t.ros_name()))
+    }
+
+    /// A subscription to `t`.
+    pub fn subscription<M: RosType + DeserializeOwned + 'static>(&mut self, t: Topic) -> Result<Subscription<M>> {
+        let topic = self.topic::<M>(t)?;
+        self.node.create_subscription(&topic, None).with_context(|| format!("cannot subscribe to {}", t.ros_name()))
+    }
+
+    /// Readers discovered on `t` (any node, this one's included).
+    pub fn subscribers(&self, t: Topic) -> usize {
+        self.node.subscription_count(&t.ros_name())
+    }
+}
