@@ -15,9 +15,13 @@
 //! [`topics`] and docs/ros2.md.
 #![deny(missing_docs)]
 
+pub mod control_node;
 pub mod fallback;
 pub mod logtap;
 pub mod msg;
 pub mod observation;
+pub mod perception_node;
 pub mod topics;
 
+pub use control_node::{run_control_node, ControlNodeConfig};
+pub use perception_node::{run_perception_node, PerceptionEnd, PerceptionNodeConfig};

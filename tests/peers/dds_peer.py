@@ -1,0 +1,269 @@
+"""A Cyclone DDS peer for the cavepi ROS 2 nodes, with the ROS 2 Humble types written out as
+IDL structs here (no ROS install): topic `x` is `rt/x`, type `pkg/Name` is
+`pkg::msg::dds_::Name_`, final extensibility, XCDR1 (what rmw_cyclonedds_cpp uses).
+
+  perception --seconds S [--domain D]         read the perception node's topics; print what arrived
+  control --template F --dds-s A --udp-s B --dds-again-s C --udp-port P
+                                  publish line_observation (the template re-stamped now) at
+                                  5 Hz on DDS for A s, as UDP datagrams only for B s, on DDS
+                                  again for C s; read the control node's topics; print them
+
+The last line of stdout is one JSON object: {"topics": {name: {"count": n, "last": {...}}}}.
+"""
+
+import argparse
+import json
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+
+from cyclonedds.core import Qos, Policy
+from cyclonedds.domain import DomainParticipant
+from cyclonedds.idl import IdlStruct
+from cyclonedds.idl.types import int32, uint32, uint8, float32, float64, sequence, array
+import cyclonedds.idl.annotations as annotate
+from cyclonedds.pub import DataWriter
+from cyclonedds.sub import DataReader
+from cyclonedds.topic import Topic
+from cyclonedds.util import duration
+
+
+@dataclass
+@annotate.final
+class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+@annotate.final
+class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+@annotate.final
+class String_(IdlStruct, typename="std_msgs::msg::dds_::String_"):
+    data: str
+
+
+@dataclass
+@annotate.final
+class Float32(IdlStruct, typename="std_msgs::msg::dds_::Float32_"):
+    data: float32
+
+
+@dataclass
+@annotate.final
+class MultiArrayDimension(IdlStruct, typename="std_msgs::msg::dds_::MultiArrayDimension_"):
+    label: str
+    size: uint32
+    stride: uint32
+
+
+@dataclass
+@annotate.final
+class MultiArrayLayout(IdlStruct, typename="std_msgs::msg::dds_::MultiArrayLayout_"):
+    dim: sequence[MultiArrayDimension]
+    data_offset: uint32
+
+
+@dataclass
+@annotate.final
+class Float32MultiArray(IdlStruct, typename="std_msgs::msg::dds_::Float32MultiArray_"):
+    layout: MultiArrayLayout
+    data: sequence[float32]
+
+
+@dataclass
+@annotate.final
+class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+@annotate.final
+class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+    x: float64
+    y: float64
+    z: float64
+    w: float64
+
+
+@dataclass
+@annotate.final
+class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+@annotate.final
+class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
+    header: Header
+    height: uint32
+    width: uint32
+    encoding: str
+    is_bigendian: uint8
+    step: uint32
+    data: sequence[uint8]
+
+
+@dataclass
+@annotate.final
+class Range(IdlStruct, typename="sensor_msgs::msg::dds_::Range_"):
+    header: Header
+    radiation_type: uint8
+    field_of_view: float32
+    min_range: float32
+    max_range: float32
+    range: float32
+
+
+@dataclass
+@annotate.final
+class Imu(IdlStruct, typename="sensor_msgs::msg::dds_::Imu_"):
+    header: Header
+    orientation: Quaternion
+    orientation_covariance: array[float64, 9]
+    angular_velocity: Vector3
+    angular_velocity_covariance: array[float64, 9]
+    linear_acceleration: Vector3
+    linear_acceleration_covariance: array[float64, 9]
+
+
+@dataclass
+@annotate.final
+class FluidPressure(IdlStruct, typename="sensor_msgs::msg::dds_::FluidPressure_"):
+    header: Header
+    fluid_pressure: float64
+    variance: float64
+
+
+QOS = Qos(
+    Policy.Reliability.Reliable(duration(seconds=1)),
+    Policy.Durability.Volatile,
+    Policy.History.KeepLast(10),
+    Policy.DataRepresentation(use_cdrv0_representation=True),
+)
+
+
+def summary(topic, m):
+    """What the test checks of a sample (images: size and a checksum, not the pixels)."""
+    if isinstance(m, Image):
+        return {"stamp": [m.header.stamp.sec, m.header.stamp.nanosec], "frame_id": m.header.frame_id,
+                "width": m.width, "height": m.height, "encoding": m.encoding, "step": m.step,
+                "len": len(m.data), "sum": sum(m.data)}
+    if isinstance(m, String_):
+        return {"data": m.data}
+    if isinstance(m, Float32MultiArray):
+        return {"dims": [[d.label, d.size, d.stride] for d in m.layout.dim], "data": list(m.data)}
+    if isinstance(m, Imu):
+        o = m.orientation
+        return {"stamp": [m.header.stamp.sec, m.header.stamp.nanosec], "frame_id": m.header.frame_id,
+                "q": [o.x, o.y, o.z, o.w], "rates": [m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z],
+                "lin_cov0": m.linear_acceleration_covariance[0]}
+    if isinstance(m, FluidPressure):
+        return {"fluid_pressure": m.fluid_pressure}
+    if isinstance(m, Range):
+        return {"range": m.range, "fov": m.field_of_view}
+    if isinstance(m, Point):
+        return {"x": m.x, "y": m.y, "z": m.z}
+    if isinstance(m, Float32):
+        return {"data": m.data}
+    return {"repr": repr(m)}
+
+
+class Readers:
+    def __init__(self, dp, topics):
+        self.readers = {name: DataReader(dp, Topic(dp, "rt/" + name, t), qos=QOS) for name, t in topics}
+        self.seen = {name: {"count": 0, "values": [], "last": None} for name, _ in topics}
+
+    def poll(self):
+        for name, r in self.readers.items():
+            for m in r.take(N=100):
+                if type(m).__name__ == "InvalidSample":
+                    continue  # a writer went away: no data
+                s = self.seen[name]
+                s["count"] += 1
+                s["last"] = summary(name, m)
+                if isinstance(m, String_) and name != "line_observation":
+                    if m.data not in s["values"]:
+                        s["values"].append(m.data)
+
+    def report(self):
+        print(json.dumps({"topics": self.seen}), flush=True)
+
+
+def perception(a):
+    dp = DomainParticipant(a.domain)
+    rs = Readers(dp, [("line_observation", String_), ("detected_lines", Float32MultiArray),
+                      ("closest_point", Point), ("map", Image), ("down_camera/image_raw", Image)])
+    end = time.time() + a.seconds
+    while time.time() < end:
+        rs.poll()
+        time.sleep(0.01)
+    rs.report()
+
+
+def control(a):
+    template = json.load(open(a.template))
+    dp = DomainParticipant(a.domain)
+    writer = DataWriter(dp, Topic(dp, "rt/line_observation", String_), qos=QOS)
+    rs = Readers(dp, [("phase", String_), ("angle", Float32), ("state", String_), ("waypoints", Point),
+                      ("depth_m", Float32), ("pressure", FluidPressure), ("imu", Imu)])
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    t0 = time.time()
+    seq = 0
+    sent = {"dds": 0, "udp": 0}
+    next_send = t0
+    total = a.dds_s + a.udp_s + a.dds_again_s
+    while time.time() - t0 < total:
+        now = time.time()
+        if now >= next_send:
+            next_send += 0.2
+            seq += 1
+            msg = dict(template)
+            sec, nsec = int(now), int((now % 1) * 1e9)
+            msg["header"] = {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": "down_camera"}
+            msg["done"] = {"sec": sec, "nanosec": nsec}
+            msg["seq"] = seq
+            el = now - t0
+            if a.dds_s <= el < a.dds_s + a.udp_s:
+                body = json.dumps({"type": "line_observation", "data": msg}).encode()
+                udp.sendto(body, ("127.0.0.1", a.udp_port))
+                sent["udp"] += 1
+            else:
+                writer.write(String_(data=json.dumps(msg)))
+                sent["dds"] += 1
+        rs.poll()
+        time.sleep(0.005)
+    rs.poll()
+    print(json.dumps({"sent": sent}), flush=True)
+    rs.report()
+
+
+def main():
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="mode", required=True)
+    pp = sub.add_parser("perception")
+    pp.add_argument("--seconds", type=float, required=True)
+    pc = sub.add_parser("control")
+    pc.add_argument("--template", required=True)
+    pc.add_argument("--dds-s", type=float, required=True)
+    pc.add_argument("--udp-s", type=float, required=True)
+    pc.add_argument("--dds-again-s", type=float, required=True)
+    pc.add_argument("--udp-port", type=int, required=True)
+    for q in (pp, pc):
+        q.add_argument("--domain", type=int, default=0)
+    a = p.parse_args()
+    {"perception": perception, "control": control}[a.mode](a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
