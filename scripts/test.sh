@@ -2,8 +2,9 @@
 # The one test command (README.md): exactly what CI runs, in tiers.
 #   0. environment: a Python virtual environment with the peers we test against
 #      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
-#      imageio-ffmpeg), created here if missing; from Debian gcc + linux-libc-dev (the V4L2
-#      layout test) if missing
+#      imageio-ffmpeg, cyclonedds), created here if missing; from Debian gcc + linux-libc-dev
+#      (the V4L2 layout test) and iproute2 + util-linux (the DDS tests' private network
+#      namespace, `unshare -rn`) if missing
 #   1. formatting and lints, warnings as errors; the main job builds with no system library
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin
@@ -24,6 +25,11 @@ if ! command -v cc >/dev/null 2>&1 || [ ! -f /usr/include/linux/videodev2.h ]; t
   # cavepi-v4l2's layout test compiles a C program against the kernel's videodev2.h
   echo "cc or linux/videodev2.h missing: installing gcc and linux-libc-dev with apt-get" >&2
   apt-get update -q && apt-get install -y -q gcc linux-libc-dev
+fi
+if ! command -v ip >/dev/null 2>&1 || ! command -v unshare >/dev/null 2>&1; then
+  # the DDS tests run inside `unshare -rn` with `ip` setting up its loopback (docs/ros2.md)
+  echo "ip or unshare missing: installing iproute2 and util-linux with apt-get" >&2
+  apt-get update -q && apt-get install -y -q iproute2 util-linux
 fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv || { apt-get update -q && apt-get install -y -q python3-venv && python3 -m venv .venv; }

@@ -6,7 +6,8 @@ IDL structs here (no ROS install): topic `x` is `rt/x`, type `pkg/Name` is
   control --template F --dds-s A --udp-s B --dds-again-s C --udp-port P
                                   publish line_observation (the template re-stamped now) at
                                   5 Hz on DDS for A s, as UDP datagrams only for B s, on DDS
-                                  again for C s; read the control node's topics; print them
+                                  again for C s (one garbage sample each way on the
+                                  way); read the control node's topics; print them
 
 The last line of stdout is one JSON object: {"topics": {name: {"count": n, "last": {...}}}}.
 """
@@ -234,6 +235,10 @@ def control(a):
             msg["done"] = {"sec": sec, "nanosec": nsec}
             msg["seq"] = seq
             el = now - t0
+            if seq == 10:
+                writer.write(String_(data="not an observation"))  # the node must log it, not fail
+            if seq == 5 * int(a.dds_s) + 5:
+                udp.sendto(b"\xff not json", ("127.0.0.1", a.udp_port))
             if a.dds_s <= el < a.dds_s + a.udp_s:
                 body = json.dumps({"type": "line_observation", "data": msg}).encode()
                 udp.sendto(body, ("127.0.0.1", a.udp_port))

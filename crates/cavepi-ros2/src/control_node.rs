@@ -10,7 +10,7 @@
 //!                  waypoints ; command -> phase, depth_m ; + a `latency` line per frame
 //! ```
 //!
-//! `latency` (ms) per frame: `capture_to_receipt` (the stamp to this node), and
+//! Each frame's `observation` line has `stages_ms.via` (`dds` or `udp`). `latency` (ms) per frame: `capture_to_receipt` (the stamp to this node), and
 //! `frame_to_command` (the stamp to the control tick that sent the command made with it).
 
 use crate::fallback::{ReceiveSwitch, Transport, UdpReceiver};
@@ -218,17 +218,34 @@ struct Input {
     /// The capture stamp of the last frame delivered (a frame that came both ways, or late, is
     /// dropped).
     last_capture_unix_s: f64,
+    /// When the last frame was delivered (this clock), and whether its absence was reported.
+    delivered_s: Option<f64>,
+    silent: bool,
     quiet: bool,
 }
 
+/// Without a frame for this long (after the first), the observations are reported silent.
+pub const OBSERVATIONS_SILENT_AFTER_S: f64 = 2.0;
+
 impl Input {
-    fn deliver(&mut self, s: StampedObservation) -> bool {
+    /// Hands a frame to the loop (`stages_ms.via`: how it came); false once the loop is gone.
+    fn deliver(&mut self, s: StampedObservation, via: Transport) -> bool {
         let cap = s.header.stamp.as_secs_f64();
         if cap <= self.last_capture_unix_s {
             return true;
         }
         self.last_capture_unix_s = cap;
-        let p = s.into_perceived(self.clock.now_s(), Time::now().as_secs_f64());
+        let now = self.clock.now_s();
+        if self.silent {
+            self.silent = false;
+            self.log.put(now, "observations_back", json!({ "via": via.name() }));
+            if !self.quiet {
+                eprintln!("\ncontrol node: observations again, on {}", via.name());
+            }
+        }
+        self.delivered_s = Some(now);
+        let mut p = s.into_perceived(self.clock.now_s(), Time::now().as_secs_f64());
+        p.stages_ms["via"] = json!(via.name());
         self.tx.send(Ok(p)).is_ok()
     }
 
@@ -243,6 +260,17 @@ impl Input {
     fn run(mut self, stop: &AtomicBool) -> RunLog {
         let mut bad = 0u64;
         while !stop.load(Ordering::Relaxed) {
+            let now = self.clock.now_s();
+            if let Some(d) = self.delivered_s.filter(|d| !self.silent && now - d > OBSERVATIONS_SILENT_AFTER_S) {
+                self.silent = true;
+                self.log.put(now, "observations_silent", json!({ "since_s": d }));
+                if !self.quiet {
+                    eprintln!(
+                        "\ncontrol node: no observation for {OBSERVATIONS_SILENT_AFTER_S} s, on DDS or UDP; \
+                         the autopilot goes on as with a camera that shows nothing new"
+                    );
+                }
+            }
             let mut idle = true;
             loop {
                 let s = match self.sub.take() {
@@ -259,17 +287,16 @@ impl Input {
                 }
                 match StampedObservation::from_json(&s.data) {
                     Ok(o) => {
-                        if !self.deliver(o) {
+                        if !self.deliver(o, Transport::Dds) {
                             return self.log;
                         }
                     }
                     Err(e) => {
                         bad += 1;
-                        self.log.put(
-                            self.clock.now_s(),
-                            "bad_observation",
-                            json!({ "via": "dds", "error": e, "count": bad }),
-                        );
+                        if bad.is_power_of_two() {
+                            let data = json!({ "via": "dds", "error": e, "count": bad });
+                            self.log.put(self.clock.now_s(), "bad_observation", data);
+                        }
                     }
                 }
             }
@@ -296,13 +323,15 @@ impl Input {
                     if let Some(to) = switched {
                         self.switched(to);
                     }
-                    if take && !self.deliver(o) {
+                    if take && !self.deliver(o, Transport::Udp) {
                         return self.log;
                     }
                 }
                 Err(e) => {
                     bad += 1;
-                    self.log.put(t, "bad_observation", json!({ "via": "udp", "error": e, "count": bad }));
+                    if bad.is_power_of_two() {
+                        self.log.put(t, "bad_observation", json!({ "via": "udp", "error": e, "count": bad }));
+                    }
                 }
             }
         }
@@ -354,6 +383,8 @@ pub fn run_control_node(
         tx,
         log: side_log(),
         last_capture_unix_s: f64::NEG_INFINITY,
+        delivered_s: None,
+        silent: false,
         quiet: loop_cfg.quiet,
     };
     let flag = stop.clone();

@@ -8,7 +8,7 @@
 //! 2. the control node flying the MAVLink emulator (`cavepi_mavlink::UdpSub`): the peer
 //!    publishes `line_observation` on DDS, then as UDP datagrams only, then on DDS again, and
 //!    reads `phase`, `angle`, `state`, `depth_m`, `pressure`, `imu`; the node must arm, use
-//!    every path and switch to UDP and back.
+//!    every path, switch to UDP and back, and log (not fail on) a garbage sample each way.
 //!
 //! The one `#[test]` re-runs this binary under `unshare -rn` (a user and network namespace with
 //! only `lo`, multicast routed to it) with `CAVEPI_ROS2_NETNS=1`; in that child the same test
@@ -240,6 +240,9 @@ fn control_node(python: &Path, dir: &Path) {
     };
     let in_udp = frames.iter().filter(|f| (t_udp..t_dds).contains(&f["t_s"].as_f64().unwrap())).count();
     assert!(in_udp >= 10, "{in_udp} frames came by UDP");
+    // the garbage sample and datagram are logged, and flying went on
+    let bad: Vec<&str> = hops(&log, "bad_observation").iter().map(|l| l["data"]["via"].as_str().unwrap()).collect();
+    assert_eq!(bad, ["dds", "udp"], "{out}");
     // latency from the stamps: positive and small on one machine
     let lat = hops(&log, "latency");
     assert!(lat.len() >= 50, "{} latency lines", lat.len());

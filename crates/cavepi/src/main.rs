@@ -3,6 +3,7 @@
 mod compare;
 mod dataset;
 mod gamepad;
+mod node;
 mod perception;
 mod report;
 mod run;
@@ -79,6 +80,12 @@ enum Cmd {
     /// The autonomy (perception, planner, autopilot) against a vehicle on the wire: the twin's
     /// `cavepi sitl` or ArduSub and a Ping2 (docs/sitl.md). Writes run-log.jsonl into --out.
     Run(run::RunArgs),
+    /// The autonomy as two ROS 2 nodes (perception, control) linked by DDS topics, with the
+    /// authors' UDP JSON fallback (docs/ros2.md).
+    Node {
+        #[command(subcommand)]
+        cmd: node::NodeCmd,
+    },
     /// Drive a vehicle (or `cavepi sitl`) from the keyboard over MAVLink: the authors' map
     /// q w e / a d / z x c, i / k up / down, r / v power; 1 arm, 0 disarm, Esc quit
     /// (docs/vehicle.md). The current command is shown on one status line.
@@ -276,6 +283,7 @@ fn real_main() -> Result<()> {
         Cmd::Bench(a) => perception::bench(a),
         Cmd::Sitl(a) => sitl::sitl(a),
         Cmd::Run(a) => run::run(a),
+        Cmd::Node { cmd } => node::node(cmd),
         Cmd::Teleop(a) => teleop::teleop(a),
         Cmd::Dataset(a) => dataset::dataset(a),
         Cmd::Train(a) => train::train(a),

@@ -25,6 +25,7 @@ use anyhow::{bail, Context, Result};
 use cavepi_autonomy::{Autonomy, Perception};
 use cavepi_core::messages::RgbImage;
 use cavepi_mavlink::{Vehicle, VehicleConfig};
+use cavepi_sim::runner::RunConfig;
 use cavepi_vehicle::{
     start_camera, start_perception, start_sonar, CameraSource, End, FramePlayer, Latest, LoopConfig, LoopInputs,
     RunLog, SharedClock, WallClock,
@@ -107,7 +108,7 @@ impl FramePlayer for Files {
 }
 
 /// A camera flag: a stream (`tcp:`, V4L2) or files.
-fn parse_camera(src: &str, flag: &str) -> Result<CameraSource> {
+pub(crate) fn parse_camera(src: &str, flag: &str) -> Result<CameraSource> {
     if let Some(streamed) = CameraSource::parse_streamed(src, flag) {
         return streamed;
     }
@@ -115,41 +116,146 @@ fn parse_camera(src: &str, flag: &str) -> Result<CameraSource> {
     Ok(CameraSource::Player(Box::new(Files { inputs: inputs.into_iter(), video: None })))
 }
 
-pub(crate) fn run(a: RunArgs) -> Result<()> {
-    let cfg = a.config.load(&[])?;
-    if let Some(d) = a.duration {
-        if d.is_nan() || d <= 0.0 {
-            bail!("--duration {d}: must be > 0 s");
-        }
-    }
-    let fps = a.camera_fps.unwrap_or(cfg.perception_rate_hz);
-    if fps.is_nan() || fps <= 0.0 || fps > 120.0 {
-        bail!("--camera-fps {fps}: must be in (0, 120]");
-    }
-    let arm_after_s = a.arm_after.unwrap_or(cfg.arm_at_s);
-    if arm_after_s.is_nan() || arm_after_s < 0.0 {
-        bail!("--arm-after {arm_after_s}: must be >= 0 s");
-    }
+/// The down camera's perception as the flags and the configuration ask: a description of the
+/// detector, the `Perception` and the network, if one.
+pub(crate) fn perception_from(
+    cfg: &RunConfig,
+    model: &ModelArgs,
+) -> Result<(String, Perception, Option<cavepi_vehicle::BoxedSegmentation>)> {
     let mut classical = cfg.autonomy.perception.classical_detector();
-    classical.kind = a.model.classical.unwrap_or(classical.kind);
-    let (detector, segmenter) = if a.model.model.is_some() {
-        let det = a.model.load()?;
+    classical.kind = model.classical.unwrap_or(classical.kind);
+    let (detector, segmenter) = if model.model.is_some() {
+        let det = model.load()?;
         (det.describe(), Some(Box::new(crate::perception::OwnedSegmentation(det)) as _))
     } else {
         (classical.describe(), None)
     };
-    let perception = Perception::with_classical(&cfg.autonomy.perception, classical);
+    Ok((detector, Perception::with_classical(&cfg.autonomy.perception, classical), segmenter))
+}
+
+/// The playback rate of files: `--camera-fps`, else the configuration's perception rate.
+pub(crate) fn camera_fps(flag: Option<f64>, cfg: &RunConfig) -> Result<f64> {
+    let fps = flag.unwrap_or(cfg.perception_rate_hz);
+    if fps.is_nan() || fps <= 0.0 || fps > 120.0 {
+        bail!("--camera-fps {fps}: must be in (0, 120]");
+    }
+    Ok(fps)
+}
+
+/// `--duration`, checked.
+pub(crate) fn check_duration(d: Option<f64>) -> Result<()> {
+    if let Some(d) = d {
+        if d.is_nan() || d <= 0.0 {
+            bail!("--duration {d}: must be > 0 s");
+        }
+    }
+    Ok(())
+}
+
+/// Sets `interrupted` on Ctrl-C (SIGINT / SIGTERM).
+pub(crate) fn on_ctrl_c() -> Result<Arc<AtomicBool>> {
+    let interrupted = Arc::new(AtomicBool::new(false));
+    let i = interrupted.clone();
+    ctrlc::set_handler(move || i.store(true, Ordering::Relaxed)).context("cannot install the Ctrl-C handler")?;
+    Ok(interrupted)
+}
+
+/// Connects to the vehicle, logging it.
+pub(crate) fn connect(url: &str, clock: &SharedClock, log: &mut RunLog) -> Result<Vehicle> {
+    eprintln!("connecting to {url} ...");
+    let vehicle =
+        Vehicle::connect(url, VehicleConfig::default()).with_context(|| format!("--mavlink {url}: no vehicle"))?;
+    log.put(clock.now_s(), "link", json!({ "connected": vehicle.url() }));
+    eprintln!("vehicle found on {}", vehicle.url());
+    Ok(vehicle)
+}
+
+/// The autonomy of a run configuration (with its target depth), and the loop's settings.
+pub(crate) fn autonomy_from(
+    cfg: &RunConfig,
+    duration_s: Option<f64>,
+    arm_after_s: f64,
+    have_sonar: bool,
+    quiet: bool,
+) -> (Autonomy, LoopConfig) {
+    let mut autonomy_cfg = cfg.autonomy.clone();
+    if let Some(d) = cfg.target_depth_m {
+        autonomy_cfg.autopilot.depth_target_m = d;
+    }
+    let autonomy = Autonomy::new(&autonomy_cfg, cfg.sensors.down_camera.pinhole());
+    let loop_cfg = LoopConfig {
+        period_s: cfg.control_period_s,
+        duration_s,
+        arm_after_s,
+        sonar_min_confidence_pct: autonomy_cfg.autopilot.sonar_min_confidence_pct,
+        have_sonar,
+        quiet,
+    };
+    (autonomy, loop_cfg)
+}
+
+/// `--arm-after`, else the configuration's `arm_at_s`, checked.
+pub(crate) fn arm_after_s(flag: Option<f64>, cfg: &RunConfig) -> Result<f64> {
+    let s = flag.unwrap_or(cfg.arm_at_s);
+    if s.is_nan() || s < 0.0 {
+        bail!("--arm-after {s}: must be >= 0 s");
+    }
+    Ok(s)
+}
+
+/// After the control loop, whatever ended it: lights off, sticks neutral, disarm, logged; then
+/// the exit status (3: heartbeat lost, 4: down camera lost) or the loop's error. `who` names
+/// the program in messages (`run`).
+pub(crate) fn shut_down(
+    who: &str,
+    vehicle: Vehicle,
+    clock: &SharedClock,
+    mut log: RunLog,
+    res: Result<End>,
+    quiet: bool,
+) -> Result<()> {
+    if !quiet {
+        eprintln!();
+    }
+    let t = clock.now_s();
+    log.put(t, "shutdown", json!({ "why": match &res { Ok(e) => format!("{e:?}"), Err(e) => format!("{e:#}") } }));
+    eprintln!("shutting down the vehicle: lights off, sticks neutral, disarm");
+    let shut = vehicle.shutdown();
+    let t = clock.now_s();
+    log.put(t, "shutdown_done", json!({ "ok": shut.is_ok(), "error": shut.as_ref().err().map(|e| e.to_string()) }));
+    log.finish()?;
+    let acked = if shut.is_ok() { "acknowledged" } else { "not acknowledged" };
+    match res {
+        Ok(End::HeartbeatLost) => {
+            eprintln!("{who}: the vehicle's heartbeat was lost; shutdown {acked} (exit {EXIT_HEARTBEAT_LOST})");
+            std::process::exit(EXIT_HEARTBEAT_LOST);
+        }
+        Ok(End::CameraLost) => {
+            eprintln!("{who}: the down camera is gone; shutdown {acked} (exit {EXIT_CAMERA_LOST})");
+            std::process::exit(EXIT_CAMERA_LOST);
+        }
+        Ok(end) => {
+            shut.context("shutdown")?;
+            eprintln!("{who}: ended ({end:?}); the vehicle is disarmed");
+            Ok(())
+        }
+        Err(e) => Err(e),
+    }
+}
+
+pub(crate) fn run(a: RunArgs) -> Result<()> {
+    let cfg = a.config.load(&[])?;
+    check_duration(a.duration)?;
+    let fps = camera_fps(a.camera_fps, &cfg)?;
+    let arm_after_s = arm_after_s(a.arm_after, &cfg)?;
+    let (detector, perception, segmenter) = perception_from(&cfg, &a.model)?;
     let down = parse_camera(&a.down_camera, "--down-camera")?;
     let front = a.front_camera.as_deref().map(|s| parse_camera(s, "--front-camera")).transpose()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let mut log = RunLog::create(&a.out.join("run-log.jsonl"))?;
 
     let stop = Arc::new(AtomicBool::new(false));
-    let interrupted = Arc::new(AtomicBool::new(false));
-    {
-        let i = interrupted.clone();
-        ctrlc::set_handler(move || i.store(true, Ordering::Relaxed)).context("cannot install the Ctrl-C handler")?;
-    }
+    let interrupted = on_ctrl_c()?;
     let clock: SharedClock = Arc::new(WallClock::start());
     log.put(
         0.0,
@@ -171,17 +277,8 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     let (obs_tx, obs_rx) = mpsc::channel();
     start_perception(latest.clone(), perception, segmenter, clock.clone(), obs_tx, stop.clone())?;
 
-    eprintln!("connecting to {} ...", a.mavlink);
-    let vehicle = Vehicle::connect(&a.mavlink, VehicleConfig::default())
-        .with_context(|| format!("--mavlink {}: no vehicle", a.mavlink))?;
-    log.put(clock.now_s(), "link", json!({ "connected": vehicle.url() }));
-    eprintln!("vehicle found on {}", vehicle.url());
-
-    let mut autonomy_cfg = cfg.autonomy.clone();
-    if let Some(d) = cfg.target_depth_m {
-        autonomy_cfg.autopilot.depth_target_m = d;
-    }
-    let mut autonomy = Autonomy::new(&autonomy_cfg, cfg.sensors.down_camera.pinhole());
+    let vehicle = connect(&a.mavlink, &clock, &mut log)?;
+    let (mut autonomy, loop_cfg) = autonomy_from(&cfg, a.duration, arm_after_s, have_sonar, a.quiet);
     let inputs = LoopInputs {
         observations: &obs_rx,
         sonar: &sonar_rx,
@@ -189,47 +286,7 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         front: &front_latest,
         interrupted: &interrupted,
     };
-    let loop_cfg = LoopConfig {
-        period_s: cfg.control_period_s,
-        duration_s: a.duration,
-        arm_after_s,
-        sonar_min_confidence_pct: autonomy_cfg.autopilot.sonar_min_confidence_pct,
-        have_sonar,
-        quiet: a.quiet,
-    };
     let res = cavepi_vehicle::control_loop(&mut autonomy, &vehicle, clock.as_ref(), &mut log, &inputs, &loop_cfg);
     stop.store(true, Ordering::Relaxed);
-    if !a.quiet {
-        eprintln!();
-    }
-    // always: lights off, sticks neutral, disarm
-    let t = clock.now_s();
-    log.put(t, "shutdown", json!({ "why": match &res { Ok(e) => format!("{e:?}"), Err(e) => format!("{e:#}") } }));
-    eprintln!("shutting down the vehicle: lights off, sticks neutral, disarm");
-    let shut = vehicle.shutdown();
-    let t = clock.now_s();
-    log.put(t, "shutdown_done", json!({ "ok": shut.is_ok(), "error": shut.as_ref().err().map(|e| e.to_string()) }));
-    log.finish()?;
-    match res {
-        Ok(End::HeartbeatLost) => {
-            eprintln!(
-                "run: the vehicle's heartbeat was lost; shutdown {} (exit {EXIT_HEARTBEAT_LOST})",
-                if shut.is_ok() { "acknowledged" } else { "not acknowledged" }
-            );
-            std::process::exit(EXIT_HEARTBEAT_LOST);
-        }
-        Ok(End::CameraLost) => {
-            eprintln!(
-                "run: the down camera is gone; shutdown {} (exit {EXIT_CAMERA_LOST})",
-                if shut.is_ok() { "acknowledged" } else { "not acknowledged" }
-            );
-            std::process::exit(EXIT_CAMERA_LOST);
-        }
-        Ok(end) => {
-            shut.context("shutdown")?;
-            eprintln!("run: ended ({end:?}); the vehicle is disarmed");
-            Ok(())
-        }
-        Err(e) => Err(e),
-    }
+    shut_down("run", vehicle, &clock, log, res, a.quiet)
 }

@@ -1,0 +1,234 @@
+//! `cavepi node perception` and `cavepi node control`: the autonomy split over two computers
+//! the authors' way (perception on the Jetson, planning and control on the Pi), linked by
+//! ROS 2 topics with the UDP JSON fallback (docs/ros2.md). Argument parsing and wiring; the
+//! nodes are `cavepi_ros2`, the runtime `cavepi_vehicle`, shared with `cavepi run`.
+
+use crate::perception::ModelArgs;
+use crate::run::{self, parse_camera};
+use crate::ConfigArgs;
+use anyhow::{bail, Context, Result};
+use cavepi_ros2::{ControlNodeConfig, PerceptionEnd, PerceptionNodeConfig};
+use cavepi_vehicle::{start_sonar, RunLog, SharedClock, WallClock};
+use serde_json::json;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+
+/// Exit status when the perception node's camera ended or was lost.
+const EXIT_CAMERA_ENDED: i32 = 4;
+
+#[derive(clap::Subcommand)]
+pub(crate) enum NodeCmd {
+    /// The perception node: the down camera through the perception, published as
+    /// `line_observation` (for the control node), `map`, `detected_lines`, `closest_point` and
+    /// `down_camera/image_raw`; UDP datagrams while no `line_observation` reader is found.
+    /// Writes node-log.jsonl into --out.
+    Perception(PerceptionArgs),
+    /// The control node: `line_observation` (or the UDP fallback) into the control loop against
+    /// a vehicle over MAVLink (as `cavepi run`), the loop's hops published as `angle`, `state`,
+    /// `waypoints`, `phase`, `depth_m`, `pressure`, `sonar` and `imu`. Writes run-log.jsonl into
+    /// --out.
+    Control(ControlArgs),
+}
+
+/// Flags both nodes have.
+#[derive(clap::Args)]
+pub(crate) struct DdsArgs {
+    /// The DDS domain (default: $ROS_DOMAIN_ID, else 0).
+    #[arg(long)]
+    domain_id: Option<u16>,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// No status lines.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+impl DdsArgs {
+    fn domain_id(&self) -> Result<u16> {
+        if let Some(d) = self.domain_id {
+            return check_domain(d);
+        }
+        match std::env::var("ROS_DOMAIN_ID") {
+            Ok(s) if !s.trim().is_empty() => {
+                let d = s.trim().parse::<u16>().with_context(|| format!("ROS_DOMAIN_ID={s}: not a number"))?;
+                check_domain(d)
+            }
+            _ => Ok(0),
+        }
+    }
+}
+
+fn check_domain(d: u16) -> Result<u16> {
+    // RTPS port numbers overflow above 232 (7400 + 250 d + ...)
+    if d > 232 {
+        bail!("DDS domain {d}: must be 0..=232");
+    }
+    Ok(d)
+}
+
+/// `HOST:PORT` or `none`.
+fn udp_addr(s: &str, flag: &str) -> Result<Option<SocketAddr>> {
+    if s == "none" {
+        return Ok(None);
+    }
+    s.parse::<SocketAddr>()
+        .map(Some)
+        .with_context(|| format!("{flag} {s}: expected IP:PORT (e.g. 127.0.0.1:5005) or none"))
+}
+
+#[derive(clap::Args)]
+pub(crate) struct PerceptionArgs {
+    /// The down camera: `tcp:HOST:PORT` (the twin's frame stream), a V4L2 device (`/dev/videoN`,
+    /// `v4l2:N`), or an image folder, image files or a video file (as `cavepi run`).
+    #[arg(long, default_value = "tcp:127.0.0.1:5600")]
+    down_camera: String,
+    #[command(flatten)]
+    model: ModelArgs,
+    #[command(flatten)]
+    config: ConfigArgs,
+    #[command(flatten)]
+    dds: DdsArgs,
+    /// Playback rate of image folders and videos, frames/s (default: perception_rate_hz).
+    #[arg(long)]
+    camera_fps: Option<f64>,
+    /// Where the UDP fallback's datagrams go while no `line_observation` reader is found
+    /// (the control node's --udp-listen), or `none`.
+    #[arg(long, default_value = "127.0.0.1:5005")]
+    udp_fallback: String,
+    /// Do not publish every camera frame on `down_camera/image_raw` (`map` still carries the
+    /// perceived ones).
+    #[arg(long)]
+    no_image_raw: bool,
+    /// Output folder for node-log.jsonl.
+    #[arg(long, default_value = "runs/node-perception")]
+    out: PathBuf,
+}
+
+#[derive(clap::Args)]
+pub(crate) struct ControlArgs {
+    /// The vehicle's MAVLink connection (as `cavepi run`): `udpout:HOST:PORT`,
+    /// `serial:/dev/ttyACM0:115200`, `udpin:`, `tcpout:`, `tcpin:`.
+    #[arg(long, default_value = "udpout:127.0.0.1:14550")]
+    mavlink: String,
+    /// The Ping2: `udp:HOST:PORT`, `serial:/dev/ttyUSB0`, or `none`.
+    #[arg(long, default_value = "udp:127.0.0.1:12345")]
+    sonar: String,
+    #[command(flatten)]
+    config: ConfigArgs,
+    #[command(flatten)]
+    dds: DdsArgs,
+    /// Seconds after the vehicle's first telemetry at which the diver's "arm" is given
+    /// (default: the configuration's arm_at_s).
+    #[arg(long)]
+    arm_after: Option<f64>,
+    /// Where the UDP fallback's datagrams are received (the perception node's --udp-fallback),
+    /// or `none`.
+    #[arg(long, default_value = "127.0.0.1:5005")]
+    udp_listen: String,
+    /// Fly on UDP datagrams after this long without a DDS observation, s.
+    #[arg(long, default_value_t = cavepi_ros2::fallback::DDS_SILENT_AFTER_S)]
+    dds_silent_after: f64,
+    /// Output folder for run-log.jsonl.
+    #[arg(long, default_value = "runs/node-control")]
+    out: PathBuf,
+}
+
+pub(crate) fn node(cmd: NodeCmd) -> Result<()> {
+    match cmd {
+        NodeCmd::Perception(a) => perception(a),
+        NodeCmd::Control(a) => control(a),
+    }
+}
+
+fn perception(a: PerceptionArgs) -> Result<()> {
+    let cfg = a.config.load(&[])?;
+    run::check_duration(a.dds.duration)?;
+    let fps = run::camera_fps(a.camera_fps, &cfg)?;
+    let domain_id = a.dds.domain_id()?;
+    let udp_fallback = udp_addr(&a.udp_fallback, "--udp-fallback")?;
+    let (detector, perception, segmenter) = run::perception_from(&cfg, &a.model)?;
+    let camera = parse_camera(&a.down_camera, "--down-camera")?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let mut log = RunLog::create(&a.out.join("node-log.jsonl"))?;
+    log.put(
+        0.0,
+        "start",
+        json!({ "node": "perception", "down_camera": a.down_camera, "detector": detector, "config": cfg }),
+    );
+    let interrupted = run::on_ctrl_c()?;
+    let node_cfg = PerceptionNodeConfig {
+        domain_id,
+        fps,
+        publish_image_raw: !a.no_image_raw,
+        udp_fallback,
+        duration_s: a.dds.duration,
+        quiet: a.dds.quiet,
+    };
+    eprintln!("perception node on DDS domain {domain_id}: {detector} on {}", a.down_camera);
+    let res = cavepi_ros2::run_perception_node(camera, perception, segmenter, &node_cfg, &mut log, &interrupted);
+    log.put(0.0, "end", json!(format!("{res:?}")));
+    log.finish()?;
+    match res? {
+        PerceptionEnd::CameraEnded { why, gave_up } => {
+            eprintln!(
+                "perception node: the down camera {}: {why} (exit {EXIT_CAMERA_ENDED})",
+                if gave_up { "is gone" } else { "ended" }
+            );
+            std::process::exit(EXIT_CAMERA_ENDED);
+        }
+        end => {
+            eprintln!("perception node: ended ({end:?})");
+            Ok(())
+        }
+    }
+}
+
+fn control(a: ControlArgs) -> Result<()> {
+    let cfg = a.config.load(&[])?;
+    run::check_duration(a.dds.duration)?;
+    let arm_after_s = run::arm_after_s(a.arm_after, &cfg)?;
+    let domain_id = a.dds.domain_id()?;
+    let udp_listen = udp_addr(&a.udp_listen, "--udp-listen")?;
+    if !(a.dds_silent_after > 0.0 && a.dds_silent_after.is_finite()) {
+        bail!("--dds-silent-after {}: must be > 0 s", a.dds_silent_after);
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    let interrupted = run::on_ctrl_c()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let clock: SharedClock = Arc::new(WallClock::start());
+    let (sonar_tx, sonar_rx) = mpsc::channel();
+    let have_sonar = start_sonar(&a.sonar, clock.clone(), sonar_tx, stop.clone())?;
+    // the link's lines go to stderr here; the node's log starts with the loop
+    let mut pre = RunLog::to_writer(Box::new(std::io::sink()), "connect");
+    let vehicle = run::connect(&a.mavlink, &clock, &mut pre)?;
+    let (mut autonomy, loop_cfg) = run::autonomy_from(&cfg, a.dds.duration, arm_after_s, have_sonar, a.dds.quiet);
+    let node_cfg = ControlNodeConfig { domain_id, udp_listen, dds_silent_after_s: a.dds_silent_after };
+    let start = json!({ "node": "control", "mavlink": a.mavlink, "vehicle": vehicle.url(), "sonar": a.sonar,
+        "arm_after_s": arm_after_s, "controller": cfg.autonomy.controller.as_str(), "config": cfg });
+    eprintln!("control node on DDS domain {domain_id}");
+    let out = cavepi_ros2::run_control_node(
+        &mut autonomy,
+        &vehicle,
+        &sonar_rx,
+        &loop_cfg,
+        &node_cfg,
+        clock.clone(),
+        &a.out.join("run-log.jsonl"),
+        start,
+        &interrupted,
+    );
+    stop.store(true, Ordering::Relaxed);
+    let (res, log) = match out {
+        Ok(v) => v,
+        Err(e) => {
+            // DDS or the log could not start: the vehicle is still shut down
+            let log = RunLog::to_writer(Box::new(std::io::sink()), "none");
+            let _ = run::shut_down("control node", vehicle, &clock, log, Err(anyhow::anyhow!("{e:#}")), a.dds.quiet);
+            return Err(e);
+        }
+    };
+    run::shut_down("control node", vehicle, &clock, log, res, a.dds.quiet)
+}

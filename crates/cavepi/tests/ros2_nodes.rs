@@ -1,0 +1,136 @@
+//! Closed loop over ROS 2: `cavepi sitl` (the twin as a vehicle on the wire), `cavepi node
+//! perception` on its camera stream and `cavepi node control` on its MAVLink endpoint and sonar,
+//! three processes linked by DDS, in a private network namespace (`unshare -rn`, only `lo`,
+//! multicast routed to it) so no packet leaves the machine. The vehicle must arm, dive, follow
+//! the line and be disarmed at the end; every frame reaches the control loop through
+//! `line_observation`, with its latency from the stamp.
+//!
+//! The one `#[test]` re-runs this binary inside the namespace with `CAVEPI_ROS2_NETNS=1`, where
+//! the same test does the work. Real time, about 45 s.
+
+use std::path::Path;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+mod common;
+
+use common::BIN;
+
+const CHILD_ENV: &str = "CAVEPI_ROS2_NETNS";
+const TEST_NAME: &str = "two_ros2_nodes_fly_the_twin";
+
+fn wait_for(child: &mut Child, limit: Duration, what: &str) -> ExitStatus {
+    let t0 = Instant::now();
+    loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            return st;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("{what} did not exit within {limit:?}");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn stderr_of(child: &mut Child) -> String {
+    let mut s = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = std::io::Read::read_to_string(&mut e, &mut s);
+    }
+    s
+}
+
+fn interrupt(child: &Child) {
+    let st = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill -INT");
+    assert!(st.success());
+}
+
+fn node(args: &[&str], out: &Path) -> Child {
+    Command::new(BIN)
+        .arg("node")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start cavepi node")
+}
+
+fn fly(dir: &Path) {
+    let mut sitl = common::start_sitl(&dir.join("sitl"), &["--duration", "80"], Stdio::piped());
+    let mut perception = node(&["perception", "--quiet", "--classical", "--down-camera", &sitl.camera], &dir.join("p"));
+    let mut control = node(
+        &["control", "--quiet", "--mavlink", &sitl.mavlink, "--sonar", &sitl.sonar, "--duration", "36"],
+        &dir.join("c"),
+    );
+    let st = wait_for(&mut control, Duration::from_secs(60), "cavepi node control");
+    let control_err = stderr_of(&mut control);
+    interrupt(&perception);
+    let pst = wait_for(&mut perception, Duration::from_secs(10), "cavepi node perception");
+    let perception_err = stderr_of(&mut perception);
+    std::thread::sleep(Duration::from_millis(300));
+    interrupt(&sitl.child);
+    let sst = wait_for(&mut sitl.child, Duration::from_secs(10), "cavepi sitl");
+    let sitl_err = stderr_of(&mut sitl.child);
+    assert!(st.success(), "control failed ({st}):\n{control_err}");
+    assert!(control_err.contains("the vehicle is disarmed"), "{control_err}");
+    assert!(pst.success(), "perception failed ({pst}):\n{perception_err}");
+    assert!(sst.success(), "sitl failed ({sst}):\n{sitl_err}");
+    for e in [&control_err, &perception_err, &sitl_err] {
+        assert!(!e.contains("panicked"), "{e}");
+    }
+
+    let text = std::fs::read_to_string(dir.join("sitl/sitl-summary.json")).unwrap();
+    let s: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let f = |k: &str| s[k].as_f64().unwrap_or_else(|| panic!("{k} in {text}"));
+    assert_eq!(s["armed_ever"], true, "{text}");
+    assert_eq!(s["armed_at_end"], false, "{text}");
+    assert!((f("max_depth_m") - f("depth_target_m")).abs() < 0.08, "{text}");
+    let score = &s["score"];
+    assert!(score["progress_m"].as_f64().unwrap() > 0.3, "followed the line: {text}");
+    assert!(score["tracking_error_cm"]["mean"].as_f64().unwrap() < 10.0, "{text}");
+    assert_eq!(s["collisions"], 0, "{text}");
+
+    // the control loop's frames all came over DDS, stamped
+    let log = std::fs::read_to_string(dir.join("c/run-log.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let count = |hop: &str| lines.iter().filter(|l| l["hop"] == hop).count();
+    assert!(count("frame_in") > 60, "{} frames", count("frame_in"));
+    let via = |t: &str| lines.iter().filter(|l| l["hop"] == "observation" && l["data"]["stages_ms"]["via"] == t).count();
+    // until the nodes discover each other the perception node also sends datagrams, so the
+    // first frames may come by UDP; after that, DDS
+    assert!(via("dds") > 60 && via("udp") < 10, "dds {} udp {}", via("dds"), via("udp"));
+    let switches: Vec<&serde_json::Value> = lines.iter().filter(|l| l["hop"] == "transport").collect();
+    assert!(switches.last().is_none_or(|l| l["data"]["to"] == "dds"), "{switches:?}");
+    let lat: Vec<f64> =
+        lines.iter().filter(|l| l["hop"] == "latency").map(|l| l["data"]["frame_to_command_ms"].as_f64().unwrap()).collect();
+    assert!(lat.len() > 60 && lat.iter().all(|&ms| (0.0..1500.0).contains(&ms)), "{lat:?}");
+    assert!(log.lines().last().unwrap().contains("shutdown_done"));
+    let plog = std::fs::read_to_string(dir.join("p/node-log.jsonl")).unwrap();
+    assert!(plog.matches("observation_out").count() > 60);
+}
+
+#[test]
+fn two_ros2_nodes_fly_the_twin() {
+    if std::env::var_os(CHILD_ENV).is_some() {
+        let dir = cavepi_testkit::temp_dir("ros2-nodes");
+        fly(&dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        println!("CHILD OK");
+        return;
+    }
+    let exe = std::env::current_exe().unwrap();
+    let out = Command::new("unshare")
+        .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
+        .arg(&exe)
+        .args([TEST_NAME, "--exact", "--nocapture", "--test-threads=1"])
+        .env(CHILD_ENV, "1")
+        .output()
+        .expect("run unshare (util-linux) for a private network namespace");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the namespaced run failed ({}):\n{stdout}\n{stderr}", out.status);
+    assert!(stdout.contains("CHILD OK") && stdout.contains("1 passed"), "{stdout}\n{stderr}");
+}
