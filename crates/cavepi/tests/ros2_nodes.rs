@@ -98,14 +98,18 @@ fn fly(dir: &Path) {
     let lines: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let count = |hop: &str| lines.iter().filter(|l| l["hop"] == hop).count();
     assert!(count("frame_in") > 60, "{} frames", count("frame_in"));
-    let via = |t: &str| lines.iter().filter(|l| l["hop"] == "observation" && l["data"]["stages_ms"]["via"] == t).count();
+    let via =
+        |t: &str| lines.iter().filter(|l| l["hop"] == "observation" && l["data"]["stages_ms"]["via"] == t).count();
     // until the nodes discover each other the perception node also sends datagrams, so the
     // first frames may come by UDP; after that, DDS
     assert!(via("dds") > 60 && via("udp") < 10, "dds {} udp {}", via("dds"), via("udp"));
     let switches: Vec<&serde_json::Value> = lines.iter().filter(|l| l["hop"] == "transport").collect();
     assert!(switches.last().is_none_or(|l| l["data"]["to"] == "dds"), "{switches:?}");
-    let lat: Vec<f64> =
-        lines.iter().filter(|l| l["hop"] == "latency").map(|l| l["data"]["frame_to_command_ms"].as_f64().unwrap()).collect();
+    let lat: Vec<f64> = lines
+        .iter()
+        .filter(|l| l["hop"] == "latency")
+        .map(|l| l["data"]["frame_to_command_ms"].as_f64().unwrap())
+        .collect();
     assert!(lat.len() > 60 && lat.iter().all(|&ms| (0.0..1500.0).contains(&ms)), "{lat:?}");
     assert!(log.lines().last().unwrap().contains("shutdown_done"));
     let plog = std::fs::read_to_string(dir.join("p/node-log.jsonl")).unwrap();
