@@ -52,6 +52,12 @@ class String_(IdlStruct, typename="std_msgs::msg::dds_::String_"):
 
 @dataclass
 @annotate.final
+class Int32(IdlStruct, typename="std_msgs::msg::dds_::Int32_"):
+    data: int32
+
+
+@dataclass
+@annotate.final
 class Float32(IdlStruct, typename="std_msgs::msg::dds_::Float32_"):
     data: float32
 
@@ -216,12 +222,13 @@ def control(a):
     template = json.load(open(a.template))
     dp = DomainParticipant(a.domain)
     writer = DataWriter(dp, Topic(dp, "rt/line_observation", String_), qos=QOS)
+    qr = DataWriter(dp, Topic(dp, "rt/qr_info", Int32), qos=QOS)
     rs = Readers(dp, [("phase", String_), ("angle", Float32), ("state", String_), ("waypoints", Point),
                       ("depth_m", Float32), ("pressure", FluidPressure), ("imu", Imu)])
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t0 = time.time()
     seq = 0
-    sent = {"dds": 0, "udp": 0}
+    sent = {"dds": 0, "udp": 0, "qr": []}
     next_send = t0
     total = a.dds_s + a.udp_s + a.dds_again_s
     while time.time() - t0 < total:
@@ -235,6 +242,12 @@ def control(a):
             msg["done"] = {"sec": sec, "nanosec": nsec}
             msg["seq"] = seq
             el = now - t0
+            # the diver: "1" (arm) from --qr-arm-s for 2 s (until discovery surely matched), then
+            # "0" (disarm) in the last second
+            code = 1 if a.qr_arm_s <= el < a.qr_arm_s + 2 else 0 if el >= total - 1 else None
+            if code is not None:
+                qr.write(Int32(data=code))
+                sent["qr"].append(code)
             if seq == 10:
                 writer.write(String_(data="not an observation"))  # the node must log it, not fail
             if seq == 5 * int(a.dds_s) + 5:
@@ -264,6 +277,7 @@ def main():
     pc.add_argument("--udp-s", type=float, required=True)
     pc.add_argument("--dds-again-s", type=float, required=True)
     pc.add_argument("--udp-port", type=int, required=True)
+    pc.add_argument("--qr-arm-s", type=float, required=True)
     for q in (pp, pc):
         q.add_argument("--domain", type=int, default=0)
     a = p.parse_args()

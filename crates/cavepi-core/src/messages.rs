@@ -100,6 +100,15 @@ impl DiverCommand {
             _ => DiverCommand::Keep,
         }
     }
+
+    /// `arm`, `disarm` or `keep`, for logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            DiverCommand::Arm => "arm",
+            DiverCommand::Disarm => "disarm",
+            DiverCommand::Keep => "keep",
+        }
+    }
 }
 
 /// The non-image sensor inputs of one autopilot tick.

@@ -5,6 +5,7 @@
 //! ```text
 //!  ros-in thread   line_observation (DDS) | UDP :5005 while DDS is silent
 //!                  -> StampedObservation::into_perceived (onto this node's clock) -> channel
+//!                  qr_info (DDS) -> DiverCommand::from_qr_int -> the loop's diver channel
 //!  control loop    channel + sonar + MAVLink telemetry -> Autonomy::step -> Link ; RunLog
 //!  RunLog tap      telemetry -> imu, pressure ; sonar -> sonar ; guidance -> angle, state,
 //!                  waypoints ; command -> phase, depth_m ; + a `latency` line per frame
@@ -15,14 +16,16 @@
 
 use crate::fallback::{ReceiveSwitch, Transport, UdpReceiver};
 use crate::logtap::{self, SharedFile, TapWriter};
-use crate::msg::{Float32, FluidPressure, Header, Imu, Point, Quaternion, Range, RosType, StringMsg, Time, Vector3};
+use crate::msg::{
+    Float32, FluidPressure, Header, Imu, Int32, Point, Quaternion, Range, RosType, StringMsg, Time, Vector3,
+};
 use crate::observation::StampedObservation;
 use crate::topics::{self, RosNode, Topic};
 use anyhow::{Context, Result};
 use cavepi_autonomy::Autonomy;
 use cavepi_control::autopilot::AutopilotStatus;
 use cavepi_core::frames::Euler;
-use cavepi_core::messages::{Guidance, SensorFrame, SonarReading};
+use cavepi_core::messages::{DiverCommand, Guidance, SensorFrame, SonarReading};
 use cavepi_vehicle::{
     control_loop, End, Latest, Link, LoopConfig, LoopInputs, Perceived, RunLog, SharedClock, SonarMsg,
 };
@@ -210,6 +213,8 @@ impl Telemetry {
 /// The input thread: DDS samples, and UDP datagrams while DDS is silent, to the loop.
 struct Input {
     sub: Subscription<StringMsg>,
+    qr: Subscription<Int32>,
+    diver: mpsc::Sender<DiverCommand>,
     udp: Option<UdpReceiver>,
     switch: ReceiveSwitch,
     clock: SharedClock,
@@ -257,9 +262,28 @@ impl Input {
         }
     }
 
+    /// The diver's codes to the loop (every sample logged).
+    fn read_qr(&mut self) {
+        loop {
+            match self.qr.take() {
+                Ok(Some((m, _))) => {
+                    let c = DiverCommand::from_qr_int(m.data.into());
+                    self.log.put(self.clock.now_s(), "qr_info", json!({ "data": m.data, "command": c.name() }));
+                    let _ = self.diver.send(c);
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    self.log.put(self.clock.now_s(), "dds_error", json!(e.to_string()));
+                    break;
+                }
+            }
+        }
+    }
+
     fn run(mut self, stop: &AtomicBool) -> RunLog {
         let mut bad = 0u64;
         while !stop.load(Ordering::Relaxed) {
+            self.read_qr();
             let now = self.clock.now_s();
             if let Some(d) = self.delivered_s.filter(|d| !self.silent && now - d > OBSERVATIONS_SILENT_AFTER_S) {
                 self.silent = true;
@@ -360,6 +384,7 @@ pub fn run_control_node(
     let side_log = || RunLog::to_writer(Box::new(TapWriter::new(file.clone(), None)), &name);
     let mut node = RosNode::new("cavepi_control", cfg.domain_id)?;
     let sub = node.subscription::<StringMsg>(topics::LINE_OBSERVATION)?;
+    let qr = node.subscription::<Int32>(topics::QR_INFO)?;
     let udp = cfg.udp_listen.map(UdpReceiver::bind).transpose()?;
     let mut telemetry = Telemetry::new(&mut node, epoch_unix_s, side_log())?;
     let tap = Box::new(move |line: &[u8]| telemetry.on_line(line));
@@ -370,13 +395,16 @@ pub fn run_control_node(
         "node",
         json!({ "node": "control", "domain_id": cfg.domain_id, "epoch_unix_s": epoch_unix_s,
             "udp_listen": cfg.udp_listen.map(|a| a.to_string()), "dds_silent_after_s": cfg.dds_silent_after_s,
-            "observations": topics::LINE_OBSERVATION.ros_name(), "type": format!("{}/{}", StringMsg::PACKAGE, StringMsg::NAME) }),
+            "qr_info": topics::QR_INFO.ros_name(), "observations": topics::LINE_OBSERVATION.ros_name(), "type": format!("{}/{}", StringMsg::PACKAGE, StringMsg::NAME) }),
     );
 
     let (tx, rx) = mpsc::channel();
+    let (diver_tx, diver_rx) = mpsc::channel();
     let stop = Arc::new(AtomicBool::new(false));
     let input = Input {
         sub,
+        qr,
+        diver: diver_tx,
         udp,
         switch: ReceiveSwitch::new(clock.now_s(), cfg.dds_silent_after_s),
         clock: clock.clone(),
@@ -393,7 +421,8 @@ pub fn run_control_node(
         .spawn(move || input.run(&flag))
         .context("cannot start the input thread")?;
     let (down, front) = (Latest::default(), Latest::default());
-    let inputs = LoopInputs { observations: &rx, sonar, down: &down, front: &front, interrupted };
+    let inputs =
+        LoopInputs { observations: &rx, sonar, down: &down, front: &front, interrupted, diver: Some(&diver_rx) };
     let res = control_loop(autonomy, link, clock.as_ref(), &mut log, &inputs, loop_cfg);
     stop.store(true, Ordering::Relaxed);
     if let Ok(l) = reader.join() {

@@ -71,6 +71,10 @@ pub const SONAR: Topic = Topic::root("sonar");
 /// Attitude (body FRD relative to NED) and body rates, `sensor_msgs/Imu` (control node).
 pub const IMU: Topic = Topic::root("imu");
 
+/// The diver's QR code, `std_msgs/Int32`: 1 arm (lights on), 0 disarm (lights off), anything
+/// else keep (the authors' `qr_info`); read by the control node.
+pub const QR_INFO: Topic = Topic::root("qr_info");
+
 /// The authors' queue depth.
 pub const QUEUE_DEPTH: usize = 10;
 

@@ -189,6 +189,8 @@ fn control_node(python: &Path, dir: &Path) {
             "3",
             "--udp-port",
             &udp_addr.port().to_string(),
+            "--qr-arm-s",
+            "0.5",
         ],
     );
     let cfg = AutonomyConfig::default();
@@ -197,7 +199,8 @@ fn control_node(python: &Path, dir: &Path) {
     let loop_cfg = LoopConfig {
         period_s: 0.05,
         duration_s: Some(17.0),
-        arm_after_s: 0.5,
+        // armed and disarmed by the peer's qr_info only
+        arm_after_s: f64::INFINITY,
         sonar_min_confidence_pct: 0,
         have_sonar: false,
         quiet: true,
@@ -229,8 +232,16 @@ fn control_node(python: &Path, dir: &Path) {
     let log = log_lines(&log_path);
     let frames = hops(&log, "frame_in");
     assert!(frames.len() >= 50, "{} frames reached the loop:\n{out}", frames.len());
+    // the peer's QR codes: read, "1" armed the vehicle and "0" disarmed it before the end
+    let codes: Vec<i64> = hops(&log, "qr_info").iter().map(|l| l["data"]["data"].as_i64().unwrap()).collect();
+    assert!(codes.contains(&1) && codes.last() == Some(&0), "{codes:?}\n{out}");
+    let acted: Vec<&str> = hops(&log, "diver_command").iter().map(|l| l["data"]["command"].as_str().unwrap()).collect();
+    assert_eq!((acted.first(), acted.last()), (Some(&"arm"), Some(&"disarm")), "{acted:?}");
     let cmds = hops(&log, "command");
-    assert!(cmds.iter().any(|c| c["data"]["command"]["arm"] == true), "the loop armed the vehicle");
+    let arm_at = |v: bool| cmds.iter().find(|c| c["data"]["command"]["arm"] == v).map(|c| c["t_s"].as_f64().unwrap());
+    let first_qr = hops(&log, "diver_command")[0]["t_s"].as_f64().unwrap();
+    assert_eq!(arm_at(true), Some(first_qr), "armed by the code, not before");
+    assert!(arm_at(false).is_some_and(|t| t > first_qr), "disarmed by the code");
     // the fallback: to UDP while DDS was silent, back to DDS
     let switches: Vec<&str> = hops(&log, "transport").iter().map(|l| l["data"]["to"].as_str().unwrap()).collect();
     assert_eq!(switches, ["udp", "dds"], "{out}");

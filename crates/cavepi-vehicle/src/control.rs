@@ -101,7 +101,8 @@ pub struct LoopConfig {
     pub period_s: f64,
     /// End after this long, s (None: until interrupted).
     pub duration_s: Option<f64>,
-    /// The diver's "arm" this long after the first telemetry, s.
+    /// The diver's "arm" this long after the first telemetry, s (`f64::INFINITY`: never; the
+    /// diver's commands then come only from [`LoopInputs::diver`]).
     pub arm_after_s: f64,
     /// Sonar readings below this confidence are not accepted, %.
     pub sonar_min_confidence_pct: u8,
@@ -123,6 +124,9 @@ pub struct LoopInputs<'a> {
     pub front: &'a Latest,
     /// Set by the Ctrl-C handler.
     pub interrupted: &'a AtomicBool,
+    /// The diver's commands as they are read (a QR code's integer, `DiverCommand::from_qr_int`),
+    /// if the host has a source of them; the last one of a tick is acted on.
+    pub diver: Option<&'a mpsc::Receiver<DiverCommand>>,
 }
 
 /// The attitudes received, to look up the one at a frame's capture.
@@ -161,6 +165,7 @@ pub fn control_loop(
     let mut next_tick_s = clock.now_s();
     let mut telemetry_since: Option<f64> = None;
     let mut armed_by_diver = false;
+    let mut read = DiverCommand::Keep;
     let mut last_status_s = clock.now_s();
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let (mut frames, mut sonar_errors) = (0u64, 0u64);
@@ -284,7 +289,7 @@ pub fn control_loop(
             }
             _ => None,
         };
-        let diver = match frame {
+        let timed = match frame {
             Some(_) => {
                 let since = *telemetry_since.get_or_insert(t);
                 if !armed_by_diver && t >= since + cfg.arm_after_s {
@@ -295,6 +300,21 @@ pub fn control_loop(
                 }
             }
             None => DiverCommand::Keep,
+        };
+        // a code read before the vehicle's telemetry waits for it (the autonomy acts only with
+        // a sensor frame)
+        if let Some(rx) = inputs.diver {
+            while let Ok(c) = rx.try_recv() {
+                if c != DiverCommand::Keep {
+                    read = c;
+                }
+            }
+        }
+        let diver = if read != DiverCommand::Keep && frame.is_some() {
+            log.put(t, "diver_command", json!({ "command": read.name() }));
+            std::mem::replace(&mut read, DiverCommand::Keep)
+        } else {
+            timed
         };
 
         // the autonomy -> the vehicle
@@ -308,7 +328,7 @@ pub fn control_loop(
         for e in &decision.events {
             log.put(t, "safety_event", serde_json::to_value(e)?);
             if !cfg.quiet && e.kind == cavepi_autonomy::EventKind::SafeStop {
-                eprintln!("run: safe stop at t {t:.1} s: {}", decision.events[0].detail);
+                eprintln!("run: safe stop at t {t:.1} s: {}", e.detail);
             }
         }
         let Some(cmd) = decision.command else {

@@ -3,7 +3,7 @@
 
 use cavepi_autonomy::{Autonomy, AutonomyConfig, Perception, Preset};
 use cavepi_core::frames::Pinhole;
-use cavepi_core::messages::{ManualControl, RgbImage, SonarReading};
+use cavepi_core::messages::{DiverCommand, ManualControl, RgbImage, SonarReading};
 use cavepi_core::units::FlightMode;
 use cavepi_mavlink::link::{AttitudeSample, PressureSample, VehicleHeartbeat};
 use cavepi_mavlink::{Command, LinkEvent, SubMode, Telemetry};
@@ -34,6 +34,9 @@ struct Scripted {
     /// perception thread would.
     inject: RefCell<Vec<(f64, Perceived)>>,
     inject_to: Option<mpsc::Sender<Result<Perceived, String>>>,
+    /// The diver's commands to hand to the loop at their time, as a QR reader would.
+    qr: RefCell<Vec<(f64, DiverCommand)>>,
+    qr_to: Option<mpsc::Sender<DiverCommand>>,
 }
 
 impl Scripted {
@@ -45,6 +48,8 @@ impl Scripted {
             sent: RefCell::new(Vec::new()),
             inject: RefCell::new(Vec::new()),
             inject_to: None,
+            qr: RefCell::new(Vec::new()),
+            qr_to: None,
         }
     }
     fn t(&self) -> f64 {
@@ -59,6 +64,12 @@ impl Link for Scripted {
             let mut due = self.inject.borrow_mut();
             while due.first().is_some_and(|(at, _)| *at <= t_s) {
                 tx.send(Ok(due.remove(0).1)).unwrap();
+            }
+        }
+        if let Some(tx) = &self.qr_to {
+            let mut due = self.qr.borrow_mut();
+            while due.first().is_some_and(|(at, _)| *at <= t_s) {
+                tx.send(due.remove(0).1).unwrap();
             }
         }
         if t_s < self.telemetry_from_s {
@@ -148,6 +159,7 @@ struct Rig {
     down: Latest,
     front: Latest,
     interrupted: AtomicBool,
+    diver: (mpsc::Sender<DiverCommand>, mpsc::Receiver<DiverCommand>),
     log: Shared,
 }
 
@@ -160,6 +172,7 @@ impl Rig {
             down: Latest::default(),
             front: Latest::default(),
             interrupted: AtomicBool::new(false),
+            diver: mpsc::channel(),
             log: Shared::default(),
         }
     }
@@ -173,6 +186,7 @@ impl Rig {
             down: &self.down,
             front: &self.front,
             interrupted: &self.interrupted,
+            diver: Some(&self.diver.1),
         };
         let end = control_loop(&mut autonomy, link, self.clock.as_ref(), &mut log, &inputs, &cfg);
         log.finish().unwrap();
@@ -230,6 +244,38 @@ fn neutral_until_telemetry_then_the_divers_arm_after_arm_after_s() {
     let count = |hop: &str| log.iter().filter(|v| v["hop"] == hop).count();
     let after = manual.iter().filter(|(t, _)| *t >= since).count();
     assert_eq!((count("telemetry"), count("command")), (after, after));
+}
+
+#[test]
+fn with_no_timed_arm_the_diver_arms_and_disarms_by_qr_code() {
+    let rig = Rig::new();
+    let mut link = Scripted::new(rig.clock.clone(), 0.0);
+    link.qr_to = Some(rig.diver.0.clone());
+    // a code the table does not know (keep), then "1", then "0"
+    for (t, v) in [(0.5, 7), (1.0, 1), (2.0, 0)] {
+        link.qr.borrow_mut().push((t, DiverCommand::from_qr_int(v)));
+    }
+    let never = LoopConfig { arm_after_s: f64::INFINITY, ..cfg(3.0) };
+    assert_eq!(rig.run(Preset::Paper, &link, never).unwrap(), End::Duration);
+    let sent = link.sent.borrow();
+    let arms: Vec<(f64, bool)> = sent
+        .iter()
+        .filter_map(|s| if let Sent::Request(t, Command::Arm(a)) = s { Some((*t, *a)) } else { None })
+        .collect();
+    assert_eq!(arms.len(), 2, "{arms:?}");
+    assert!((arms[0].0 - 1.0).abs() < 0.06 && arms[0].1, "{arms:?}");
+    assert!((arms[1].0 - 2.0).abs() < 0.06 && !arms[1].1, "{arms:?}");
+    assert!(sent.contains(&Sent::Lights(arms[0].0, true)) && sent.contains(&Sent::Lights(arms[1].0, false)));
+    let log = rig.log.lines();
+    let read: Vec<&str> =
+        log.iter().filter(|v| v["hop"] == "diver_command").map(|v| v["data"]["command"].as_str().unwrap()).collect();
+    assert_eq!(read, ["arm", "disarm"]);
+
+    // and without a code, never armed
+    let rig = Rig::new();
+    let link = Scripted::new(rig.clock.clone(), 0.0);
+    rig.run(Preset::Paper, &link, never).unwrap();
+    assert!(!link.sent.borrow().iter().any(|s| matches!(s, Sent::Request(_, Command::Arm(_)))));
 }
 
 #[test]

@@ -121,9 +121,13 @@ pub(crate) struct ControlArgs {
     #[command(flatten)]
     dds: DdsArgs,
     /// Seconds after the vehicle's first telemetry at which the diver's "arm" is given
-    /// (default: the configuration's arm_at_s).
+    /// (default: the configuration's arm_at_s). The diver's codes on /qr_info are acted on
+    /// either way.
     #[arg(long)]
     arm_after: Option<f64>,
+    /// No timed arm: only a diver's QR code on /qr_info (std_msgs/Int32, 1 arm, 0 disarm) arms.
+    #[arg(long, conflicts_with = "arm_after")]
+    arm_on_qr: bool,
     /// Where the UDP fallback's datagrams are received (the perception node's --udp-fallback),
     /// or `none`.
     #[arg(long, default_value = "127.0.0.1:5005")]
@@ -189,7 +193,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
 fn control(a: ControlArgs) -> Result<()> {
     let cfg = a.config.load(&[])?;
     run::check_duration(a.dds.duration)?;
-    let arm_after_s = run::arm_after_s(a.arm_after, &cfg)?;
+    let arm_after_s = if a.arm_on_qr { f64::INFINITY } else { run::arm_after_s(a.arm_after, &cfg)? };
     let domain_id = a.dds.domain_id()?;
     let udp_listen = udp_addr(&a.udp_listen, "--udp-listen")?;
     if !(a.dds_silent_after > 0.0 && a.dds_silent_after.is_finite()) {
@@ -207,7 +211,7 @@ fn control(a: ControlArgs) -> Result<()> {
     let (mut autonomy, loop_cfg) = run::autonomy_from(&cfg, a.dds.duration, arm_after_s, have_sonar, a.dds.quiet);
     let node_cfg = ControlNodeConfig { domain_id, udp_listen, dds_silent_after_s: a.dds_silent_after };
     let start = json!({ "node": "control", "mavlink": a.mavlink, "vehicle": vehicle.url(), "sonar": a.sonar,
-        "arm_after_s": arm_after_s, "controller": cfg.autonomy.controller.as_str(), "config": cfg });
+        "arm": if a.arm_on_qr { json!("qr_info") } else { json!({ "after_s": arm_after_s }) }, "controller": cfg.autonomy.controller.as_str(), "config": cfg });
     eprintln!("control node on DDS domain {domain_id}");
     let out = cavepi_ros2::run_control_node(
         &mut autonomy,

@@ -285,6 +285,7 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         down: &latest,
         front: &front_latest,
         interrupted: &interrupted,
+        diver: None,
     };
     let res = cavepi_vehicle::control_loop(&mut autonomy, &vehicle, clock.as_ref(), &mut log, &inputs, &loop_cfg);
     stop.store(true, Ordering::Relaxed);
