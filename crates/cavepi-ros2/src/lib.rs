@@ -24,4 +24,5 @@ pub mod perception_node;
 pub mod topics;
 
 pub use control_node::{run_control_node, ControlNodeConfig};
-pub use perception_node::{run_perception_node, PerceptionEnd, PerceptionNodeConfig};
+pub use perception_node::{run_perception_node, DownCamera, PerceptionEnd, PerceptionNodeConfig};
+pub use ros2_client::Publisher;

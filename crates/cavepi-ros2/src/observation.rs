@@ -128,6 +128,32 @@ pub fn rgb_image(header: Header, img: &RgbImage) -> Image {
     }
 }
 
+/// A `sensor_msgs/Image` as RGB: `rgb8` or `bgr8`, rows of `step` bytes (padding dropped);
+/// anything else is an error that names it.
+pub fn image_to_rgb(m: &Image) -> Result<RgbImage, String> {
+    let swap = match m.encoding.as_str() {
+        "rgb8" => false,
+        "bgr8" => true,
+        e => return Err(format!("encoding {e:?}: only rgb8 and bgr8 are read")),
+    };
+    let (w, h, step) = (m.width as usize, m.height as usize, m.step as usize);
+    if w == 0 || h == 0 || step < w * 3 || m.data.len() < step * (h - 1) + w * 3 {
+        return Err(format!("{}x{} step {} with {} bytes", m.width, m.height, m.step, m.data.len()));
+    }
+    let mut data = Vec::with_capacity(w * h * 3);
+    for row in 0..h {
+        let r = &m.data[row * step..row * step + w * 3];
+        if swap {
+            for px in r.chunks_exact(3) {
+                data.extend_from_slice(&[px[2], px[1], px[0]]);
+            }
+        } else {
+            data.extend_from_slice(r);
+        }
+    }
+    Ok(RgbImage { width: m.width, height: m.height, data })
+}
+
 /// `map`: the frame as bgr8 with the mask's samples painted green (a block per sample) and the
 /// fitted segments in yellow. A frame whose size differs from the observation's is drawn
 /// without marks.
@@ -179,6 +205,24 @@ pub fn map_overlay(header: Header, img: &RgbImage, obs: &LineObservation) -> Ima
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn images_read_back_in_both_orders_and_with_row_padding() {
+        let img = RgbImage { width: 2, height: 2, data: (1..=12).collect() };
+        let h = Header::default();
+        assert_eq!(image_to_rgb(&rgb_image(h.clone(), &img)).unwrap(), img);
+        let bgr = Image {
+            encoding: "bgr8".into(),
+            step: 8,
+            data: vec![3, 2, 1, 6, 5, 4, 0, 0, 9, 8, 7, 12, 11, 10, 0, 0],
+            ..rgb_image(h.clone(), &img)
+        };
+        assert_eq!(image_to_rgb(&bgr).unwrap(), img);
+        let mono = Image { encoding: "mono8".into(), ..rgb_image(h.clone(), &img) };
+        assert!(image_to_rgb(&mono).unwrap_err().contains("mono8"));
+        let short = Image { data: vec![0; 11], ..rgb_image(h, &img) };
+        assert!(image_to_rgb(&short).is_err());
+    }
     use cavepi_core::messages::{ContourSummary, Segment};
 
     fn obs() -> LineObservation {

@@ -4,6 +4,7 @@
 //!
 //! ```text
 //!  camera thread      CameraSource -> Latest ----+--> down_camera/image_raw (each frame)
+//!   (or this loop     an Image topic -> Latest --+    not republished)
 //!  this loop                                     +--> Latest -> perception thread -> Perceived
 //!  this loop          Perceived -> line_observation, detected_lines, closest_point, map
 //!                                (+ UDP line_observation datagrams while no reader is discovered)
@@ -12,14 +13,14 @@
 use crate::fallback::{Transport, UdpSender};
 use crate::msg::{Float32MultiArray, Header, Image, Point, StringMsg, Time};
 use crate::observation::{self, StampedObservation, DOWN_CAMERA_FRAME};
-use crate::topics::{self, RosNode};
+use crate::topics::{self, RosNode, Topic};
 use anyhow::{bail, Result};
 use cavepi_autonomy::Perception;
 use cavepi_vehicle::{
     start_camera, start_perception, BoxedSegmentation, CameraSource, Frame, Latest, Perceived, RunLog, SharedClock,
     WallClock,
 };
-use ros2_client::Publisher;
+use ros2_client::{Publisher, Subscription};
 use serde::Serialize;
 use serde_json::json;
 use std::collections::VecDeque;
@@ -38,7 +39,7 @@ pub struct PerceptionNodeConfig {
     pub domain_id: u16,
     /// Playback rate of image files and videos, frames/s.
     pub fps: f64,
-    /// Publish every camera frame on `down_camera/image_raw`.
+    /// Publish every camera frame on `down_camera/image_raw` (not when the frames come from a topic).
     pub publish_image_raw: bool,
     /// Where the UDP fallback's datagrams go (`None`: no fallback).
     pub udp_fallback: Option<SocketAddr>,
@@ -46,6 +47,85 @@ pub struct PerceptionNodeConfig {
     pub duration_s: Option<f64>,
     /// No status lines.
     pub quiet: bool,
+}
+
+/// Where the down camera's frames come from.
+pub enum DownCamera {
+    /// A camera, a CPF1 stream or files (`cavepi_vehicle::start_camera`).
+    Source(CameraSource),
+    /// A `sensor_msgs/Image` topic (rgb8 or bgr8), e.g. `cavepi sitl --ros2`'s
+    /// `/sitl/down_camera/image_raw`. A frame's capture time is its stamp.
+    Topic(Topic),
+}
+
+impl DownCamera {
+    /// `ros2:/NAME` as a topic, anything else as `other` parses it.
+    pub fn parse(src: &str, flag: &str, other: impl FnOnce(&str) -> Result<CameraSource>) -> Result<DownCamera> {
+        match src.strip_prefix("ros2:") {
+            Some(t) => Topic::parse(t).map(DownCamera::Topic).map_err(|e| anyhow::anyhow!("{flag} {src}: {e}")),
+            None => other(src).map(DownCamera::Source),
+        }
+    }
+}
+
+/// Frames from an image topic into the camera's mailbox, with notes as a camera has them.
+struct TopicCamera {
+    sub: Subscription<Image>,
+    topic: String,
+    seq: u64,
+    bad: u64,
+    /// The node's clock at the last frame, and whether its absence was noted.
+    last_s: f64,
+    silent: bool,
+}
+
+impl TopicCamera {
+    fn poll(&mut self, raw: &Latest, clock: &SharedClock, epoch_unix_s: f64) {
+        let now = clock.now_s();
+        let mut newest = None;
+        loop {
+            match self.sub.take() {
+                Ok(Some((m, _))) => newest = Some(m),
+                Ok(None) => break,
+                Err(e) => {
+                    raw.note(json!(format!("{}: {e}", self.topic)));
+                    break;
+                }
+            }
+        }
+        let Some(m) = newest else {
+            if !self.silent && now - self.last_s > cavepi_vehicle::camera::CAMERA_READ_TIMEOUT.as_secs_f64() {
+                self.silent = true;
+                raw.note(json!(format!(
+                    "no image on {} for {:?}",
+                    self.topic,
+                    cavepi_vehicle::camera::CAMERA_READ_TIMEOUT
+                )));
+            }
+            return;
+        };
+        match observation::image_to_rgb(&m) {
+            Ok(image) => {
+                if self.silent {
+                    self.silent = false;
+                    raw.note(json!(format!("images on {} again", self.topic)));
+                }
+                self.last_s = now;
+                self.seq += 1;
+                let stamp = m.header.stamp.as_secs_f64();
+                // the capture on this node's clock (never later than now)
+                let t_recv_s = (stamp - epoch_unix_s).min(now);
+                let src_t_us = (stamp > 0.0).then(|| (stamp * 1e6).round() as u64);
+                raw.put(Frame { seq: self.seq, image, t_recv_s, src_t_us });
+            }
+            Err(e) => {
+                self.bad += 1;
+                if self.bad.is_power_of_two() {
+                    raw.note(json!(format!("{}: {e} ({} images so far)", self.topic, self.bad)));
+                }
+            }
+        }
+    }
 }
 
 /// Why the node ended.
@@ -100,7 +180,7 @@ impl<M: Serialize> Out<M> {
 /// Runs the node until the duration, an interrupt or the camera's end; `Err` when perception
 /// failed or DDS could not start.
 pub fn run_perception_node(
-    camera: CameraSource,
+    camera: DownCamera,
     perception: Perception,
     segmenter: Option<BoxedSegmentation>,
     cfg: &PerceptionNodeConfig,
@@ -128,7 +208,17 @@ pub fn run_perception_node(
     let stop = Arc::new(AtomicBool::new(false));
     let _stop_on_exit = StopOnDrop(stop.clone());
     let raw = Arc::new(Latest::default());
-    start_camera(camera, raw.clone(), clock.clone(), cfg.fps, stop.clone(), "down")?;
+    let mut from_topic = None;
+    match camera {
+        DownCamera::Source(src) => start_camera(src, raw.clone(), clock.clone(), cfg.fps, stop.clone(), "down")?,
+        DownCamera::Topic(t) => {
+            let sub = node.subscription::<Image>(t)?;
+            let topic = t.ros_name();
+            from_topic = Some(TopicCamera { sub, topic, seq: 0, bad: 0, last_s: clock.now_s(), silent: false });
+        }
+    }
+    // frames that came from a topic are not published again
+    let publish_image_raw = cfg.publish_image_raw && from_topic.is_none();
     let to_perception = Arc::new(Latest::default());
     let (tx, rx) = mpsc::channel();
     start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone())?;
@@ -152,9 +242,13 @@ pub fn run_perception_node(
             }
             log.put(t, "camera_event", json!({ "camera": "down", "note": n }));
         }
-        if let Some(f) = raw.take_newer(last_seq, Duration::from_millis(10)) {
+        if let Some(c) = from_topic.as_mut() {
+            c.poll(&raw, &clock, epoch_unix_s);
+        }
+        let wait = Duration::from_millis(if from_topic.is_some() { 2 } else { 10 });
+        if let Some(f) = raw.take_newer(last_seq, wait) {
             last_seq = f.seq;
-            if cfg.publish_image_raw {
+            if publish_image_raw {
                 image_raw.put(observation::rgb_image(stamp(f.t_recv_s), &f.image), log, t);
             }
             if kept.len() == KEPT_FRAMES {

@@ -35,6 +35,22 @@ impl Topic {
         }
     }
 
+    /// A topic the user names, `/name` or `/ns/.../name` (the strings live for the rest of the
+    /// process: a node reads a handful of names once, at start).
+    pub fn parse(s: &str) -> Result<Topic> {
+        let ok = |part: &str| !part.is_empty() && part.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+        let Some(rest) = s.strip_prefix('/') else { anyhow::bail!("topic {s:?}: must start with /") };
+        let (ns, name) = match rest.rsplit_once('/') {
+            Some((ns, name)) => (format!("/{ns}"), name),
+            None => ("/".to_string(), rest),
+        };
+        if !ok(name) || !(ns == "/" || ns[1..].split('/').all(ok)) {
+            anyhow::bail!("topic {s:?}: names are /a/b/c with letters, digits and _");
+        }
+        let leak = |x: String| -> &'static str { Box::leak(x.into_boxed_str()) };
+        Ok(Topic { namespace: leak(ns), name: leak(name.to_string()) })
+    }
+
     /// The DDS topic name, `rt/...`.
     pub fn dds_name(&self) -> String {
         format!("rt{}", self.ros_name())
@@ -74,6 +90,11 @@ pub const IMU: Topic = Topic::root("imu");
 /// The diver's QR code, `std_msgs/Int32`: 1 arm (lights on), 0 disarm (lights off), anything
 /// else keep (the authors' `qr_info`); read by the control node.
 pub const QR_INFO: Topic = Topic::root("qr_info");
+
+/// The twin's down camera, `sensor_msgs/Image` rgb8, as `cavepi sitl --ros2` publishes it.
+pub const SITL_DOWN_IMAGE: Topic = Topic { namespace: "/sitl/down_camera", name: "image_raw" };
+/// The twin's front camera (with `--front-camera-bind`).
+pub const SITL_FRONT_IMAGE: Topic = Topic { namespace: "/sitl/front_camera", name: "image_raw" };
 
 /// The authors' queue depth.
 pub const QUEUE_DEPTH: usize = 10;
@@ -125,5 +146,22 @@ impl RosNode {
     /// Readers discovered on `t` (any node, this one's included).
     pub fn subscribers(&self, t: Topic) -> usize {
         self.node.subscription_count(&t.ros_name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn user_topics_parse_to_namespace_and_name() {
+        let t = Topic::parse("/sitl/down_camera/image_raw").unwrap();
+        assert_eq!((t.namespace, t.name), ("/sitl/down_camera", "image_raw"));
+        assert_eq!(t.dds_name(), "rt/sitl/down_camera/image_raw");
+        let t = Topic::parse("/image").unwrap();
+        assert_eq!((t.namespace, t.name, t.ros_name().as_str()), ("/", "image", "/image"));
+        for bad in ["image", "/", "/a//b", "/a/", "/a b", "/a/b-c"] {
+            assert!(Topic::parse(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -106,7 +106,7 @@ fn perception_node(python: &Path, dir: &Path) {
     };
     let perception = Perception::new(&AutonomyConfig::default().perception);
     let end = cavepi_ros2::run_perception_node(
-        CameraSource::Player(Box::new(Frames(0))),
+        cavepi_ros2::DownCamera::Source(CameraSource::Player(Box::new(Frames(0)))),
         perception,
         None,
         &cfg,

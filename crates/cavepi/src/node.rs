@@ -7,7 +7,7 @@ use crate::perception::ModelArgs;
 use crate::run::{self, parse_camera};
 use crate::ConfigArgs;
 use anyhow::{bail, Context, Result};
-use cavepi_ros2::{ControlNodeConfig, PerceptionEnd, PerceptionNodeConfig};
+use cavepi_ros2::{ControlNodeConfig, DownCamera, PerceptionEnd, PerceptionNodeConfig};
 use cavepi_vehicle::{start_sonar, RunLog, SharedClock, WallClock};
 use serde_json::json;
 use std::net::SocketAddr;
@@ -48,16 +48,21 @@ pub(crate) struct DdsArgs {
 
 impl DdsArgs {
     fn domain_id(&self) -> Result<u16> {
-        if let Some(d) = self.domain_id {
-            return check_domain(d);
+        domain_id(self.domain_id)
+    }
+}
+
+/// `--domain-id`, else `$ROS_DOMAIN_ID`, else 0, checked.
+pub(crate) fn domain_id(flag: Option<u16>) -> Result<u16> {
+    if let Some(d) = flag {
+        return check_domain(d);
+    }
+    match std::env::var("ROS_DOMAIN_ID") {
+        Ok(s) if !s.trim().is_empty() => {
+            let d = s.trim().parse::<u16>().with_context(|| format!("ROS_DOMAIN_ID={s}: not a number"))?;
+            check_domain(d)
         }
-        match std::env::var("ROS_DOMAIN_ID") {
-            Ok(s) if !s.trim().is_empty() => {
-                let d = s.trim().parse::<u16>().with_context(|| format!("ROS_DOMAIN_ID={s}: not a number"))?;
-                check_domain(d)
-            }
-            _ => Ok(0),
-        }
+        _ => Ok(0),
     }
 }
 
@@ -81,8 +86,10 @@ fn udp_addr(s: &str, flag: &str) -> Result<Option<SocketAddr>> {
 
 #[derive(clap::Args)]
 pub(crate) struct PerceptionArgs {
-    /// The down camera: `tcp:HOST:PORT` (the twin's frame stream), a V4L2 device (`/dev/videoN`,
-    /// `v4l2:N`), or an image folder, image files or a video file (as `cavepi run`).
+    /// The down camera: `tcp:HOST:PORT` (the twin's frame stream), `ros2:/TOPIC` (a
+    /// sensor_msgs/Image topic, e.g. `ros2:/sitl/down_camera/image_raw` from `cavepi sitl
+    /// --ros2`), a V4L2 device (`/dev/videoN`, `v4l2:N`), or an image folder, image files or a
+    /// video file (as `cavepi run`).
     #[arg(long, default_value = "tcp:127.0.0.1:5600")]
     down_camera: String,
     #[command(flatten)]
@@ -154,7 +161,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
     let domain_id = a.dds.domain_id()?;
     let udp_fallback = udp_addr(&a.udp_fallback, "--udp-fallback")?;
     let (detector, perception, segmenter) = run::perception_from(&cfg, &a.model)?;
-    let camera = parse_camera(&a.down_camera, "--down-camera")?;
+    let camera = DownCamera::parse(&a.down_camera, "--down-camera", |s| parse_camera(s, "--down-camera"))?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let mut log = RunLog::create(&a.out.join("node-log.jsonl"))?;
     log.put(

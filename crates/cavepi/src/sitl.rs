@@ -16,6 +16,9 @@ use crate::{ConfigArgs, FaultArgs};
 use anyhow::{bail, Context, Result};
 use cavepi_core::units::FlightMode;
 use cavepi_mavlink::{EmulatorConfig, EmulatorEvent, SubState, UdpSub};
+use cavepi_ros2::msg::{Header, Image, Time};
+use cavepi_ros2::topics::{self, RosNode};
+use cavepi_ros2::Publisher;
 use cavepi_sim::twin::{CameraKind, Score, Scorer, Twin};
 use cavepi_sim::world::{World, DEFAULT_WORLD};
 use cavepi_vehicle::camera_stream::CameraServer;
@@ -54,6 +57,14 @@ pub(crate) struct SitlArgs {
     /// Front camera: a second TCP stream, off unless given.
     #[arg(long)]
     front_camera_bind: Option<String>,
+    /// Also publish the cameras as ROS 2 topics (sensor_msgs/Image rgb8, stamped with the
+    /// system clock at render): /sitl/down_camera/image_raw and, with a front camera,
+    /// /sitl/front_camera/image_raw. MAVLink and the sonar stay on their wire protocols.
+    #[arg(long)]
+    ros2: bool,
+    /// The DDS domain of --ros2 (default: $ROS_DOMAIN_ID, else 0).
+    #[arg(long, requires = "ros2")]
+    domain_id: Option<u16>,
     /// Camera frames per twin second (default: the configuration's perception_rate_hz, 3.6).
     #[arg(long)]
     camera_fps: Option<f64>,
@@ -117,7 +128,8 @@ fn mode_name(m: FlightMode) -> &'static str {
     }
 }
 
-/// Renders and sends `camera`'s frames every `period_s` twin seconds until `stop`.
+/// Renders and sends `camera`'s frames every `period_s` twin seconds until `stop`, to the TCP
+/// stream's clients and, if given, on an image topic.
 fn camera_loop(
     twin: Arc<Mutex<Twin>>,
     server: CameraServer,
@@ -125,6 +137,7 @@ fn camera_loop(
     period_s: f64,
     stop: Arc<AtomicBool>,
     sent: Arc<AtomicU64>,
+    topic: Option<Publisher<Image>>,
 ) {
     let (world, cfg) = {
         let t = lock(&twin);
@@ -138,7 +151,7 @@ fn camera_loop(
             continue;
         }
         next_t = next_t.max(now - period_s) + period_s;
-        if server.clients() == 0 {
+        if server.clients() == 0 && topic.is_none() {
             continue;
         }
         let snap = lock(&twin).camera_snapshot(camera);
@@ -150,7 +163,14 @@ fn camera_loop(
             }
         }
         let t_us = (snap.t_s * 1e6).round() as u64;
-        if server.broadcast(t_us, &frame.image) > 0 {
+        let mut delivered = server.broadcast(t_us, &frame.image) > 0;
+        if let Some(p) = &topic {
+            let frame_id = if camera == CameraKind::Down { "down_camera" } else { "front_camera" };
+            let header = Header { stamp: Time::now(), frame_id: frame_id.into() };
+            // a reader that is gone or slow is not the twin's failure: the frame is dropped
+            delivered |= p.publish(cavepi_ros2::observation::rgb_image(header, &frame.image)).is_ok();
+        }
+        if delivered {
             sent.fetch_add(1, Ordering::Relaxed);
         }
     }
@@ -219,20 +239,38 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
             sonar.run(source, &stop)
         })?
     };
+    // the node lives until the end of the run; its publishers go to the camera threads
+    let mut ros_node = match a.ros2 {
+        true => Some(RosNode::new("cavepi_sitl", crate::node::domain_id(a.domain_id)?)?),
+        false => None,
+    };
     let frames_sent = Arc::new(AtomicU64::new(0));
     let mut cam_threads = Vec::new();
+    let mut ros_txt = String::new();
     for (server, kind) in std::iter::once((cam, CameraKind::Down)).chain(front.map(|f| (f, CameraKind::Front))) {
         let (twin, stop, sent) = (twin.clone(), stop.clone(), frames_sent.clone());
+        let topic = match ros_node.as_mut() {
+            Some(node) => {
+                let t = if kind == CameraKind::Down { topics::SITL_DOWN_IMAGE } else { topics::SITL_FRONT_IMAGE };
+                ros_txt += &format!(
+                    " ros2_{}=ros2:{}",
+                    if kind == CameraKind::Down { "camera" } else { "front_camera" },
+                    t.ros_name()
+                );
+                Some(node.publisher::<Image>(t)?)
+            }
+            None => None,
+        };
         cam_threads.push(
             std::thread::Builder::new()
                 .name("sitl-camera".into())
-                .spawn(move || camera_loop(twin, server, kind, 1.0 / fps, stop, sent))?,
+                .spawn(move || camera_loop(twin, server, kind, 1.0 / fps, stop, sent, topic))?,
         );
     }
 
     let front_txt = front_addr.map(|f| format!(" front_camera=tcp:{f}")).unwrap_or_default();
     println!(
-        "SITL READY mavlink=udpout:{} sonar=udp:{sonar_addr} camera=tcp:{cam_addr}{front_txt} world={} speed={}",
+        "SITL READY mavlink=udpout:{} sonar=udp:{sonar_addr} camera=tcp:{cam_addr}{front_txt}{ros_txt} world={} speed={}",
         sub.local_addr(),
         world.spec.name,
         a.speed

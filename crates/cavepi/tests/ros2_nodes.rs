@@ -1,5 +1,6 @@
-//! Closed loop over ROS 2: `cavepi sitl` (the twin as a vehicle on the wire), `cavepi node
-//! perception` on its camera stream and `cavepi node control` on its MAVLink endpoint and sonar,
+//! Closed loop over ROS 2: `cavepi sitl --ros2` (the twin as a vehicle on the wire, its down
+//! camera as an image topic), `cavepi node perception` on that topic and `cavepi node control`
+//! on the twin's MAVLink endpoint and sonar,
 //! three processes linked by DDS, in a private network namespace (`unshare -rn`, only `lo`,
 //! multicast routed to it) so no packet leaves the machine. The vehicle must arm, dive, follow
 //! the line and be disarmed at the end; every frame reaches the control loop through
@@ -59,8 +60,9 @@ fn node(args: &[&str], out: &Path) -> Child {
 }
 
 fn fly(dir: &Path) {
-    let mut sitl = common::start_sitl(&dir.join("sitl"), &["--duration", "80"], Stdio::piped());
-    let mut perception = node(&["perception", "--quiet", "--classical", "--down-camera", &sitl.camera], &dir.join("p"));
+    let mut sitl = common::start_sitl(&dir.join("sitl"), &["--duration", "80", "--ros2"], Stdio::piped());
+    let camera = "ros2:/sitl/down_camera/image_raw";
+    let mut perception = node(&["perception", "--quiet", "--classical", "--down-camera", camera], &dir.join("p"));
     let mut control = node(
         &["control", "--quiet", "--mavlink", &sitl.mavlink, "--sonar", &sitl.sonar, "--duration", "36"],
         &dir.join("c"),
@@ -114,6 +116,14 @@ fn fly(dir: &Path) {
     assert!(log.lines().last().unwrap().contains("shutdown_done"));
     let plog = std::fs::read_to_string(dir.join("p/node-log.jsonl")).unwrap();
     assert!(plog.matches("observation_out").count() > 60);
+    // the frames came over DDS, stamped at the twin's render: the latency from the stamp
+    // includes the image's trip
+    let c2r: Vec<f64> = lines
+        .iter()
+        .filter(|l| l["hop"] == "latency")
+        .filter_map(|l| l["data"]["capture_to_receipt_ms"].as_f64())
+        .collect();
+    assert!(c2r.len() > 60 && c2r.iter().all(|&ms| ms >= 0.0), "{c2r:?}");
 }
 
 #[test]
