@@ -8,6 +8,10 @@ IDL structs here (no ROS install): topic `x` is `rt/x`, type `pkg/Name` is
                                   5 Hz on DDS for A s, as UDP datagrams only for B s, on DDS
                                   again for C s (one garbage sample each way on the
                                   way); read the control node's topics; print them
+  mission --seconds S --qr-arm-s Q [--qr-arm-for-s D]
+                                  read the topics of a three-process mission (sitl --ros2 and
+                                  both nodes); publish qr_info 1 (arm) at 2 Hz for D s (10)
+                                  from Q s, as a diver holds a code up until the vehicle reacts
 
 The last line of stdout is one JSON object: {"topics": {name: {"count": n, "last": {...}}}}.
 """
@@ -266,6 +270,27 @@ def control(a):
     rs.report()
 
 
+def mission(a):
+    """Watches a mission flown by the three processes, and arms the vehicle as a diver would."""
+    dp = DomainParticipant(a.domain)
+    qr = DataWriter(dp, Topic(dp, "rt/qr_info", Int32), qos=QOS)
+    rs = Readers(dp, [("angle", Float32), ("state", String_), ("phase", String_), ("map", Image),
+                      ("sitl/down_camera/image_raw", Image), ("line_observation", String_)])
+    t0 = time.time()
+    sent, next_qr = [], t0 + a.qr_arm_s
+    while time.time() - t0 < a.seconds:
+        now = time.time()
+        if a.qr_arm_s <= now - t0 < a.qr_arm_s + a.qr_arm_for_s and now >= next_qr:
+            next_qr += 0.5
+            qr.write(Int32(data=1))
+            sent.append(1)
+        rs.poll()
+        time.sleep(0.01)
+    rs.poll()
+    print(json.dumps({"sent": {"qr": sent}}), flush=True)
+    rs.report()
+
+
 def main():
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="mode", required=True)
@@ -278,10 +303,14 @@ def main():
     pc.add_argument("--dds-again-s", type=float, required=True)
     pc.add_argument("--udp-port", type=int, required=True)
     pc.add_argument("--qr-arm-s", type=float, required=True)
-    for q in (pp, pc):
+    pm = sub.add_parser("mission")
+    pm.add_argument("--seconds", type=float, required=True)
+    pm.add_argument("--qr-arm-s", type=float, required=True)
+    pm.add_argument("--qr-arm-for-s", type=float, default=10.0)
+    for q in (pp, pc, pm):
         q.add_argument("--domain", type=int, default=0)
     a = p.parse_args()
-    {"perception": perception, "control": control}[a.mode](a)
+    {"perception": perception, "control": control, "mission": mission}[a.mode](a)
 
 
 if __name__ == "__main__":

@@ -2,9 +2,10 @@
 //! camera as an image topic), `cavepi node perception` on that topic and `cavepi node control`
 //! on the twin's MAVLink endpoint and sonar,
 //! three processes linked by DDS, in a private network namespace (`unshare -rn`, only `lo`,
-//! multicast routed to it) so no packet leaves the machine. The vehicle must arm, dive, follow
-//! the line and be disarmed at the end; every frame reaches the control loop through
-//! `line_observation`, with its latency from the stamp.
+//! multicast routed to it) so no packet leaves the machine. A Cyclone DDS participant
+//! (`tests/peers/dds_peer.py mission`) watches the topics and arms the vehicle with a diver's
+//! `qr_info`; the vehicle must dive, follow the line and be disarmed at the end; every frame
+//! reaches the control loop through `line_observation`, with its latency from the stamp.
 //!
 //! The one `#[test]` re-runs this binary inside the namespace with `CAVEPI_ROS2_NETNS=1`, where
 //! the same test does the work. Real time, about 45 s.
@@ -60,11 +61,20 @@ fn node(args: &[&str], out: &Path) -> Child {
 }
 
 fn fly(dir: &Path) {
+    let python = std::env::var_os("CAVEPI_PYTHON").expect("the outer test names the peer's Python");
+    let script = cavepi_testkit::workspace_root(env!("CARGO_MANIFEST_DIR")).join("tests/peers/dds_peer.py");
+    let watcher = Command::new(&python)
+        .arg(&script)
+        .args(["mission", "--seconds", "40", "--qr-arm-s", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start the cyclonedds peer");
     let mut sitl = common::start_sitl(&dir.join("sitl"), &["--duration", "80", "--ros2"], Stdio::piped());
     let camera = "ros2:/sitl/down_camera/image_raw";
     let mut perception = node(&["perception", "--quiet", "--classical", "--down-camera", camera], &dir.join("p"));
     let mut control = node(
-        &["control", "--quiet", "--mavlink", &sitl.mavlink, "--sonar", &sitl.sonar, "--duration", "36"],
+        &["control", "--quiet", "--mavlink", &sitl.mavlink, "--sonar", &sitl.sonar, "--duration", "36", "--arm-on-qr"],
         &dir.join("c"),
     );
     let st = wait_for(&mut control, Duration::from_secs(60), "cavepi node control");
@@ -114,6 +124,35 @@ fn fly(dir: &Path) {
         .collect();
     assert!(lat.len() > 60 && lat.iter().all(|&ms| (0.0..1500.0).contains(&ms)), "{lat:?}");
     assert!(log.lines().last().unwrap().contains("shutdown_done"));
+    // armed by the peer's code, not by a timer
+    let armed_by: Vec<&serde_json::Value> = lines.iter().filter(|l| l["hop"] == "diver_command").collect();
+    assert!(armed_by.first().is_some_and(|l| l["data"]["command"] == "arm"), "{armed_by:?}");
+
+    // what the Cyclone DDS participant saw while the mission ran
+    let out = watcher.wait_with_output().expect("the peer ran");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "peer failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let t = &report["topics"];
+    for (topic, at_least) in [
+        ("angle", 60),
+        ("state", 60),
+        ("phase", 300),
+        ("map", 60),
+        ("sitl/down_camera/image_raw", 60),
+        ("line_observation", 60),
+    ] {
+        assert!(t[topic]["count"].as_u64().unwrap() >= at_least, "{topic}: {}", t[topic]);
+    }
+    let img = &t["sitl/down_camera/image_raw"]["last"];
+    assert_eq!((img["encoding"].as_str(), img["frame_id"].as_str()), (Some("rgb8"), Some("down_camera")), "{img}");
+    assert_eq!(img["len"].as_u64(), Some(img["step"].as_u64().unwrap() * img["height"].as_u64().unwrap()));
+    let values = |k: &str| {
+        t[k]["values"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect::<Vec<_>>()
+    };
+    assert!(values("state").contains(&"straight".to_string()), "{:?}", values("state"));
+    assert!(values("phase").contains(&"follow".to_string()), "{:?}", values("phase"));
+
     let plog = std::fs::read_to_string(dir.join("p/node-log.jsonl")).unwrap();
     assert!(plog.matches("observation_out").count() > 60);
     // the frames came over DDS, stamped at the twin's render: the latency from the stamp
@@ -135,12 +174,14 @@ fn two_ros2_nodes_fly_the_twin() {
         println!("CHILD OK");
         return;
     }
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cyclonedds", "cyclonedds==11.0.1");
     let exe = std::env::current_exe().unwrap();
     let out = Command::new("unshare")
         .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
         .arg(&exe)
         .args([TEST_NAME, "--exact", "--nocapture", "--test-threads=1"])
         .env(CHILD_ENV, "1")
+        .env("CAVEPI_PYTHON", &python)
         .output()
         .expect("run unshare (util-linux) for a private network namespace");
     let stdout = String::from_utf8_lossy(&out.stdout);
