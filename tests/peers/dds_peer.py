@@ -3,7 +3,7 @@ IDL structs here (no ROS install): topic `x` is `rt/x`, type `pkg/Name` is
 `pkg::msg::dds_::Name_`, final extensibility, XCDR1 (what rmw_cyclonedds_cpp uses).
 
   perception --seconds S [--domain D]         read the perception node's topics; print what arrived
-  control --template F --dds-s A --udp-s B --dds-again-s C --udp-port P
+  control --template F --dds-s A --udp-s B --dds-again-s C --udp-port P [--ns auv1/]
                                   publish line_observation (the template re-stamped now) at
                                   5 Hz on DDS for A s, as UDP datagrams only for B s, on DDS
                                   again for C s (one garbage sample each way on the
@@ -191,8 +191,8 @@ def summary(topic, m):
 
 
 class Readers:
-    def __init__(self, dp, topics):
-        self.readers = {name: DataReader(dp, Topic(dp, "rt/" + name, t), qos=QOS) for name, t in topics}
+    def __init__(self, dp, topics, ns=""):
+        self.readers = {name: DataReader(dp, Topic(dp, "rt/" + ns + name, t), qos=QOS) for name, t in topics}
         self.seen = {name: {"count": 0, "values": [], "last": None} for name, _ in topics}
 
     def poll(self):
@@ -225,10 +225,10 @@ def perception(a):
 def control(a):
     template = json.load(open(a.template))
     dp = DomainParticipant(a.domain)
-    writer = DataWriter(dp, Topic(dp, "rt/line_observation", String_), qos=QOS)
-    qr = DataWriter(dp, Topic(dp, "rt/qr_info", Int32), qos=QOS)
+    writer = DataWriter(dp, Topic(dp, "rt/" + a.ns + "line_observation", String_), qos=QOS)
+    qr = DataWriter(dp, Topic(dp, "rt/" + a.ns + "qr_info", Int32), qos=QOS)
     rs = Readers(dp, [("phase", String_), ("angle", Float32), ("state", String_), ("waypoints", Point),
-                      ("depth_m", Float32), ("pressure", FluidPressure), ("imu", Imu)])
+                      ("depth_m", Float32), ("pressure", FluidPressure), ("imu", Imu)], a.ns)
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     t0 = time.time()
     seq = 0
@@ -303,6 +303,7 @@ def main():
     pc.add_argument("--dds-again-s", type=float, required=True)
     pc.add_argument("--udp-port", type=int, required=True)
     pc.add_argument("--qr-arm-s", type=float, required=True)
+    pc.add_argument("--ns", default="", help="the nodes' namespace as a topic prefix, e.g. auv1/")
     pm = sub.add_parser("mission")
     pm.add_argument("--seconds", type=float, required=True)
     pm.add_argument("--qr-arm-s", type=float, required=True)

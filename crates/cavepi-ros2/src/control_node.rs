@@ -49,6 +49,8 @@ const PING2_MAX_M: f32 = 100.0;
 pub struct ControlNodeConfig {
     /// The DDS domain.
     pub domain_id: u16,
+    /// The node's namespace (`/`: the root); its topics are under it.
+    pub namespace: String,
     /// Where the UDP fallback listens (`None`: DDS only).
     pub udp_listen: Option<SocketAddr>,
     /// Fly on UDP after DDS has been silent this long, s.
@@ -382,7 +384,7 @@ pub fn run_control_node(
     let file: SharedFile = logtap::create(log_path)?;
     let name = log_path.display().to_string();
     let side_log = || RunLog::to_writer(Box::new(TapWriter::new(file.clone(), None)), &name);
-    let mut node = RosNode::new("cavepi_control", cfg.domain_id)?;
+    let mut node = RosNode::in_namespace("cavepi_control", cfg.domain_id, &cfg.namespace)?;
     let sub = node.subscription::<StringMsg>(topics::LINE_OBSERVATION)?;
     let qr = node.subscription::<Int32>(topics::QR_INFO)?;
     let udp = cfg.udp_listen.map(UdpReceiver::bind).transpose()?;
@@ -393,9 +395,9 @@ pub fn run_control_node(
     log.put(
         clock.now_s(),
         "node",
-        json!({ "node": "control", "domain_id": cfg.domain_id, "epoch_unix_s": epoch_unix_s,
+        json!({ "node": "control", "domain_id": cfg.domain_id, "namespace": cfg.namespace, "epoch_unix_s": epoch_unix_s,
             "udp_listen": cfg.udp_listen.map(|a| a.to_string()), "dds_silent_after_s": cfg.dds_silent_after_s,
-            "qr_info": topics::QR_INFO.ros_name(), "observations": topics::LINE_OBSERVATION.ros_name(), "type": format!("{}/{}", StringMsg::PACKAGE, StringMsg::NAME) }),
+            "qr_info": node.full_name(topics::QR_INFO), "observations": node.full_name(topics::LINE_OBSERVATION), "type": format!("{}/{}", StringMsg::PACKAGE, StringMsg::NAME) }),
     );
 
     let (tx, rx) = mpsc::channel();

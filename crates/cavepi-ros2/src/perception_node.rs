@@ -37,6 +37,8 @@ const KEPT_FRAMES: usize = 16;
 pub struct PerceptionNodeConfig {
     /// The DDS domain.
     pub domain_id: u16,
+    /// The node's namespace (`/`: the root); its topics are under it.
+    pub namespace: String,
     /// Playback rate of image files and videos, frames/s.
     pub fps: f64,
     /// Publish every camera frame on `down_camera/image_raw` (not when the frames come from a topic).
@@ -157,7 +159,7 @@ impl<M: Serialize> Out<M> {
     where
         M: crate::msg::RosType,
     {
-        Ok(Self { p: node.publisher(t)?, name: t.ros_name(), sent: 0, failed: 0 })
+        Ok(Self { p: node.publisher(t)?, name: node.full_name(t), sent: 0, failed: 0 })
     }
 
     fn put(&mut self, m: M, log: &mut RunLog, t_s: f64) {
@@ -191,7 +193,7 @@ pub fn run_perception_node(
     let epoch_unix_s = Time::now().as_secs_f64();
     let stamp =
         |t_s: f64| Header { stamp: Time::from_secs_f64(epoch_unix_s + t_s), frame_id: DOWN_CAMERA_FRAME.into() };
-    let mut node = RosNode::new("cavepi_perception", cfg.domain_id)?;
+    let mut node = RosNode::in_namespace("cavepi_perception", cfg.domain_id, &cfg.namespace)?;
     let mut image_raw = Out::<Image>::new(&mut node, topics::DOWN_IMAGE)?;
     let mut map = Out::<Image>::new(&mut node, topics::MAP)?;
     let mut lines = Out::<Float32MultiArray>::new(&mut node, topics::DETECTED_LINES)?;
@@ -201,7 +203,7 @@ pub fn run_perception_node(
     log.put(
         clock.now_s(),
         "node",
-        json!({ "node": "perception", "domain_id": cfg.domain_id, "epoch_unix_s": epoch_unix_s,
+        json!({ "node": "perception", "domain_id": cfg.domain_id, "namespace": cfg.namespace, "epoch_unix_s": epoch_unix_s,
             "udp_fallback": cfg.udp_fallback.map(|a| a.to_string()) }),
     );
 
@@ -212,7 +214,7 @@ pub fn run_perception_node(
     match camera {
         DownCamera::Source(src) => start_camera(src, raw.clone(), clock.clone(), cfg.fps, stop.clone(), "down")?,
         DownCamera::Topic(t) => {
-            let sub = node.subscription::<Image>(t)?;
+            let sub = node.subscription_absolute::<Image>(t)?;
             let topic = t.ros_name();
             from_topic = Some(TopicCamera { sub, topic, seq: 0, bad: 0, last_s: clock.now_s(), silent: false });
         }

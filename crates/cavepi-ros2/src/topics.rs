@@ -108,44 +108,98 @@ pub fn qos() -> QosProfile {
         .history(History::KeepLast { depth: QUEUE_DEPTH })
 }
 
-/// A ROS 2 node on a DDS domain.
+/// A node namespace: `/` (the root) or `/a/b`, checked.
+pub fn check_namespace(ns: &str) -> Result<String> {
+    if ns == "/" {
+        return Ok(String::new());
+    }
+    Topic::parse(ns)
+        .map(|_| ns.to_string())
+        .map_err(|_| anyhow::anyhow!("namespace {ns:?}: expected / or /a/b with letters, digits and _"))
+}
+
+/// A ROS 2 node on a DDS domain, in a namespace that its topics' names are under.
 pub struct RosNode {
     node: Node,
+    /// `""` (the root) or `/a/b`.
+    namespace: String,
 }
 
 impl RosNode {
-    /// A node `/name` on `domain_id`.
+    /// A node `/name` on `domain_id`, its topics at the root.
     pub fn new(name: &str, domain_id: u16) -> Result<Self> {
+        Self::in_namespace(name, domain_id, "/")
+    }
+
+    /// A node `NS/name` on `domain_id`; topic `/t` is `NS/t` (`/` is the root).
+    pub fn in_namespace(name: &str, domain_id: u16, namespace: &str) -> Result<Self> {
+        let namespace = check_namespace(namespace)?;
         let ctx = Context::with_options(ContextOptions::new().domain_id(domain_id))
             .with_context(|| format!("cannot start DDS on domain {domain_id}"))?;
+        let ns = if namespace.is_empty() { "/" } else { namespace.as_str() };
         let node = ctx
-            .new_node(NodeName::new("/", name)?, NodeOptions::new().enable_rosout(false))
+            .new_node(NodeName::new(ns, name)?, NodeOptions::new().enable_rosout(false))
             .with_context(|| format!("cannot create the ROS 2 node {name}"))?;
-        Ok(Self { node })
+        Ok(Self { node, namespace })
     }
 
-    fn topic<M: RosType>(&self, t: Topic) -> Result<ros2_client::dds::rustdds::Topic> {
-        let name = Name::new(t.namespace, t.name).with_context(|| format!("topic name {}", t.ros_name()))?;
+    /// `t` under the node's namespace: (namespace, base name).
+    pub fn resolve(&self, t: Topic) -> (String, &'static str) {
+        (resolve(&self.namespace, t), t.name)
+    }
+
+    fn topic<M: RosType>(&self, t: Topic, absolute: bool) -> Result<ros2_client::dds::rustdds::Topic> {
+        let (ns, base) = if absolute { (t.namespace.to_string(), t.name) } else { self.resolve(t) };
+        let shown = if absolute { t.ros_name() } else { self.full_name(t) };
+        let name = Name::new(&ns, base).with_context(|| format!("topic name {shown}"))?;
         self.node
             .create_topic(&name, MessageTypeName::new(M::PACKAGE, M::NAME), &qos())
-            .with_context(|| format!("cannot create the topic {}", t.ros_name()))
+            .with_context(|| format!("cannot create the topic {shown}"))
     }
 
-    /// A publisher on `t`.
+    /// A publisher on `t` (under the namespace).
     pub fn publisher<M: RosType + Serialize>(&mut self, t: Topic) -> Result<Publisher<M>> {
-        let topic = self.topic::<M>(t)?;
+        let topic = self.topic::<M>(t, false)?;
         self.node.create_publisher(&topic, None).with_context(|| format!("cannot publish {}", t.ros_name()))
     }
 
-    /// A subscription to `t`.
+    /// A subscription to `t` (under the namespace).
     pub fn subscription<M: RosType + DeserializeOwned + 'static>(&mut self, t: Topic) -> Result<Subscription<M>> {
-        let topic = self.topic::<M>(t)?;
+        let topic = self.topic::<M>(t, false)?;
         self.node.create_subscription(&topic, None).with_context(|| format!("cannot subscribe to {}", t.ros_name()))
     }
 
-    /// Readers discovered on `t` (any node, this one's included).
+    /// A subscription to `t` as named, whatever the namespace (a topic the user gave in full).
+    pub fn subscription_absolute<M: RosType + DeserializeOwned + 'static>(
+        &mut self,
+        t: Topic,
+    ) -> Result<Subscription<M>> {
+        let topic = self.topic::<M>(t, true)?;
+        self.node.create_subscription(&topic, None).with_context(|| format!("cannot subscribe to {}", t.ros_name()))
+    }
+
+    /// Readers discovered on `t` under the namespace (any node, this one's included).
     pub fn subscribers(&self, t: Topic) -> usize {
-        self.node.subscription_count(&t.ros_name())
+        self.node.subscription_count(&self.full_name(t))
+    }
+
+    /// The full name of `t` under the namespace, for logs.
+    pub fn full_name(&self, t: Topic) -> String {
+        let (ns, base) = self.resolve(t);
+        if ns == "/" {
+            format!("/{base}")
+        } else {
+            format!("{ns}/{base}")
+        }
+    }
+}
+
+/// `t`'s namespace under `prefix` (`""` or `/a/b`).
+fn resolve(prefix: &str, t: Topic) -> String {
+    match (prefix, t.namespace) {
+        ("", ns) => ns.to_string(),
+        (p, "/") => p.to_string(),
+        (p, ns) => format!("{p}{ns}"),
     }
 }
 
@@ -162,6 +216,19 @@ mod tests {
         assert_eq!((t.namespace, t.name, t.ros_name().as_str()), ("/", "image", "/image"));
         for bad in ["image", "/", "/a//b", "/a/", "/a b", "/a/b-c"] {
             assert!(Topic::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_namespace_prefixes_every_topic() {
+        assert_eq!(resolve("", ANGLE), "/");
+        assert_eq!(resolve("/auv1", ANGLE), "/auv1");
+        assert_eq!(resolve("/auv1", DOWN_IMAGE), "/auv1/down_camera");
+        assert_eq!(resolve("/a/b", DOWN_IMAGE), "/a/b/down_camera");
+        assert_eq!(check_namespace("/").unwrap(), "");
+        assert_eq!(check_namespace("/auv1").unwrap(), "/auv1");
+        for bad in ["auv1", "/auv1/", "/a b", ""] {
+            assert!(check_namespace(bad).is_err(), "{bad}");
         }
     }
 }

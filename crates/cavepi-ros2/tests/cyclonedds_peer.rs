@@ -98,6 +98,7 @@ fn perception_node(python: &Path, dir: &Path) {
     let mut log = RunLog::create(&log_path).unwrap();
     let cfg = PerceptionNodeConfig {
         domain_id: 1,
+        namespace: "/".into(),
         fps: 5.0,
         publish_image_raw: true,
         udp_fallback: None,
@@ -191,6 +192,8 @@ fn control_node(python: &Path, dir: &Path) {
             &udp_addr.port().to_string(),
             "--qr-arm-s",
             "0.5",
+            "--ns",
+            "auv1/",
         ],
     );
     let cfg = AutonomyConfig::default();
@@ -205,7 +208,13 @@ fn control_node(python: &Path, dir: &Path) {
         have_sonar: false,
         quiet: true,
     };
-    let node_cfg = ControlNodeConfig { domain_id: 0, udp_listen: Some(udp_addr), dds_silent_after_s: 1.0 };
+    // in a namespace: every topic the peer reads and writes is under /auv1
+    let node_cfg = ControlNodeConfig {
+        domain_id: 0,
+        namespace: "/auv1".into(),
+        udp_listen: Some(udp_addr),
+        dds_silent_after_s: 1.0,
+    };
     let clock: SharedClock = Arc::new(WallClock::start());
     let log_path = dir.join("control-log.jsonl");
     let (res, log) = cavepi_ros2::run_control_node(

@@ -38,6 +38,10 @@ pub(crate) struct DdsArgs {
     /// The DDS domain (default: $ROS_DOMAIN_ID, else 0).
     #[arg(long)]
     domain_id: Option<u16>,
+    /// The node's namespace: its topics are under it (`/auv1`: `/auv1/angle`,
+    /// `/auv1/down_camera/image_raw`); both nodes of a vehicle take the same one.
+    #[arg(long, default_value = "/")]
+    namespace: String,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long)]
     duration: Option<f64>,
@@ -49,6 +53,12 @@ pub(crate) struct DdsArgs {
 impl DdsArgs {
     fn domain_id(&self) -> Result<u16> {
         domain_id(self.domain_id)
+    }
+
+    /// `--namespace`, checked before anything starts.
+    fn namespace(&self) -> Result<String> {
+        cavepi_ros2::topics::check_namespace(&self.namespace).with_context(|| "--namespace")?;
+        Ok(self.namespace.clone())
     }
 }
 
@@ -159,6 +169,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
     run::check_duration(a.dds.duration)?;
     let fps = run::camera_fps(a.camera_fps, &cfg)?;
     let domain_id = a.dds.domain_id()?;
+    let namespace = a.dds.namespace()?;
     let udp_fallback = udp_addr(&a.udp_fallback, "--udp-fallback")?;
     let (detector, perception, segmenter) = run::perception_from(&cfg, &a.model)?;
     let camera = DownCamera::parse(&a.down_camera, "--down-camera", |s| parse_camera(s, "--down-camera"))?;
@@ -172,6 +183,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
     let interrupted = run::on_ctrl_c()?;
     let node_cfg = PerceptionNodeConfig {
         domain_id,
+        namespace,
         fps,
         publish_image_raw: !a.no_image_raw,
         udp_fallback,
@@ -202,6 +214,7 @@ fn control(a: ControlArgs) -> Result<()> {
     run::check_duration(a.dds.duration)?;
     let arm_after_s = if a.arm_on_qr { f64::INFINITY } else { run::arm_after_s(a.arm_after, &cfg)? };
     let domain_id = a.dds.domain_id()?;
+    let namespace = a.dds.namespace()?;
     let udp_listen = udp_addr(&a.udp_listen, "--udp-listen")?;
     if !(a.dds_silent_after > 0.0 && a.dds_silent_after.is_finite()) {
         bail!("--dds-silent-after {}: must be > 0 s", a.dds_silent_after);
@@ -216,7 +229,7 @@ fn control(a: ControlArgs) -> Result<()> {
     let mut pre = RunLog::to_writer(Box::new(std::io::sink()), "connect");
     let vehicle = run::connect(&a.mavlink, &clock, &mut pre)?;
     let (mut autonomy, loop_cfg) = run::autonomy_from(&cfg, a.dds.duration, arm_after_s, have_sonar, a.dds.quiet);
-    let node_cfg = ControlNodeConfig { domain_id, udp_listen, dds_silent_after_s: a.dds_silent_after };
+    let node_cfg = ControlNodeConfig { domain_id, namespace, udp_listen, dds_silent_after_s: a.dds_silent_after };
     let start = json!({ "node": "control", "mavlink": a.mavlink, "vehicle": vehicle.url(), "sonar": a.sonar,
         "arm": if a.arm_on_qr { json!("qr_info") } else { json!({ "after_s": arm_after_s }) }, "controller": cfg.autonomy.controller.as_str(), "config": cfg });
     eprintln!("control node on DDS domain {domain_id}");
