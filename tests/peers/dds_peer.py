@@ -214,7 +214,8 @@ class Readers:
 def perception(a):
     dp = DomainParticipant(a.domain)
     rs = Readers(dp, [("line_observation", String_), ("detected_lines", Float32MultiArray),
-                      ("closest_point", Point), ("map", Image), ("down_camera/image_raw", Image)])
+                      ("closest_point", Point), ("map", Image), ("down_camera/image_raw", Image),
+                      ("front_camera/image_raw", Image)])
     end = time.time() + a.seconds
     while time.time() < end:
         rs.poll()

@@ -183,6 +183,7 @@ impl<M: Serialize> Out<M> {
 /// failed or DDS could not start.
 pub fn run_perception_node(
     camera: DownCamera,
+    front: Option<CameraSource>,
     perception: Perception,
     segmenter: Option<BoxedSegmentation>,
     cfg: &PerceptionNodeConfig,
@@ -195,6 +196,10 @@ pub fn run_perception_node(
         |t_s: f64| Header { stamp: Time::from_secs_f64(epoch_unix_s + t_s), frame_id: DOWN_CAMERA_FRAME.into() };
     let mut node = RosNode::in_namespace("cavepi_perception", cfg.domain_id, &cfg.namespace)?;
     let mut image_raw = Out::<Image>::new(&mut node, topics::DOWN_IMAGE)?;
+    let mut front_raw = match front.is_some() {
+        true => Some(Out::<Image>::new(&mut node, topics::FRONT_IMAGE)?),
+        false => None,
+    };
     let mut map = Out::<Image>::new(&mut node, topics::MAP)?;
     let mut lines = Out::<Float32MultiArray>::new(&mut node, topics::DETECTED_LINES)?;
     let mut closest = Out::<Point>::new(&mut node, topics::CLOSEST_POINT)?;
@@ -219,6 +224,11 @@ pub fn run_perception_node(
             from_topic = Some(TopicCamera { sub, topic, seq: 0, bad: 0, last_s: clock.now_s(), silent: false });
         }
     }
+    let front_latest = Arc::new(Latest::default());
+    if let Some(f) = front {
+        start_camera(f, front_latest.clone(), clock.clone(), cfg.fps, stop.clone(), "front")?;
+    }
+    let mut front_seq = 0u64;
     // frames that came from a topic are not published again
     let publish_image_raw = cfg.publish_image_raw && from_topic.is_none();
     let to_perception = Arc::new(Latest::default());
@@ -238,11 +248,21 @@ pub fn run_perception_node(
         if cfg.duration_s.is_some_and(|d| t >= d) {
             return Ok(PerceptionEnd::Duration);
         }
-        for n in raw.take_notes() {
-            if !cfg.quiet {
-                eprintln!("perception node: down camera: {n}");
+        for (cam, name) in [(&raw, "down"), (&front_latest, "front")] {
+            for n in cam.take_notes() {
+                if !cfg.quiet {
+                    eprintln!("perception node: {name} camera: {n}");
+                }
+                log.put(t, "camera_event", json!({ "camera": name, "note": n }));
             }
-            log.put(t, "camera_event", json!({ "camera": "down", "note": n }));
+        }
+        if let Some(out) = front_raw.as_mut() {
+            if let Some(f) = front_latest.take_newer(front_seq, Duration::ZERO) {
+                front_seq = f.seq;
+                let header =
+                    Header { stamp: Time::from_secs_f64(epoch_unix_s + f.t_recv_s), frame_id: "front_camera".into() };
+                out.put(observation::rgb_image(header, &f.image), log, t);
+            }
         }
         if let Some(c) = from_topic.as_mut() {
             c.poll(&raw, &clock, epoch_unix_s);

@@ -59,6 +59,9 @@ impl Topic {
 
 /// The down camera's frames, `sensor_msgs/Image` rgb8, at the camera's rate (perception node).
 pub const DOWN_IMAGE: Topic = Topic { namespace: "/down_camera", name: "image_raw" };
+/// The front camera's frames, `sensor_msgs/Image` rgb8 (perception node, with `--front-camera`;
+/// for a QR reader or an obstacle detector on another node).
+pub const FRONT_IMAGE: Topic = Topic { namespace: "/front_camera", name: "image_raw" };
 /// The camera frame with the detected mask and line segments drawn, `sensor_msgs/Image` bgr8,
 /// once per perceived frame (perception node; the authors' `map`).
 pub const MAP: Topic = Topic::root("map");

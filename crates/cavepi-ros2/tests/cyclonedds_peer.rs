@@ -108,6 +108,7 @@ fn perception_node(python: &Path, dir: &Path) {
     let perception = Perception::new(&AutonomyConfig::default().perception);
     let end = cavepi_ros2::run_perception_node(
         cavepi_ros2::DownCamera::Source(CameraSource::Player(Box::new(Frames(0)))),
+        Some(CameraSource::Player(Box::new(Frames(100)))),
         perception,
         None,
         &cfg,
@@ -122,7 +123,14 @@ fn perception_node(python: &Path, dir: &Path) {
     let log = log_lines(&log_path);
     let sent = hops(&log, "observation_out");
     assert!(sent.len() >= 20, "{} observations sent", sent.len());
-    for name in ["line_observation", "detected_lines", "closest_point", "map", "down_camera/image_raw"] {
+    for name in [
+        "line_observation",
+        "detected_lines",
+        "closest_point",
+        "map",
+        "down_camera/image_raw",
+        "front_camera/image_raw",
+    ] {
         let n = t[name]["count"].as_u64().unwrap();
         assert!(n >= 10, "the peer read {n} samples of {name}:\n{out}");
     }
@@ -135,7 +143,7 @@ fn perception_node(python: &Path, dir: &Path) {
     assert!(!o.observation.regions.is_empty(), "the red line is seen");
     assert_eq!(o.header.frame_id, "down_camera");
     // images: rgb8 raw, bgr8 overlay, the frame's size
-    for (name, enc) in [("down_camera/image_raw", "rgb8"), ("map", "bgr8")] {
+    for (name, enc) in [("down_camera/image_raw", "rgb8"), ("map", "bgr8"), ("front_camera/image_raw", "rgb8")] {
         let im = &t[name]["last"];
         assert_eq!((im["width"].as_u64(), im["height"].as_u64()), (Some(W as u64), Some(H as u64)), "{name}");
         assert_eq!(im["encoding"], enc, "{name}");

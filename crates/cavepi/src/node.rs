@@ -102,6 +102,10 @@ pub(crate) struct PerceptionArgs {
     /// video file (as `cavepi run`).
     #[arg(long, default_value = "tcp:127.0.0.1:5600")]
     down_camera: String,
+    /// The front camera, the same forms but `ros2:`; its frames are published on
+    /// /front_camera/image_raw (nothing here reads QR codes from them yet).
+    #[arg(long)]
+    front_camera: Option<String>,
     #[command(flatten)]
     model: ModelArgs,
     #[command(flatten)]
@@ -173,12 +177,13 @@ fn perception(a: PerceptionArgs) -> Result<()> {
     let udp_fallback = udp_addr(&a.udp_fallback, "--udp-fallback")?;
     let (detector, perception, segmenter) = run::perception_from(&cfg, &a.model)?;
     let camera = DownCamera::parse(&a.down_camera, "--down-camera", |s| parse_camera(s, "--down-camera"))?;
+    let front = a.front_camera.as_deref().map(|s| parse_camera(s, "--front-camera")).transpose()?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let mut log = RunLog::create(&a.out.join("node-log.jsonl"))?;
     log.put(
         0.0,
         "start",
-        json!({ "node": "perception", "down_camera": a.down_camera, "detector": detector, "config": cfg }),
+        json!({ "node": "perception", "down_camera": a.down_camera, "front_camera": a.front_camera, "detector": detector, "config": cfg }),
     );
     let interrupted = run::on_ctrl_c()?;
     let node_cfg = PerceptionNodeConfig {
@@ -191,7 +196,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
         quiet: a.dds.quiet,
     };
     eprintln!("perception node on DDS domain {domain_id}: {detector} on {}", a.down_camera);
-    let res = cavepi_ros2::run_perception_node(camera, perception, segmenter, &node_cfg, &mut log, &interrupted);
+    let res = cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted);
     log.put(0.0, "end", json!(format!("{res:?}")));
     log.finish()?;
     match res? {
