@@ -203,7 +203,7 @@ class Readers:
                 s = self.seen[name]
                 s["count"] += 1
                 s["last"] = summary(name, m)
-                if isinstance(m, String_) and name != "line_observation":
+                if isinstance(m, String_) and name not in ("line_observation", "sitl/truth"):
                     if m.data not in s["values"]:
                         s["values"].append(m.data)
 
@@ -276,7 +276,8 @@ def mission(a):
     dp = DomainParticipant(a.domain)
     qr = DataWriter(dp, Topic(dp, "rt/qr_info", Int32), qos=QOS)
     rs = Readers(dp, [("angle", Float32), ("state", String_), ("phase", String_), ("map", Image),
-                      ("sitl/down_camera/image_raw", Image), ("line_observation", String_)])
+                      ("sitl/down_camera/image_raw", Image), ("line_observation", String_),
+                      ("sitl/truth", String_)])
     t0 = time.time()
     sent, next_qr = [], t0 + a.qr_arm_s
     while time.time() - t0 < a.seconds:

@@ -99,6 +99,10 @@ pub const SITL_DOWN_IMAGE: Topic = Topic { namespace: "/sitl/down_camera", name:
 /// The twin's front camera (with `--front-camera-bind`).
 pub const SITL_FRONT_IMAGE: Topic = Topic { namespace: "/sitl/front_camera", name: "image_raw" };
 
+/// The twin's ground truth, `std_msgs/String` JSON (`t_s`, `cam_n_m`, `cam_e_m`, `depth_m`,
+/// `yaw_deg`, `surge_mps`, `tracking_error_cm`, `line_s_m`, `armed`, `mode`), 10 Hz of twin time.
+pub const SITL_TRUTH: Topic = Topic { namespace: "/sitl", name: "truth" };
+
 /// The authors' queue depth.
 pub const QUEUE_DEPTH: usize = 10;
 

@@ -16,7 +16,7 @@ use crate::{ConfigArgs, FaultArgs};
 use anyhow::{bail, Context, Result};
 use cavepi_core::units::FlightMode;
 use cavepi_mavlink::{EmulatorConfig, EmulatorEvent, SubState, UdpSub};
-use cavepi_ros2::msg::{Header, Image, Time};
+use cavepi_ros2::msg::{Header, Image, StringMsg, Time};
 use cavepi_ros2::topics::{self, RosNode};
 use cavepi_ros2::Publisher;
 use cavepi_sim::twin::{CameraKind, Score, Scorer, Twin};
@@ -59,7 +59,8 @@ pub(crate) struct SitlArgs {
     front_camera_bind: Option<String>,
     /// Also publish the cameras as ROS 2 topics (sensor_msgs/Image rgb8, stamped with the
     /// system clock at render): /sitl/down_camera/image_raw and, with a front camera,
-    /// /sitl/front_camera/image_raw. MAVLink and the sonar stay on their wire protocols.
+    /// /sitl/front_camera/image_raw; and the ground truth on /sitl/truth (JSON, 10 Hz of twin
+    /// time, the fields of sitl-truth.csv). MAVLink and the sonar stay on their wire protocols.
     #[arg(long)]
     ros2: bool,
     /// The DDS domain of --ros2 (default: $ROS_DOMAIN_ID, else 0).
@@ -290,6 +291,9 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
     let speed = a.speed;
     let duration = a.duration;
     let quiet = a.quiet;
+    // the ground truth as a topic, at the CSV's rate: the Truth record as JSON
+    let truth_topic: Option<Publisher<StringMsg>> =
+        ros_node.as_mut().map(|n| n.publisher(topics::SITL_TRUTH)).transpose()?;
     let plant = |now_s: f64, emu: &mut cavepi_mavlink::SubEmulator| -> SubState {
         let mut tw = lock(&twin);
         if let Some(cmd) = emu.take_fc_command() {
@@ -336,6 +340,9 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
                 );
                 if let Err(e) = r {
                     csv_err.get_or_insert(e);
+                }
+                if let (Some(p), Ok(data)) = (&truth_topic, serde_json::to_string(&truth)) {
+                    let _ = p.publish(StringMsg { data });
                 }
                 next_log_s += log_period_s;
             }

@@ -147,6 +147,9 @@ fn fly(dir: &Path) {
     let img = &t["sitl/down_camera/image_raw"]["last"];
     assert_eq!((img["encoding"].as_str(), img["frame_id"].as_str()), (Some("rgb8"), Some("down_camera")), "{img}");
     assert_eq!(img["len"].as_u64(), Some(img["step"].as_u64().unwrap() * img["height"].as_u64().unwrap()));
+    let truth: serde_json::Value = serde_json::from_str(t["sitl/truth"]["last"]["data"].as_str().unwrap()).unwrap();
+    assert!(t["sitl/truth"]["count"].as_u64().unwrap() >= 300, "{}", t["sitl/truth"]["count"]);
+    assert!(truth["tracking_error_cm"].is_number() && truth["mode"].is_string(), "{truth}");
     let values = |k: &str| {
         t[k]["values"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect::<Vec<_>>()
     };
