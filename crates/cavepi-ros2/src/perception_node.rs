@@ -195,7 +195,12 @@ pub fn run_perception_node(
     let stamp =
         |t_s: f64| Header { stamp: Time::from_secs_f64(epoch_unix_s + t_s), frame_id: DOWN_CAMERA_FRAME.into() };
     let mut node = RosNode::in_namespace("cavepi_perception", cfg.domain_id, &cfg.namespace)?;
-    let mut image_raw = Out::<Image>::new(&mut node, topics::DOWN_IMAGE)?;
+    // frames that came from a topic are not published again
+    let publish_image_raw = cfg.publish_image_raw && matches!(camera, DownCamera::Source(_));
+    let mut image_raw = match publish_image_raw {
+        true => Some(Out::<Image>::new(&mut node, topics::DOWN_IMAGE)?),
+        false => None,
+    };
     let mut front_raw = match front.is_some() {
         true => Some(Out::<Image>::new(&mut node, topics::FRONT_IMAGE)?),
         false => None,
@@ -229,8 +234,6 @@ pub fn run_perception_node(
         start_camera(f, front_latest.clone(), clock.clone(), cfg.fps, stop.clone(), "front")?;
     }
     let mut front_seq = 0u64;
-    // frames that came from a topic are not published again
-    let publish_image_raw = cfg.publish_image_raw && from_topic.is_none();
     let to_perception = Arc::new(Latest::default());
     let (tx, rx) = mpsc::channel();
     start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone())?;
@@ -270,8 +273,8 @@ pub fn run_perception_node(
         let wait = Duration::from_millis(if from_topic.is_some() { 2 } else { 10 });
         if let Some(f) = raw.take_newer(last_seq, wait) {
             last_seq = f.seq;
-            if publish_image_raw {
-                image_raw.put(observation::rgb_image(stamp(f.t_recv_s), &f.image), log, t);
+            if let Some(out) = image_raw.as_mut() {
+                out.put(observation::rgb_image(stamp(f.t_recv_s), &f.image), log, t);
             }
             if kept.len() == KEPT_FRAMES {
                 kept.pop_front();
