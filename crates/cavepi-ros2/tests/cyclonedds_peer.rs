@@ -296,6 +296,7 @@ fn control_node(python: &Path, dir: &Path) {
 }
 
 #[test]
+#[ignore = "long: a DDS peer for 18 s; the test script runs it with --release -- --include-ignored"]
 fn cyclonedds_reads_and_feeds_both_nodes() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cyclonedds", "cyclonedds==11.0.1");
     if std::env::var_os(CHILD_ENV).is_some() {
@@ -313,7 +314,7 @@ fn cyclonedds_reads_and_feeds_both_nodes() {
     let out = Command::new("unshare")
         .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
         .arg(&exe)
-        .args([TEST_NAME, "--exact", "--nocapture", "--test-threads=1"])
+        .args([TEST_NAME, "--exact", "--include-ignored", "--nocapture", "--test-threads=1"])
         .env(CHILD_ENV, "1")
         .env("CAVEPI_PYTHON", &python)
         .output()

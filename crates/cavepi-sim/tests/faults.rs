@@ -35,6 +35,7 @@ fn lost_during(o: &Outcome, from_s: f64, to_s: f64) -> bool {
 }
 
 #[test]
+#[ignore = "long: faulted missions; the test script runs it with --release -- --include-ignored"]
 fn camera_faults_stop_the_vehicle_or_are_flown_through() {
     // no frames: a safe stop 3 s after the last delivered one, then disarmed for good
     let o = fly(&format!("camera-dropout@{AT_S}+10"), 40.0);
@@ -58,6 +59,7 @@ fn camera_faults_stop_the_vehicle_or_are_flown_through() {
 }
 
 #[test]
+#[ignore = "long: faulted missions; the test script runs it with --release -- --include-ignored"]
 fn invalid_pressure_and_imu_readings_end_in_a_safe_stop_within_the_timeout() {
     for f in ["pressure-nan", "pressure-out-of-range", "imu-nan"] {
         let o = fly(&format!("{f}@{AT_S}+5"), 30.0);
@@ -70,6 +72,7 @@ fn invalid_pressure_and_imu_readings_end_in_a_safe_stop_within_the_timeout() {
 }
 
 #[test]
+#[ignore = "long: faulted missions; the test script runs it with --release -- --include-ignored"]
 fn plausible_wrong_readings_are_flown_through_without_a_breach() {
     // readings that look valid cannot be told from real ones: the mission goes on
     let clean = fly("sonar-loss@1000", 40.0);
@@ -86,6 +89,7 @@ fn plausible_wrong_readings_are_flown_through_without_a_breach() {
 }
 
 #[test]
+#[ignore = "long: faulted missions; the test script runs it with --release -- --include-ignored"]
 fn thruster_and_current_faults_slow_the_vehicle_without_a_breach() {
     let clean = fly("sonar-loss@1000", 60.0).summary;
     let dead = fly(&format!("thruster-dead@{AT_S}:index=0"), 60.0).summary;

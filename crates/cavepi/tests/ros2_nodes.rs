@@ -169,6 +169,7 @@ fn fly(dir: &Path) {
 }
 
 #[test]
+#[ignore = "long: three processes for 40 s; the test script runs it with --release -- --include-ignored"]
 fn two_ros2_nodes_fly_the_twin() {
     if std::env::var_os(CHILD_ENV).is_some() {
         let dir = cavepi_testkit::temp_dir("ros2-nodes");
@@ -182,7 +183,7 @@ fn two_ros2_nodes_fly_the_twin() {
     let out = Command::new("unshare")
         .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
         .arg(&exe)
-        .args([TEST_NAME, "--exact", "--nocapture", "--test-threads=1"])
+        .args([TEST_NAME, "--exact", "--include-ignored", "--nocapture", "--test-threads=1"])
         .env(CHILD_ENV, "1")
         .env("CAVEPI_PYTHON", &python)
         .output()
