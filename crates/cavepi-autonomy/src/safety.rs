@@ -259,3 +259,79 @@ impl Safety {
         self.last_frame_s = None;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cavepi_core::frames::Euler;
+    use cavepi_core::messages::SonarReading;
+    use cavepi_core::units::press_abs_hpa_from_depth;
+
+    fn frame(t_s: f64, depth_m: f64, yaw_rad: f64) -> SensorFrame {
+        SensorFrame {
+            t_s,
+            imu: ImuReading { t_s, attitude: Euler::new(0.0, 0.0, yaw_rad), rates_body_rps: [0.0; 3] },
+            pressure: PressureReading { t_s, press_abs_hpa: press_abs_hpa_from_depth(depth_m) },
+            sonar: Some(SonarReading { t_s, distance_mm: 1500, confidence_pct: 100 }),
+        }
+    }
+
+    fn kinds(ev: &[Event]) -> Vec<EventKind> {
+        ev.iter().map(|e| e.kind).collect()
+    }
+
+    #[test]
+    fn garbage_never_reaches_the_autopilot_and_its_return_is_an_event() {
+        let mut s = Safety::new(SafetyConfig::default());
+        let mut ev = Vec::new();
+        let good = s.check(0.0, &frame(0.0, 1.0, 0.2), &mut ev);
+        assert_eq!(good, frame(0.0, 1.0, 0.2));
+        assert!(ev.is_empty());
+        // NaN pressure, a NaN yaw and a zero sonar range: the last good readings, no sonar
+        let mut bad = frame(0.05, f64::NAN, f64::NAN);
+        bad.pressure.press_abs_hpa = f64::NAN;
+        bad.sonar.as_mut().unwrap().distance_mm = 0;
+        let out = s.check(0.05, &bad, &mut ev);
+        assert_eq!(out.pressure, good.pressure);
+        assert_eq!(out.imu, good.imu);
+        assert!(out.sonar.is_none());
+        assert_eq!(kinds(&ev), [EventKind::PressureInvalid, EventKind::ImuInvalid, EventKind::SonarInvalid]);
+        // reported once while it lasts, then back
+        ev.clear();
+        s.check(0.1, &bad, &mut ev);
+        assert!(ev.is_empty(), "{ev:?}");
+        s.check(0.15, &frame(0.15, 1.0, 0.2), &mut ev);
+        assert_eq!(kinds(&ev), [EventKind::PressureBack, EventKind::ImuBack]);
+        // a depth that jumps faster than max_depth_rate_mps is refused too
+        ev.clear();
+        let out = s.check(0.2, &frame(0.2, 3.0, 0.2), &mut ev);
+        assert_eq!(out.pressure, frame(0.15, 1.0, 0.2).pressure);
+        assert_eq!(kinds(&ev), [EventKind::PressureInvalid]);
+    }
+
+    #[test]
+    fn the_camera_and_sensor_timeouts_stop_an_armed_vehicle_once() {
+        let cfg = SafetyConfig::default();
+        let mut s = Safety::new(cfg);
+        assert!(s.must_stop(100.0).is_none(), "disarmed: nothing is timed");
+        s.armed(10.0);
+        s.frames(11.0);
+        assert!(s.must_stop(13.9).is_none());
+        assert_eq!(s.must_stop(14.0).map(|(k, _)| k), Some(EventKind::CameraTimeout));
+        s.stop(EventKind::CameraTimeout);
+        assert_eq!(s.stopped(), Some(EventKind::CameraTimeout));
+        assert!(s.must_stop(20.0).is_none(), "one stop, held");
+        s.armed(30.0);
+        assert!(s.stopped().is_none(), "the diver's arm ends it");
+        // invalid pressure for sensor_timeout_s
+        let mut ev = Vec::new();
+        s.check(30.0, &frame(30.0, 1.0, 0.0), &mut ev);
+        s.frames(30.5);
+        s.check(30.5, &frame(30.5, -5.0, 0.0), &mut ev);
+        assert!(s.must_stop(31.4).is_none());
+        assert_eq!(s.must_stop(31.5).map(|(k, _)| k), Some(EventKind::SensorTimeout));
+        s.disarmed();
+        s.check(32.0, &frame(32.0, 1.0, 0.0), &mut ev);
+        assert!(s.must_stop(40.0).is_none());
+    }
+}
