@@ -310,17 +310,5 @@ fn cyclonedds_reads_and_feeds_both_nodes() {
         println!("CHILD OK");
         return;
     }
-    let exe = std::env::current_exe().unwrap();
-    let out = Command::new("unshare")
-        .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
-        .arg(&exe)
-        .args([TEST_NAME, "--exact", "--include-ignored", "--nocapture", "--test-threads=1"])
-        .env(CHILD_ENV, "1")
-        .env("CAVEPI_PYTHON", &python)
-        .output()
-        .expect("run unshare (util-linux) for a private network namespace");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "the namespaced run failed ({}):\n{stdout}\n{stderr}", out.status);
-    assert!(stdout.contains("CHILD OK") && stdout.contains("1 passed"), "{stdout}\n{stderr}");
+    cavepi_testkit::rerun_in_netns(TEST_NAME, CHILD_ENV, &[("CAVEPI_PYTHON", python.as_os_str())]);
 }

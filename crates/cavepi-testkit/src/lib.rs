@@ -52,3 +52,24 @@ pub fn temp_dir(tag: &str) -> PathBuf {
     std::fs::create_dir_all(&d).expect("create temp dir");
     d
 }
+
+/// Re-runs the calling test `test_name` (its own binary, `--include-ignored`) inside a private
+/// user and network namespace (`unshare -rn`: only `lo`, up, with multicast routed to it), so
+/// DDS discovery never leaves the machine; `child_env` is set to 1 there, where the test does
+/// its work and prints `CHILD OK`. `envs` are passed on. Panics with the child's output when it
+/// failed.
+pub fn rerun_in_netns(test_name: &str, child_env: &str, envs: &[(&str, &std::ffi::OsStr)]) {
+    let exe = std::env::current_exe().expect("the test binary");
+    let out = Command::new("unshare")
+        .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
+        .arg(&exe)
+        .args([test_name, "--exact", "--include-ignored", "--nocapture", "--test-threads=1"])
+        .env(child_env, "1")
+        .envs(envs.iter().copied())
+        .output()
+        .expect("run unshare (util-linux) for a private network namespace");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the namespaced run failed ({}):\n{stdout}\n{stderr}", out.status);
+    assert!(stdout.contains("CHILD OK") && stdout.contains("1 passed"), "{stdout}\n{stderr}");
+}

@@ -11,37 +11,15 @@
 //! the same test does the work. Real time, about 45 s.
 
 use std::path::Path;
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
 
 mod common;
 
-use common::BIN;
+use common::{stderr_of, wait_for, BIN};
 
 const CHILD_ENV: &str = "CAVEPI_ROS2_NETNS";
 const TEST_NAME: &str = "two_ros2_nodes_fly_the_twin";
-
-fn wait_for(child: &mut Child, limit: Duration, what: &str) -> ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            return st;
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            panic!("{what} did not exit within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-fn stderr_of(child: &mut Child) -> String {
-    let mut s = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        let _ = std::io::Read::read_to_string(&mut e, &mut s);
-    }
-    s
-}
 
 fn interrupt(child: &Child) {
     let st = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill -INT");
@@ -179,17 +157,5 @@ fn two_ros2_nodes_fly_the_twin() {
         return;
     }
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cyclonedds", "cyclonedds==11.0.1");
-    let exe = std::env::current_exe().unwrap();
-    let out = Command::new("unshare")
-        .args(["-rn", "sh", "-c", "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\""])
-        .arg(&exe)
-        .args([TEST_NAME, "--exact", "--include-ignored", "--nocapture", "--test-threads=1"])
-        .env(CHILD_ENV, "1")
-        .env("CAVEPI_PYTHON", &python)
-        .output()
-        .expect("run unshare (util-linux) for a private network namespace");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "the namespaced run failed ({}):\n{stdout}\n{stderr}", out.status);
-    assert!(stdout.contains("CHILD OK") && stdout.contains("1 passed"), "{stdout}\n{stderr}");
+    cavepi_testkit::rerun_in_netns(TEST_NAME, CHILD_ENV, &[("CAVEPI_PYTHON", python.as_os_str())]);
 }

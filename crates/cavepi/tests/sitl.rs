@@ -2,14 +2,13 @@
 //! the wire and the autonomy against it (docs/sitl.md). Real time, about 45 s of wall time for
 //! the mission test and 20 s for the fault test (they run in parallel).
 
-use std::io::Read;
 use std::path::Path;
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{Sitl, BIN};
+use common::{stderr_of, wait_for, Sitl, BIN};
 
 fn start_sitl(out: &Path, extra: &[&str]) -> Sitl {
     common::start_sitl(out, extra, Stdio::piped())
@@ -25,28 +24,6 @@ fn start_run(s: &Sitl, out: &Path, extra: &[&str]) -> Child {
         .stderr(Stdio::piped())
         .spawn()
         .expect("start cavepi run")
-}
-
-fn wait_for(child: &mut Child, limit: Duration, what: &str) -> ExitStatus {
-    let t0 = Instant::now();
-    loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            return st;
-        }
-        if t0.elapsed() > limit {
-            let _ = child.kill();
-            panic!("{what} did not exit within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
-fn stderr_of(child: &mut Child) -> String {
-    let mut s = String::new();
-    if let Some(mut e) = child.stderr.take() {
-        let _ = e.read_to_string(&mut s);
-    }
-    s
 }
 
 fn interrupt(child: &Child) {
