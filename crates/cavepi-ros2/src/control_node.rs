@@ -16,10 +16,9 @@
 
 use crate::fallback::{ReceiveSwitch, Transport, UdpReceiver};
 use crate::logtap::{self, SharedFile, TapWriter};
-use crate::msg::{
-    Float32, FluidPressure, Header, Imu, Int32, Point, Quaternion, Range, RosType, StringMsg, Time, Vector3,
-};
+use crate::msg::{Float32, FluidPressure, Header, Imu, Int32, Point, Quaternion, Range, RosType, StringMsg, Time};
 use crate::observation::StampedObservation;
+use crate::record;
 use crate::topics::{self, RosNode, Topic};
 use anyhow::{Context, Result};
 use cavepi_autonomy::Autonomy;
@@ -37,12 +36,6 @@ use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc};
 use std::time::Duration;
-
-/// Ping2 beam width, rad (25 deg, Blue Robotics' datasheet).
-const PING2_FOV_RAD: f32 = 0.436;
-/// Ping2 range limits, m (datasheet).
-const PING2_MIN_M: f32 = 0.3;
-const PING2_MAX_M: f32 = 100.0;
 
 /// The control node's settings.
 #[derive(Debug, Clone)]
@@ -164,33 +157,15 @@ impl Telemetry {
             }
             "telemetry" => {
                 let Ok(f) = serde_json::from_value::<SensorFrame>(l.data) else { return };
-                let [p, q, r] = f.imu.rates_body_rps;
-                let mut imu = Imu {
-                    header: self.header(t, "base_link_frd"),
-                    orientation: quaternion(f.imu.attitude),
-                    angular_velocity: Vector3 { x: p, y: q, z: r },
-                    ..Default::default()
-                };
-                imu.linear_acceleration_covariance[0] = -1.0;
+                let imu = record::imu_msg(self.header(t, "base_link_frd"), &f);
                 put(&self.imu, &mut self.errs, t, topics::IMU, imu);
-                let m = FluidPressure {
-                    header: self.header(t, "pressure"),
-                    fluid_pressure: f.pressure.press_abs_hpa * 100.0,
-                    variance: 0.0,
-                };
+                let m = record::pressure_msg(self.header(t, "pressure"), &f);
                 put(&self.pressure, &mut self.errs, t, topics::PRESSURE, m);
             }
             "sonar" => {
                 let Ok(s) = serde_json::from_value::<SonarHop>(l.data) else { return };
                 if s.accepted {
-                    let m = Range {
-                        header: self.header(t, "sonar"),
-                        radiation_type: Range::ULTRASOUND,
-                        field_of_view: PING2_FOV_RAD,
-                        min_range: PING2_MIN_M,
-                        max_range: PING2_MAX_M,
-                        range: s.reading.distance_mm as f32 / 1000.0,
-                    };
+                    let m = record::range_msg(self.header(t, "sonar"), s.reading.distance_mm);
                     put(&self.sonar, &mut self.errs, t, topics::SONAR, m);
                 }
             }

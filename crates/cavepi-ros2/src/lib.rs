@@ -21,6 +21,7 @@ pub mod logtap;
 pub mod msg;
 pub mod observation;
 pub mod perception_node;
+pub mod record;
 pub mod topics;
 
 pub use control_node::{run_control_node, ControlNodeConfig};

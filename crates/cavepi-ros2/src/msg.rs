@@ -240,7 +240,7 @@ ros_type!(Imu, "sensor_msgs", "Imu");
 ros_type!(FluidPressure, "sensor_msgs", "FluidPressure");
 
 /// `uint8[]` as one length and the raw bytes (serde's default writes a byte at a time).
-mod bytes {
+pub(crate) mod bytes {
     use serde::{Deserializer, Serializer};
 
     pub fn serialize<S: Serializer>(v: &[u8], s: S) -> Result<S::Ok, S::Error> {

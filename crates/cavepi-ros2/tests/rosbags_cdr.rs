@@ -1,4 +1,4 @@
-//! Every message type the nodes send or read, encoded as RustDDS puts it on the wire (the
+//! Every message type the nodes send or read and the dive records hold, encoded as RustDDS puts it on the wire (the
 //! `cdr-encoding` serializer, little-endian, after the 4-byte encapsulation header), checked
 //! against rosbags' CDR for ROS 2 Humble (`tests/peers/rosbags_cdr.py`, pip `rosbags`): rosbags
 //! must decode our bytes to our values, and encode them to our bytes, padding included. The
@@ -9,6 +9,7 @@ use cavepi_ros2::msg::{
     Float32, Float32MultiArray, FluidPressure, Header, Image, Imu, Int32, MultiArrayDimension, MultiArrayLayout, Point,
     Quaternion, Range, RosType, StringMsg, Time, Vector3,
 };
+use cavepi_ros2::record::{ColorRgba, CompressedImage, Duration, ImageMarker, PointStamped};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::path::Path;
@@ -74,6 +75,27 @@ fn cases() -> Vec<Value> {
             linear_acceleration_covariance: [-1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         }),
         case(&FluidPressure { header: header("pressure"), fluid_pressure: 105_583.496, variance: 0.0 }),
+        case(&CompressedImage {
+            header: header("down_camera"),
+            format: "jpeg".into(),
+            data: vec![0xff, 0xd8, 7, 0xff, 0xd9],
+        }),
+        case(&PointStamped { header: header("ned"), point: Point { x: 1.5, y: -2.25, z: 0.75 } }),
+        case(&ImageMarker {
+            header: header("down_camera"),
+            ns: "line".into(),
+            id: 1,
+            kind: ImageMarker::LINE_LIST,
+            action: 0,
+            position: Point { x: 3.0, y: 4.0, z: 0.0 },
+            scale: 2.0,
+            outline_color: ColorRgba { r: 1.0, g: 1.0, b: 0.0, a: 1.0 },
+            filled: 1,
+            fill_color: ColorRgba { r: 0.0, g: 0.5, b: 0.25, a: 0.125 },
+            lifetime: Duration { sec: 1, nanosec: 500 },
+            points: vec![Point { x: 10.5, y: 20.0, z: 0.0 }, Point { x: 300.0, y: 410.25, z: 0.0 }],
+            outline_colors: vec![ColorRgba { r: 0.5, g: 0.25, b: 0.125, a: 1.0 }],
+        }),
     ]
 }
 
@@ -108,6 +130,9 @@ fn rosbags_reads_and_writes_every_message_as_we_do() {
         "sensor_msgs/msg/Range",
         "sensor_msgs/msg/Imu",
         "sensor_msgs/msg/FluidPressure",
+        "sensor_msgs/msg/CompressedImage",
+        "geometry_msgs/msg/PointStamped",
+        "visualization_msgs/msg/ImageMarker",
     ] {
         assert!(types.contains(t), "{t} not checked");
     }

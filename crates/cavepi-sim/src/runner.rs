@@ -19,15 +19,15 @@
 use crate::contact::ContactParams;
 use crate::flight_controller::FcParams;
 use crate::sensors::{self, SensorParams};
-use crate::twin::{Losses, Scorer, Twin};
+use crate::twin::{Losses, Scorer, Truth, Twin};
 use crate::vehicle::VehicleParams;
 use crate::world::World;
-use cavepi_autonomy::{Autonomy, Observed, Perception};
+use cavepi_autonomy::{Autonomy, Decision, Observed, Perception};
 use cavepi_control::autopilot::{AutopilotConfig, Phase};
 use cavepi_control::follower::FollowerConfig;
 use cavepi_control::planner::PlannerConfig;
 use cavepi_core::frames::{Euler, Vec3};
-use cavepi_core::messages::{DiverCommand, SensorFrame, SonarReading, TrackingSignal};
+use cavepi_core::messages::{DiverCommand, LineObservation, RgbImage, SensorFrame, SonarReading, TrackingSignal};
 use cavepi_core::rng::Rng;
 use cavepi_eval::stats::Stats;
 use serde::{Deserialize, Serialize};
@@ -647,6 +647,21 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     run_with(world, cfg, seed, progress, None)
 }
 
+/// What a mission shows an observer (a dive record, a live view) as it runs. The observer
+/// only looks: the mission is the same with or without one, bit for bit.
+pub trait RunObserver {
+    /// A down-camera frame captured at `t_s` and what perception made of it (before its
+    /// latency: the planner gets it at `obs.t_s`).
+    fn frame(&mut self, _t_s: f64, _image: &RgbImage, _obs: &LineObservation) {}
+    /// A control tick: the sensor frame the autonomy was given and what it decided.
+    fn tick(&mut self, _t_s: f64, _sensors: &SensorFrame, _decision: &Decision) {}
+    /// The twin's ground truth at a log instant, with the down camera's NED position, m.
+    fn truth(&mut self, _truth: &Truth, _camera_ned_m: [f64; 3]) {}
+}
+
+/// The observer that looks at nothing.
+impl RunObserver for () {}
+
 /// [`run`] with the down camera's masks from `segmentation` instead of the classical
 /// detector (`cfg.autonomy.perception`); everything after the mask (the region of interest,
 /// contours, the estimator) is the same.
@@ -662,7 +677,19 @@ pub fn run_with(
     cfg: &RunConfig,
     seed: u64,
     progress: &mut dyn FnMut(f64),
+    segmentation: Option<&mut dyn Segmentation>,
+) -> Result<Outcome, ConfigError> {
+    run_observed(world, cfg, seed, progress, segmentation, &mut ())
+}
+
+/// [`run_with`], showing `observer` every frame, control tick and ground-truth sample.
+pub fn run_observed(
+    world: &World,
+    cfg: &RunConfig,
+    seed: u64,
+    progress: &mut dyn FnMut(f64),
     mut segmentation: Option<&mut dyn Segmentation>,
+    observer: &mut dyn RunObserver,
 ) -> Result<Outcome, ConfigError> {
     // Twin::new validates the configuration
     let mut twin = Twin::new(Arc::new(world.clone()), cfg, seed)?;
@@ -711,6 +738,7 @@ pub fn run_with(
                 let (mask, obs) = perception
                     .observe(&frame.image, segmentation.as_deref_mut(), t, t + cfg.perception_latency_s)
                     .map_err(|e| ConfigError::Perception { name: e.name, t_s: t, why: e.why })?;
+                observer.frame(t, &frame.image, &obs);
                 // a frame captured as the sonar pings sees the reading before
                 let sonar = twin.sonar_before_now().filter(|s| s.confidence_pct >= sonar_min_pct);
                 if autonomy.phase() == Phase::Follow {
@@ -751,6 +779,7 @@ pub fn run_with(
             if let Some(cmd) = decision.command {
                 twin.apply(&cmd);
             }
+            observer.tick(t, &frame, &decision);
             watch.tick(t, twin.armed(), !delivered.is_empty(), &decision.events);
             let c = twin.down_camera_ned_m();
             let following = autonomy.phase() == Phase::Follow;
@@ -760,6 +789,8 @@ pub fn run_with(
         // ground truth
         if k % log_every == 0 {
             let truth = twin.truth();
+            let c = twin.down_camera_ned_m();
+            observer.truth(&truth, [c.x, c.y, c.z]);
             let following = autonomy.phase() == Phase::Follow;
             scorer.record(&truth, target, following);
             watch.depth(t, truth.depth_m);

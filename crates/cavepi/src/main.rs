@@ -202,6 +202,11 @@ struct SimArgs {
     config: ConfigArgs,
     #[command(flatten)]
     faults: FaultArgs,
+    /// Write a dive record into <out>/dive/: a rosbag2 directory (metadata.yaml and an MCAP
+    /// file) of the camera frames, overlays, line observations, sensors, decisions, commands,
+    /// events and ground truth (docs/record.md).
+    #[arg(long)]
+    mcap: bool,
     /// Skip the PNG plots.
     #[arg(long)]
     no_plots: bool,
@@ -400,12 +405,14 @@ fn sim(a: SimArgs) -> Result<()> {
         other => bail!("--perception {other}: expected `classical`, `onnx:PATH` or `onnx:default`"),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let record = a.mcap.then(|| out.join("dive"));
     match &net {
-        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None),
+        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, record.as_deref()),
         Some(det) => {
             let mut seg = perception::SimSegmentation(det);
             let desc = det.describe();
-            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, Some((&mut seg, desc)))
+            let net = Some((&mut seg as &mut dyn cavepi_sim::runner::Segmentation, desc));
+            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, net, record.as_deref())
         }
     }
 }

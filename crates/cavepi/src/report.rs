@@ -1,17 +1,64 @@
 //! Running a mission with a progress bar and writing what it produced.
 
 use anyhow::{Context, Result};
+use cavepi_autonomy::Decision;
+use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
 use cavepi_eval::plots::{time_series, top_view, Series, TopView};
-use cavepi_sim::runner::{run_with, Outcome, RunConfig, Segmentation, Summary};
+use cavepi_ros2::record::{DiveRecord, RecordStats};
+use cavepi_sim::runner::{run_observed, Outcome, RunConfig, RunObserver, Segmentation, Summary};
+use cavepi_sim::twin::Truth;
 use cavepi_sim::world::World;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
+/// A mission's dive record (`--mcap`): the twin's frames, ticks and truth into a
+/// [`DiveRecord`]. The first write error stops the recording, not the mission.
+struct Recording {
+    rec: Option<DiveRecord>,
+    err: Option<anyhow::Error>,
+}
+
+impl Recording {
+    fn keep(&mut self, r: Result<()>) {
+        if let Err(e) = r {
+            self.err.get_or_insert(e);
+            self.rec = None;
+        }
+    }
+
+    fn finish(self) -> Result<Option<RecordStats>> {
+        if let Some(e) = self.err {
+            return Err(e.context("the dive record stopped"));
+        }
+        self.rec.map(DiveRecord::finish).transpose()
+    }
+}
+
+impl RunObserver for Recording {
+    fn frame(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) {
+        let r = self.rec.as_mut().map_or(Ok(()), |rec| rec.frame(t_s, image, obs));
+        self.keep(r);
+    }
+
+    fn tick(&mut self, t_s: f64, sensors: &SensorFrame, decision: &Decision) {
+        let r = self.rec.as_mut().map_or(Ok(()), |rec| rec.tick(t_s, Some(sensors), decision));
+        self.keep(r);
+    }
+
+    fn truth(&mut self, truth: &Truth, camera_ned_m: [f64; 3]) {
+        let r =
+            self.rec.as_mut().map_or(Ok(()), |rec| rec.truth(truth.t_s, truth, camera_ned_m, truth.tracking_error_cm));
+        self.keep(r);
+    }
+}
+
 /// Runs the mission, prints the summary table and writes the files into `out`. `net`: a
 /// segmenter replacing the classical detector, and its description for the logs and
-/// summary.json's `perception` key.
+/// summary.json's `perception` key. `record`: write a dive record (rosbag2 directory with an
+/// MCAP file) there.
+#[allow(clippy::too_many_arguments)]
 pub fn run_and_report(
     world: &World,
     cfg: &RunConfig,
@@ -20,6 +67,7 @@ pub fn run_and_report(
     plots: bool,
     bar: bool,
     net: Option<(&mut dyn Segmentation, String)>,
+    record: Option<&Path>,
 ) -> Result<()> {
     let perception =
         net.as_ref().map_or_else(|| cfg.autonomy.perception.classical_detector().describe(), |(_, d)| d.clone());
@@ -48,13 +96,25 @@ pub fn run_and_report(
             .expect("template")
             .progress_chars("=> "),
     );
+    let mut recording = Recording { rec: record.map(|d| DiveRecord::create(d, 0.0)).transpose()?, err: None };
     let wall = Instant::now();
-    let mut outcome = run_with(world, cfg, seed, &mut |t| pb.set_position(t as u64), net.map(|(s, _)| s))?;
+    let mut outcome =
+        run_observed(world, cfg, seed, &mut |t| pb.set_position(t as u64), net.map(|(s, _)| s), &mut recording)?;
+    let stats = recording.finish();
     pb.finish_and_clear();
     outcome.summary.wall_time_s = wall.elapsed().as_secs_f64();
     write_outputs(world, &outcome, out, plots, &perception)?;
     print_table(&outcome.summary);
     println!("wrote {}", out.display());
+    if let Some(s) = stats? {
+        let n: u64 = s.topics.iter().map(|t| t.messages).sum();
+        println!(
+            "dive record: {} ({} topics, {n} messages, {:.1} MB)",
+            s.dir.display(),
+            s.topics.len(),
+            s.bytes as f64 / 1e6
+        );
+    }
     Ok(())
 }
 

@@ -1,0 +1,655 @@
+//! Dive records: what a run saw, decided and did, as a rosbag2 directory (`metadata.yaml` and
+//! one MCAP file, profile `ros2`, CDR messages with their `ros2msg` schemas), the layout
+//! `ros2 bag record -s mcap` writes. `ros2 bag`, rosbags' `AnyReader`, the `mcap` Python
+//! package with `mcap-ros2-support`, and Foxglove open it (docs/record.md).
+//!
+//! A [`DiveRecord`] takes the autonomy's own values ([`SensorFrame`], [`Decision`],
+//! [`LineObservation`], camera frames) at the time the host saw them and writes them on a
+//! thread of its own: the caller's loop pays for a copy and a CDR encoding, the JPEG encoding
+//! and the file happen beside it. Messages are written in the order they are given, so the
+//! same run gives the same file, byte for byte.
+//!
+//! Time: `log_time` and every header stamp are `epoch_unix_s + t_s` (the host's clock, s):
+//! the twin records with epoch 0 (its clock is the mission's), a vehicle with the UNIX time at
+//! which its clock read 0.
+
+use crate::control_node::quaternion;
+use crate::msg::{Float32, FluidPressure, Header, Imu, Point, Range, RosType, StringMsg, Time, Vector3};
+use anyhow::{anyhow, Context, Result};
+use cavepi_autonomy::{Decision, Event};
+use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::thread::JoinHandle;
+
+/// The MCAP file's name inside the record's directory.
+pub const MCAP_FILE: &str = "dive_0.mcap";
+
+/// Ping2 beam width, rad (25 deg, Blue Robotics' datasheet).
+pub const PING2_FOV_RAD: f32 = 0.436;
+/// Ping2's shortest range, m (datasheet).
+pub const PING2_MIN_M: f32 = 0.3;
+/// Ping2's longest range, m (datasheet).
+pub const PING2_MAX_M: f32 = 100.0;
+
+/// JPEG quality of the recorded camera frames and overlays (0-100).
+pub const JPEG_QUALITY: u8 = 80;
+
+/// The record's topics: name, ROS 2 type, and what is on it.
+pub const TOPICS: &[(&str, &str, &str)] = &[
+    ("/down_camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "every processed down-camera frame, JPEG"),
+    ("/map/markers", "visualization_msgs/msg/ImageMarker", "the overlay of each frame: the mask's samples (POINTS, green, id 0) and the fitted segments (LINE_LIST, yellow, id 1), px"),
+    ("/line_observation", "std_msgs/msg/String", "the whole line observation of the frame, JSON"),
+    ("/angle", "std_msgs/msg/Float32", "the planner's heading error psi, deg, per delivered observation"),
+    ("/state", "std_msgs/msg/String", "straight / turn / lost, per delivered observation"),
+    ("/waypoints", "geometry_msgs/msg/Point", "the planner's waypoint, px (x = u, y = v)"),
+    ("/imu", "sensor_msgs/msg/Imu", "attitude (body FRD to NED) and rates, every control tick"),
+    ("/pressure", "sensor_msgs/msg/FluidPressure", "absolute pressure, Pa, every control tick"),
+    ("/sonar", "sensor_msgs/msg/Range", "each new Ping2 reading, m"),
+    ("/depth_m", "std_msgs/msg/Float32", "the autopilot's depth, m, every control tick"),
+    ("/phase", "std_msgs/msg/String", "the autopilot's phase, every control tick"),
+    ("/command", "std_msgs/msg/String", "the command sent to the flight controller, JSON, every control tick"),
+    ("/events", "std_msgs/msg/String", "what the safety layer reported (rejected readings, safe stops), JSON"),
+    ("/truth", "std_msgs/msg/String", "the twin's ground truth, JSON (twin only)"),
+    ("/truth/camera_ned_m", "geometry_msgs/msg/PointStamped", "the down camera's true position, NED, m (twin only)"),
+    ("/truth/tracking_error_cm", "std_msgs/msg/Float32", "the true signed distance from the camera to the line, cm (twin only)"),
+];
+
+/// `sensor_msgs/CompressedImage`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct CompressedImage {
+    /// Capture time and camera frame.
+    pub header: Header,
+    /// `jpeg` or `png`.
+    pub format: String,
+    /// The encoded image.
+    #[serde(with = "crate::msg::bytes")]
+    pub data: Vec<u8>,
+}
+
+/// `geometry_msgs/PointStamped`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct PointStamped {
+    /// Time and frame of the point.
+    pub header: Header,
+    /// The point.
+    pub point: Point,
+}
+
+/// `std_msgs/ColorRGBA`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ColorRgba {
+    /// Red, 0-1.
+    pub r: f32,
+    /// Green, 0-1.
+    pub g: f32,
+    /// Blue, 0-1.
+    pub b: f32,
+    /// Opacity, 0-1.
+    pub a: f32,
+}
+
+/// `builtin_interfaces/Duration`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Duration {
+    /// Seconds.
+    pub sec: i32,
+    /// Nanoseconds, 0..1e9.
+    pub nanosec: u32,
+}
+
+/// `visualization_msgs/ImageMarker`: a shape drawn over a camera image (Foxglove's image
+/// panel and rqt's image view show it over the frame with the same stamp).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ImageMarker {
+    /// The image's stamp and frame.
+    pub header: Header,
+    /// Namespace of `id`.
+    pub ns: String,
+    /// A marker replaces the last one with its namespace and id.
+    pub id: i32,
+    /// [`ImageMarker::LINE_LIST`], [`ImageMarker::POINTS`], ...
+    #[serde(rename = "type")]
+    pub kind: i32,
+    /// 0: add or replace.
+    pub action: i32,
+    /// Centre of a circle, px.
+    pub position: Point,
+    /// Line width or point size, px.
+    pub scale: f32,
+    /// Colour of the lines or points.
+    pub outline_color: ColorRgba,
+    /// 1: fill a circle or polygon.
+    pub filled: u8,
+    /// Fill colour.
+    pub fill_color: ColorRgba,
+    /// How long it is shown (0: until replaced).
+    pub lifetime: Duration,
+    /// Points, px (x = u, y = v).
+    pub points: Vec<Point>,
+    /// Per-point colours (empty: `outline_color`).
+    pub outline_colors: Vec<ColorRgba>,
+}
+
+impl ImageMarker {
+    /// Pairs of points, each a segment.
+    pub const LINE_LIST: i32 = 2;
+    /// Points.
+    pub const POINTS: i32 = 4;
+}
+
+/// The overlay of a frame's observation: the mask's samples (POINTS, green) and the fitted
+/// segments (LINE_LIST, yellow), the two views `map` draws into the image.
+pub fn overlay_markers(header: Header, obs: &LineObservation) -> [ImageMarker; 2] {
+    let samples = obs.mask_samples_px.iter().map(|p| Point { x: p[0] as f64, y: p[1] as f64, z: 0.0 }).collect();
+    let segments = obs
+        .contours
+        .iter()
+        .filter_map(|c| c.segment)
+        .flat_map(|s| [Point { x: s.x1, y: s.y1, z: 0.0 }, Point { x: s.x2, y: s.y2, z: 0.0 }])
+        .collect();
+    let marker = |id, kind, scale, (r, g, b), points| ImageMarker {
+        header: header.clone(),
+        ns: "line".into(),
+        id,
+        kind,
+        scale,
+        outline_color: ColorRgba { r, g, b, a: 1.0 },
+        points,
+        ..Default::default()
+    };
+    [
+        marker(0, ImageMarker::POINTS, 4.0, (0.0, 0.8, 0.0), samples),
+        marker(1, ImageMarker::LINE_LIST, 2.0, (1.0, 1.0, 0.0), segments),
+    ]
+}
+
+impl RosType for ImageMarker {
+    const PACKAGE: &'static str = "visualization_msgs";
+    const NAME: &'static str = "ImageMarker";
+}
+impl RosType for CompressedImage {
+    const PACKAGE: &'static str = "sensor_msgs";
+    const NAME: &'static str = "CompressedImage";
+}
+impl RosType for PointStamped {
+    const PACKAGE: &'static str = "geometry_msgs";
+    const NAME: &'static str = "PointStamped";
+}
+
+/// A message type's `ros2msg` schema: its definition and, after it, each type it uses
+/// (`MSG: pkg/Name` blocks), as `ros2 bag` writes them.
+pub trait Schema: RosType + Serialize {
+    /// The definition of the type itself.
+    const DEFINITION: &'static str;
+    /// The types it uses, nested ones included: (`pkg/Name`, definition).
+    const USES: &'static [(&'static str, &'static str)];
+
+    /// The full schema text.
+    fn schema() -> String {
+        let mut s = Self::DEFINITION.to_string();
+        for (name, def) in Self::USES {
+            s.push_str(&"=".repeat(80));
+            s.push_str("\nMSG: ");
+            s.push_str(name);
+            s.push('\n');
+            s.push_str(def);
+        }
+        s
+    }
+
+    /// `pkg/msg/Name`.
+    fn type_name() -> String {
+        format!("{}/msg/{}", Self::PACKAGE, Self::NAME)
+    }
+}
+
+const TIME: (&str, &str) = ("builtin_interfaces/Time", "int32 sec\nuint32 nanosec\n");
+const HEADER: (&str, &str) = ("std_msgs/Header", "builtin_interfaces/Time stamp\nstring frame_id\n");
+const POINT: (&str, &str) = ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z\n");
+const QUATERNION: (&str, &str) = ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n");
+const VECTOR3: (&str, &str) = ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z\n");
+
+impl Schema for StringMsg {
+    const DEFINITION: &'static str = "string data\n";
+    const USES: &'static [(&'static str, &'static str)] = &[];
+}
+impl Schema for Float32 {
+    const DEFINITION: &'static str = "float32 data\n";
+    const USES: &'static [(&'static str, &'static str)] = &[];
+}
+impl Schema for Point {
+    const DEFINITION: &'static str = POINT.1;
+    const USES: &'static [(&'static str, &'static str)] = &[];
+}
+impl Schema for PointStamped {
+    const DEFINITION: &'static str = "std_msgs/Header header\ngeometry_msgs/Point point\n";
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME, POINT];
+}
+impl Schema for CompressedImage {
+    const DEFINITION: &'static str = "std_msgs/Header header\nstring format\nuint8[] data\n";
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME];
+}
+impl Schema for ImageMarker {
+    const DEFINITION: &'static str =
+        "int32 CIRCLE=0\nint32 LINE_STRIP=1\nint32 LINE_LIST=2\nint32 POLYGON=3\nint32 POINTS=4\n\
+        int32 ADD=0\nint32 REMOVE=1\n\
+        std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_msgs/Point position\n\
+        float32 scale\nstd_msgs/ColorRGBA outline_color\nuint8 filled\nstd_msgs/ColorRGBA fill_color\n\
+        builtin_interfaces/Duration lifetime\ngeometry_msgs/Point[] points\nstd_msgs/ColorRGBA[] outline_colors\n";
+    const USES: &'static [(&'static str, &'static str)] = &[
+        HEADER,
+        TIME,
+        POINT,
+        ("std_msgs/ColorRGBA", "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n"),
+        ("builtin_interfaces/Duration", "int32 sec\nuint32 nanosec\n"),
+    ];
+}
+impl Schema for Imu {
+    const DEFINITION: &'static str = "std_msgs/Header header\n\
+        geometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\n\
+        geometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\n\
+        geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance\n";
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME, QUATERNION, VECTOR3];
+}
+impl Schema for FluidPressure {
+    const DEFINITION: &'static str = "std_msgs/Header header\nfloat64 fluid_pressure\nfloat64 variance\n";
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME];
+}
+impl Schema for Range {
+    const DEFINITION: &'static str = "uint8 ULTRASOUND=0\nuint8 INFRARED=1\nstd_msgs/Header header\n\
+        uint8 radiation_type\nfloat32 field_of_view\nfloat32 min_range\nfloat32 max_range\nfloat32 range\n";
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME];
+}
+
+/// A message as CDR with the little-endian encapsulation header (`00 01 00 00`), as a rosbag2
+/// stores it.
+pub fn cdr<M: Serialize>(msg: &M) -> Result<Vec<u8>> {
+    let mut out = vec![0u8, 1, 0, 0];
+    out.extend(cdr_encoding::to_vec::<M, byteorder::LittleEndian>(msg).map_err(|e| anyhow!("CDR: {e}"))?);
+    Ok(out)
+}
+
+/// The IMU sample of a sensor frame as `sensor_msgs/Imu` (no acceleration: its covariance's
+/// first element is -1).
+pub fn imu_msg(header: Header, f: &SensorFrame) -> Imu {
+    let [p, q, r] = f.imu.rates_body_rps;
+    let mut imu = Imu {
+        header,
+        orientation: quaternion(f.imu.attitude),
+        angular_velocity: Vector3 { x: p, y: q, z: r },
+        ..Default::default()
+    };
+    imu.linear_acceleration_covariance[0] = -1.0;
+    imu
+}
+
+/// The pressure sample of a sensor frame as `sensor_msgs/FluidPressure`, Pa.
+pub fn pressure_msg(header: Header, f: &SensorFrame) -> FluidPressure {
+    FluidPressure { header, fluid_pressure: f.pressure.press_abs_hpa * 100.0, variance: 0.0 }
+}
+
+/// A Ping2 distance as `sensor_msgs/Range`, m.
+pub fn range_msg(header: Header, distance_mm: u32) -> Range {
+    Range {
+        header,
+        radiation_type: Range::ULTRASOUND,
+        field_of_view: PING2_FOV_RAD,
+        min_range: PING2_MIN_M,
+        max_range: PING2_MAX_M,
+        range: distance_mm as f32 / 1000.0,
+    }
+}
+
+/// One topic of the record: its MCAP channel and how many messages it has.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TopicCount {
+    /// The topic.
+    pub topic: String,
+    /// `pkg/msg/Name`.
+    pub msg_type: String,
+    /// Messages written.
+    pub messages: u64,
+}
+
+/// What a finished record holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordStats {
+    /// The record's directory.
+    pub dir: PathBuf,
+    /// Bytes of the MCAP file.
+    pub bytes: u64,
+    /// Every topic, in the order it was first written.
+    pub topics: Vec<TopicCount>,
+    /// First and last log time, ns.
+    pub start_ns: u64,
+    /// Last log time, ns.
+    pub end_ns: u64,
+}
+
+enum Job {
+    Channel { topic: String, msg_type: String, schema: String },
+    Message { channel: usize, log_ns: u64, data: Vec<u8> },
+    Jpeg { channel: usize, log_ns: u64, header: Header, image: RgbImage },
+}
+
+/// A dive record being written (see the module docs).
+pub struct DiveRecord {
+    dir: PathBuf,
+    tx: Option<SyncSender<Job>>,
+    worker: Option<JoinHandle<Result<RecordStats>>>,
+    channels: BTreeMap<&'static str, usize>,
+    epoch_unix_s: f64,
+    last_sonar_t_s: Option<f64>,
+}
+
+impl DiveRecord {
+    /// Creates the directory `dir` (and its parents) and starts the record in it; a record
+    /// already there is replaced. Time `t_s` is written as `epoch_unix_s + t_s`.
+    pub fn create(dir: &Path, epoch_unix_s: f64) -> Result<Self> {
+        if !epoch_unix_s.is_finite() || epoch_unix_s < 0.0 {
+            anyhow::bail!("record epoch {epoch_unix_s} s: must be a finite time after 1970");
+        }
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let path = dir.join(MCAP_FILE);
+        let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+        let writer = mcap::WriteOptions::new()
+            .profile("ros2")
+            .library(concat!("cavepi ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .with_context(|| format!("cannot start {}", path.display()))?;
+        // a bounded queue (about 256 frames' worth of messages): a host faster than the
+        // writer waits instead of growing without bound
+        let (tx, rx) = sync_channel(4096);
+        let d = dir.to_path_buf();
+        let worker = std::thread::Builder::new()
+            .name("dive-record".into())
+            .spawn(move || {
+                lowest_priority();
+                write_all(writer, rx, d)
+            })
+            .context("cannot start the record's thread")?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            tx: Some(tx),
+            worker: Some(worker),
+            channels: BTreeMap::new(),
+            epoch_unix_s,
+            last_sonar_t_s: None,
+        })
+    }
+
+    /// The record's directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    fn stamp(&self, t_s: f64) -> (Time, u64) {
+        let unix = self.epoch_unix_s + t_s.max(0.0);
+        (Time::from_secs_f64(unix), (unix * 1e9).round() as u64)
+    }
+
+    fn header(&self, t_s: f64, frame: &str) -> (Header, u64) {
+        let (stamp, ns) = self.stamp(t_s);
+        (Header { stamp, frame_id: frame.into() }, ns)
+    }
+
+    fn send(&mut self, job: Job) -> Result<()> {
+        let tx = self.tx.as_ref().ok_or_else(|| anyhow!("the record is finished"))?;
+        if tx.send(job).is_err() {
+            // the writer stopped on an error: finish() reports it
+            self.tx = None;
+            return Err(anyhow!("the record's writer stopped (see the error at the end)"));
+        }
+        Ok(())
+    }
+
+    fn channel<M: Schema>(&mut self, topic: &'static str) -> Result<usize> {
+        if let Some(&c) = self.channels.get(topic) {
+            return Ok(c);
+        }
+        let c = self.channels.len();
+        self.channels.insert(topic, c);
+        self.send(Job::Channel { topic: topic.into(), msg_type: M::type_name(), schema: M::schema() })?;
+        Ok(c)
+    }
+
+    /// Writes `msg` on `topic` at `t_s`.
+    pub fn put<M: Schema>(&mut self, topic: &'static str, t_s: f64, msg: &M) -> Result<()> {
+        let channel = self.channel::<M>(topic)?;
+        let (_, log_ns) = self.stamp(t_s);
+        let data = cdr(msg)?;
+        self.send(Job::Message { channel, log_ns, data })
+    }
+
+    /// A down-camera frame captured at `t_s`, with what perception made of it: the frame
+    /// (JPEG), the overlay of the observation (image markers) and the observation (JSON).
+    pub fn frame(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) -> Result<()> {
+        let (header, log_ns) = self.header(t_s, crate::observation::DOWN_CAMERA_FRAME);
+        let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
+        self.send(Job::Jpeg { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
+        for m in overlay_markers(header, obs) {
+            self.put("/map/markers", t_s, &m)?;
+        }
+        let json = serde_json::to_string(obs).context("observation JSON")?;
+        self.put("/line_observation", t_s, &StringMsg { data: json })
+    }
+
+    /// One control tick at `t_s`: the sensor frame the autonomy was given and what it decided.
+    pub fn tick(&mut self, t_s: f64, sensors: Option<&SensorFrame>, d: &Decision) -> Result<()> {
+        for g in &d.guidance {
+            let g = g.guidance;
+            self.put("/angle", t_s, &Float32 { data: g.psi_deg as f32 })?;
+            self.put("/state", t_s, &StringMsg { data: g.direction.name().into() })?;
+            if let Some([u, v]) = g.waypoint_px {
+                self.put("/waypoints", t_s, &Point { x: u, y: v, z: 0.0 })?;
+            }
+        }
+        if let Some(f) = sensors {
+            let (h, _) = self.header(f.imu.t_s.max(0.0).min(t_s), "base_link_frd");
+            self.put("/imu", t_s, &imu_msg(h, f))?;
+            let (h, _) = self.header(f.pressure.t_s.max(0.0).min(t_s), "pressure");
+            self.put("/pressure", t_s, &pressure_msg(h, f))?;
+            if let Some(s) = f.sonar {
+                if self.last_sonar_t_s != Some(s.t_s) {
+                    self.last_sonar_t_s = Some(s.t_s);
+                    let (h, _) = self.header(s.t_s.max(0.0).min(t_s), "sonar");
+                    self.put("/sonar", t_s, &range_msg(h, s.distance_mm))?;
+                }
+            }
+        }
+        self.put("/depth_m", t_s, &Float32 { data: d.status.depth_m as f32 })?;
+        let phase = serde_json::to_value(d.status.phase)?.as_str().unwrap_or("unknown").to_string();
+        self.put("/phase", t_s, &StringMsg { data: phase })?;
+        if let Some(c) = &d.command {
+            self.put("/command", t_s, &StringMsg { data: serde_json::to_string(c)? })?;
+        }
+        for e in &d.events {
+            self.event(t_s, e)?;
+        }
+        Ok(())
+    }
+
+    /// An event of the autonomy.
+    pub fn event(&mut self, t_s: f64, e: &Event) -> Result<()> {
+        self.put("/events", t_s, &StringMsg { data: serde_json::to_string(e)? })
+    }
+
+    /// The twin's ground truth at `t_s`: the whole of it as JSON, the camera's NED position and
+    /// the signed tracking error.
+    pub fn truth(
+        &mut self,
+        t_s: f64,
+        truth: &impl Serialize,
+        camera_ned_m: [f64; 3],
+        tracking_error_cm: f64,
+    ) -> Result<()> {
+        self.put("/truth", t_s, &StringMsg { data: serde_json::to_string(truth)? })?;
+        let (header, _) = self.header(t_s, "ned");
+        let [x, y, z] = camera_ned_m;
+        self.put("/truth/camera_ned_m", t_s, &PointStamped { header, point: Point { x, y, z } })?;
+        self.put("/truth/tracking_error_cm", t_s, &Float32 { data: tracking_error_cm as f32 })
+    }
+
+    /// Closes the MCAP file and writes `metadata.yaml`; the first error of the writer, if any.
+    pub fn finish(mut self) -> Result<RecordStats> {
+        self.tx = None;
+        let worker = self.worker.take().expect("a record finishes once");
+        worker.join().map_err(|_| anyhow!("the record's writer panicked"))?
+    }
+}
+
+impl Drop for DiveRecord {
+    fn drop(&mut self) {
+        self.tx = None;
+        if let Some(w) = self.worker.take() {
+            let _ = w.join();
+        }
+    }
+}
+
+/// Nice 19 for the calling thread (on Linux a thread's nice value is its own): the writer
+/// takes the time the host's loop leaves idle and waits when the loop needs the cores. A
+/// failure leaves the priority as it was.
+fn lowest_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority reads no memory of ours; who = 0 is the calling thread
+    unsafe {
+        libc::setpriority(libc::PRIO_PROCESS, 0, 19);
+    }
+}
+
+fn jpeg(image: &RgbImage) -> Result<Vec<u8>> {
+    let (w, h) = (u16::try_from(image.width), u16::try_from(image.height));
+    let (Ok(w), Ok(h)) = (w, h) else { anyhow::bail!("JPEG: {}x{} is too large", image.width, image.height) };
+    let mut out = Vec::new();
+    let mut enc = jpeg_encoder::Encoder::new(&mut out, JPEG_QUALITY);
+    // 4:2:0, as cameras and ros2's image_transport write it
+    enc.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_2);
+    enc.encode(&image.data, w, h, jpeg_encoder::ColorType::Rgb).context("JPEG")?;
+    Ok(out)
+}
+
+fn write_all(mut w: mcap::Writer<BufWriter<File>>, rx: Receiver<Job>, dir: PathBuf) -> Result<RecordStats> {
+    let mut ids: Vec<u16> = Vec::new();
+    let mut topics: Vec<TopicCount> = Vec::new();
+    let mut bounds: Option<(u64, u64)> = None;
+    let mut seq = 0u32;
+    let mut write = |w: &mut mcap::Writer<BufWriter<File>>,
+                     ids: &[u16],
+                     topics: &mut [TopicCount],
+                     c: usize,
+                     ns: u64,
+                     data: &[u8]| {
+        seq = seq.wrapping_add(1);
+        bounds = Some(bounds.map_or((ns, ns), |(a, b)| (a.min(ns), b.max(ns))));
+        topics[c].messages += 1;
+        let h = mcap::records::MessageHeader { channel_id: ids[c], sequence: seq, log_time: ns, publish_time: ns };
+        w.write_to_known_channel(&h, data)
+    };
+    for job in rx {
+        match job {
+            Job::Channel { topic, msg_type, schema } => {
+                let s = w.add_schema(&msg_type, "ros2msg", schema.as_bytes())?;
+                let id = w.add_channel(s, &topic, "cdr", &BTreeMap::new())?;
+                ids.push(id);
+                topics.push(TopicCount { topic, msg_type, messages: 0 });
+            }
+            Job::Message { channel, log_ns, data } => write(&mut w, &ids, &mut topics, channel, log_ns, &data)?,
+            Job::Jpeg { channel, log_ns, header, image } => {
+                let m = CompressedImage { header, format: "jpeg".into(), data: jpeg(&image)? };
+                write(&mut w, &ids, &mut topics, channel, log_ns, &cdr(&m)?)?;
+            }
+        }
+    }
+    w.finish()?;
+    drop(w);
+    let (start_ns, end_ns) = bounds.unwrap_or((0, 0));
+    let path = dir.join(MCAP_FILE);
+    let bytes = std::fs::metadata(&path).with_context(|| format!("{}", path.display()))?.len();
+    let stats = RecordStats { dir: dir.clone(), bytes, topics, start_ns, end_ns };
+    let yaml = dir.join("metadata.yaml");
+    std::fs::write(&yaml, metadata_yaml(&stats)).with_context(|| format!("cannot write {}", yaml.display()))?;
+    Ok(stats)
+}
+
+/// rosbag2's `metadata.yaml` (version 5) for the record.
+pub fn metadata_yaml(s: &RecordStats) -> String {
+    let total: u64 = s.topics.iter().map(|t| t.messages).sum();
+    let duration = s.end_ns - s.start_ns;
+    let mut y = String::new();
+    y.push_str("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n");
+    y.push_str(&format!("  duration:\n    nanoseconds: {duration}\n"));
+    y.push_str(&format!("  starting_time:\n    nanoseconds_since_epoch: {}\n", s.start_ns));
+    y.push_str(&format!("  message_count: {total}\n  topics_with_message_count:\n"));
+    for t in &s.topics {
+        y.push_str(&format!(
+            "    - topic_metadata:\n        name: {}\n        type: {}\n        serialization_format: cdr\n        offered_qos_profiles: \"\"\n      message_count: {}\n",
+            t.topic, t.msg_type, t.messages
+        ));
+    }
+    y.push_str("  compression_format: \"\"\n  compression_mode: \"\"\n");
+    y.push_str(&format!("  relative_file_paths:\n    - {MCAP_FILE}\n"));
+    y.push_str(&format!(
+        "  files:\n    - path: {MCAP_FILE}\n      starting_time:\n        nanoseconds_since_epoch: {}\n      duration:\n        nanoseconds: {duration}\n      message_count: {total}\n",
+        s.start_ns
+    ));
+    y
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schemas_name_every_type_they_use() {
+        // every `pkg/Name field` line of a schema has a MSG block (or is a primitive)
+        fn check<M: Schema>() {
+            let s = M::schema();
+            let blocks: Vec<&str> = s.lines().filter_map(|l| l.strip_prefix("MSG: ")).collect();
+            for line in s.lines().filter(|l| !l.starts_with("MSG: ") && !l.starts_with('=')) {
+                let ty = line.split_whitespace().next().unwrap_or("");
+                let ty = ty.split('[').next().unwrap();
+                if ty.contains('/') {
+                    assert!(blocks.contains(&ty), "{}: {ty} has no MSG block", M::type_name());
+                }
+            }
+        }
+        check::<StringMsg>();
+        check::<Float32>();
+        check::<Point>();
+        check::<PointStamped>();
+        check::<CompressedImage>();
+        check::<Imu>();
+        check::<FluidPressure>();
+        check::<Range>();
+        check::<ImageMarker>();
+    }
+
+    #[test]
+    fn cdr_has_the_little_endian_encapsulation() {
+        let b = cdr(&Float32 { data: 1.5 }).unwrap();
+        assert_eq!(b, [0, 1, 0, 0, 0, 0, 0xc0, 0x3f]);
+        let b = cdr(&StringMsg { data: "ab".into() }).unwrap();
+        assert_eq!(b, [0, 1, 0, 0, 3, 0, 0, 0, b'a', b'b', 0]);
+    }
+
+    #[test]
+    fn every_topic_is_listed_with_its_type() {
+        let names: Vec<&str> = TOPICS.iter().map(|t| t.0).collect();
+        for (topic, ty) in [
+            ("/imu", Imu::type_name()),
+            ("/sonar", Range::type_name()),
+            ("/pressure", FluidPressure::type_name()),
+            ("/down_camera/image_raw/compressed", CompressedImage::type_name()),
+            ("/truth/camera_ned_m", PointStamped::type_name()),
+        ] {
+            let t = TOPICS.iter().find(|t| t.0 == topic).unwrap_or_else(|| panic!("{topic} not in TOPICS: {names:?}"));
+            assert_eq!(t.1, ty);
+        }
+    }
+}

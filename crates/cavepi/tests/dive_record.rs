@@ -1,0 +1,131 @@
+//! `cavepi sim --mcap`: the dive record read by two readers we did not write
+//! (`tests/peers/dive_record.py`: rosbags' AnyReader over the rosbag2 directory, and the `mcap`
+//! package decoding each message with the schema stored in the file), checked against the
+//! mission's own outputs; the record leaves the mission unchanged and is the same file for
+//! the same seed.
+
+mod common;
+
+use common::BIN;
+use serde_json::Value;
+use std::path::Path;
+use std::process::Command;
+
+fn sim(out: &Path, mcap: bool) {
+    let mut c = Command::new(BIN);
+    c.args(["sim", "--duration", "30", "--seed", "3", "--no-plots", "--quiet", "--out"]).arg(out);
+    if mcap {
+        c.arg("--mcap");
+    }
+    let o = c.output().expect("run cavepi sim");
+    assert!(o.status.success(), "{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    if mcap {
+        assert!(String::from_utf8_lossy(&o.stdout).contains("dive record: "), "{}", String::from_utf8_lossy(&o.stdout));
+    }
+}
+
+fn summary(out: &Path) -> Value {
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    v.as_object_mut().unwrap().remove("wall_time_s");
+    v
+}
+
+/// A column of samples.csv.
+fn column(out: &Path, name: &str) -> Vec<f64> {
+    let csv = std::fs::read_to_string(out.join("samples.csv")).unwrap();
+    let mut lines = csv.lines();
+    let col = lines.next().unwrap().split(',').position(|h| h == name).unwrap();
+    lines.map(|l| l.split(',').nth(col).unwrap().parse().unwrap()).collect()
+}
+
+/// `theirs` (the record, as a peer read it) is `ours` (samples.csv, written with `decimals`).
+fn same_series(what: &str, theirs: &Value, ours: &[f64], decimals: i32) {
+    let theirs: Vec<f64> = theirs.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(theirs.len(), ours.len(), "{what}");
+    let tol = 0.51 * 10f64.powi(-decimals);
+    for (i, (x, y)) in theirs.iter().zip(ours).enumerate() {
+        assert!((x - y).abs() <= tol + y.abs() * 1e-6, "{what}, sample {i}: record {x}, samples.csv {y}");
+    }
+}
+
+#[test]
+fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
+    let python = cavepi_testkit::peer_python(
+        env!("CARGO_MANIFEST_DIR"),
+        "rosbags, mcap, mcap_ros2, cv2",
+        "rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 opencv-python-headless",
+    );
+    let dir = cavepi_testkit::temp_dir("dive-record");
+    let (a, b, plain) = (dir.join("a"), dir.join("b"), dir.join("plain"));
+    sim(&a, true);
+    sim(&b, true);
+    sim(&plain, false);
+
+    // the record only looks: the mission is the same without it, and the file is the same
+    // for the same seed
+    assert_eq!(summary(&a), summary(&plain), "the record changed the mission");
+    assert_eq!(std::fs::read(a.join("samples.csv")).unwrap(), std::fs::read(plain.join("samples.csv")).unwrap());
+    let (ma, mb) =
+        (std::fs::read(a.join("dive/dive_0.mcap")).unwrap(), std::fs::read(b.join("dive/dive_0.mcap")).unwrap());
+    assert!(ma == mb, "two runs of one seed wrote different records ({} and {} bytes)", ma.len(), mb.len());
+    assert!(!plain.join("dive").exists(), "a record without --mcap");
+
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/peers/dive_record.py");
+    let o = Command::new(&python).arg(&script).arg(a.join("dive")).output().expect("run the dive-record peer");
+    let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let r: Value =
+        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("no report ({e}):\n{stdout}\n{stderr}"));
+    assert_eq!(r["problems"], serde_json::json!([]), "{r}");
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+
+    let rb = &r["rosbags"];
+    let mc = &r["mcap"];
+    let count = |t: &str| rb["topics"][t].as_u64().unwrap_or_else(|| panic!("no {t} in {}", rb["topics"]));
+    let s = summary(&a);
+    // one JPEG per processed frame, 640x480, decoded by OpenCV, not blank
+    assert_eq!(count("/down_camera/image_raw/compressed"), s["perception_frames"].as_u64().unwrap());
+    assert_eq!(rb["frames"], s["perception_frames"]);
+    assert_eq!(rb["frame_shapes"], serde_json::json!([[480, 640, 3]]));
+    assert!(rb["frame_mean_min"].as_f64().unwrap() > 10.0, "{}", rb["frame_mean_min"]);
+    assert_eq!(count("/map/markers"), 2 * count("/down_camera/image_raw/compressed"));
+    assert_eq!(count("/line_observation"), count("/down_camera/image_raw/compressed"));
+    // a control tick at 20 Hz: 30 s -> 600 ticks
+    for t in ["/imu", "/pressure", "/depth_m", "/phase", "/command"] {
+        assert_eq!(count(t), 600, "{t}");
+    }
+    assert!(count("/sonar") > 100 && count("/sonar") < 600, "{}", count("/sonar"));
+    assert!(rb["quaternion_norm_max_error"].as_f64().unwrap() < 1e-9);
+    assert_eq!(rb["stamps_after_log_time"], 0);
+    // the ground truth is the mission's: the tracking error series is samples.csv's
+    same_series("tracking_error_cm", &rb["truth_tracking_error_cm"], &column(&a, "tracking_error_cm"), 2);
+    let depth = column(&a, "depth_m");
+    same_series("depth_m", &rb["truth_depth_m"], &depth, 4);
+    assert!(depth.iter().fold(0.0f64, |m, d| m.max(*d)) > 0.3, "the vehicle never dived");
+    // the mcap package decoded every message from the file's own schemas, ros2 profile
+    assert_eq!(mc["profile"], "ros2");
+    assert_eq!(mc["topics"], rb["topics"]);
+    let total: u64 = rb["topics"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(mc["decoded"].as_u64(), Some(total));
+    assert_eq!(mc["statistics_message_count"].as_u64(), Some(total));
+    assert_eq!(mc["schemas"]["/imu"], serde_json::json!(["sensor_msgs/msg/Imu", "ros2msg", "cdr"]));
+    let sonar = mc["sonar_m"].as_array().unwrap();
+    assert!(sonar[0].as_f64().unwrap() > 0.3 && sonar[1].as_f64().unwrap() < 5.0, "{sonar:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_record_that_cannot_be_created_stops_the_run_before_it_starts() {
+    let dir = cavepi_testkit::temp_dir("dive-record-bad");
+    // a file where the record's directory would go
+    std::fs::write(dir.join("dive"), b"in the way").unwrap();
+    let o = Command::new(BIN)
+        .args(["sim", "--duration", "5", "--no-plots", "--quiet", "--mcap", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(stderr.contains("dive"), "{stderr}");
+    assert!(!dir.join("summary.json").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
