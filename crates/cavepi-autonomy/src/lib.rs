@@ -30,6 +30,22 @@ pub use perception::{Perception, PerceptionConfig, PerceptionError, Segmentation
 pub use safety::{Event, EventKind, SafetyConfig};
 pub use step::{Autonomy, AutonomyError, Decision, GuidanceStep, Observed};
 
+use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
+
+/// What a host shows an observer (a dive record, a live view) as it runs the autonomy: each
+/// processed frame and each control tick. An observer only looks; a host's run is the same
+/// with or without one.
+pub trait StepObserver {
+    /// A down-camera frame captured at `t_s` and what perception made of it.
+    fn frame(&mut self, _t_s: f64, _image: &RgbImage, _obs: &LineObservation) {}
+    /// A control tick at `t_s`: the sensor frame the autonomy was given (if any) and what it
+    /// decided.
+    fn tick(&mut self, _t_s: f64, _sensors: Option<&SensorFrame>, _decision: &Decision) {}
+}
+
+/// The observer that looks at nothing.
+impl StepObserver for () {}
+
 use cavepi_control::autopilot::AutopilotConfig;
 use cavepi_control::follower::FollowerConfig;
 use cavepi_control::planner::{PlannerConfig, RegionSelect};

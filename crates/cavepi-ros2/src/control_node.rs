@@ -398,8 +398,15 @@ pub fn run_control_node(
         .spawn(move || input.run(&flag))
         .context("cannot start the input thread")?;
     let (down, front) = (Latest::default(), Latest::default());
-    let inputs =
-        LoopInputs { observations: &rx, sonar, down: &down, front: &front, interrupted, diver: Some(&diver_rx) };
+    let inputs = LoopInputs {
+        observations: &rx,
+        sonar,
+        down: &down,
+        front: &front,
+        interrupted,
+        diver: Some(&diver_rx),
+        observer: None,
+    };
     let res = control_loop(autonomy, link, clock.as_ref(), &mut log, &inputs, loop_cfg);
     stop.store(true, Ordering::Relaxed);
     if let Ok(l) = reader.join() {

@@ -236,7 +236,7 @@ pub fn run_perception_node(
     let mut front_seq = 0u64;
     let to_perception = Arc::new(Latest::default());
     let (tx, rx) = mpsc::channel();
-    start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone())?;
+    start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone(), None)?;
 
     let mut kept: VecDeque<Frame> = VecDeque::with_capacity(KEPT_FRAMES);
     let (mut last_seq, mut camera_ended) = (0u64, false);

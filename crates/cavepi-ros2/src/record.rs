@@ -16,7 +16,7 @@
 use crate::control_node::quaternion;
 use crate::msg::{Float32, FluidPressure, Header, Imu, Point, Range, RosType, StringMsg, Time, Vector3};
 use anyhow::{anyhow, Context, Result};
-use cavepi_autonomy::{Decision, Event};
+use cavepi_autonomy::{Decision, Event, StepObserver};
 use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -389,8 +389,9 @@ impl DiveRecord {
     }
 
     fn stamp(&self, t_s: f64) -> (Time, u64) {
-        let unix = self.epoch_unix_s + t_s.max(0.0);
-        (Time::from_secs_f64(unix), (unix * 1e9).round() as u64)
+        let stamp = Time::from_secs_f64(self.epoch_unix_s + t_s.max(0.0));
+        // the log time is the stamp itself, so a message's header and log time agree to the ns
+        (stamp, stamp.sec as u64 * 1_000_000_000 + stamp.nanosec as u64)
     }
 
     fn header(&self, t_s: f64, frame: &str) -> (Header, u64) {
@@ -500,6 +501,47 @@ impl DiveRecord {
         self.tx = None;
         let worker = self.worker.take().expect("a record finishes once");
         worker.join().map_err(|_| anyhow!("the record's writer panicked"))?
+    }
+}
+
+/// A [`DiveRecord`] as a host's observer: the first write error stops the recording (not the
+/// host's run) and is reported by [`Recorder::finish`].
+pub struct Recorder {
+    rec: Option<DiveRecord>,
+    err: Option<anyhow::Error>,
+}
+
+impl Recorder {
+    /// Starts a record in `dir` ([`DiveRecord::create`]).
+    pub fn create(dir: &Path, epoch_unix_s: f64) -> Result<Self> {
+        Ok(Self { rec: Some(DiveRecord::create(dir, epoch_unix_s)?), err: None })
+    }
+
+    /// Writes with `f` unless an earlier write failed.
+    pub fn with(&mut self, f: impl FnOnce(&mut DiveRecord) -> Result<()>) {
+        let Some(rec) = self.rec.as_mut() else { return };
+        if let Err(e) = f(rec) {
+            self.err = Some(e);
+            self.rec = None;
+        }
+    }
+
+    /// Closes the record; what it holds, or the first error. A second call returns `None`.
+    pub fn finish(&mut self) -> Result<Option<RecordStats>> {
+        if let Some(e) = self.err.take() {
+            return Err(e.context("the dive record stopped"));
+        }
+        self.rec.take().map(DiveRecord::finish).transpose()
+    }
+}
+
+impl StepObserver for Recorder {
+    fn frame(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) {
+        self.with(|r| r.frame(t_s, image, obs));
+    }
+
+    fn tick(&mut self, t_s: f64, sensors: Option<&SensorFrame>, decision: &Decision) {
+        self.with(|r| r.tick(t_s, sensors, decision));
     }
 }
 

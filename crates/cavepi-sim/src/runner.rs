@@ -22,12 +22,12 @@ use crate::sensors::{self, SensorParams};
 use crate::twin::{Losses, Scorer, Truth, Twin};
 use crate::vehicle::VehicleParams;
 use crate::world::World;
-use cavepi_autonomy::{Autonomy, Decision, Observed, Perception};
+use cavepi_autonomy::{Autonomy, Observed, Perception, StepObserver};
 use cavepi_control::autopilot::{AutopilotConfig, Phase};
 use cavepi_control::follower::FollowerConfig;
 use cavepi_control::planner::PlannerConfig;
 use cavepi_core::frames::{Euler, Vec3};
-use cavepi_core::messages::{DiverCommand, LineObservation, RgbImage, SensorFrame, SonarReading, TrackingSignal};
+use cavepi_core::messages::{DiverCommand, SensorFrame, SonarReading, TrackingSignal};
 use cavepi_core::rng::Rng;
 use cavepi_eval::stats::Stats;
 use serde::{Deserialize, Serialize};
@@ -647,14 +647,11 @@ pub fn run(world: &World, cfg: &RunConfig, seed: u64, progress: &mut dyn FnMut(f
     run_with(world, cfg, seed, progress, None)
 }
 
-/// What a mission shows an observer (a dive record, a live view) as it runs. The observer
-/// only looks: the mission is the same with or without one, bit for bit.
-pub trait RunObserver {
-    /// A down-camera frame captured at `t_s` and what perception made of it (before its
-    /// latency: the planner gets it at `obs.t_s`).
-    fn frame(&mut self, _t_s: f64, _image: &RgbImage, _obs: &LineObservation) {}
-    /// A control tick: the sensor frame the autonomy was given and what it decided.
-    fn tick(&mut self, _t_s: f64, _sensors: &SensorFrame, _decision: &Decision) {}
+/// What a mission shows an observer (a dive record, a live view) as it runs: the autonomy's
+/// frames and ticks ([`StepObserver`]; a frame's observation reaches the planner
+/// `perception_latency_s` later) and the twin's ground truth. The observer only looks: the
+/// mission is the same with or without one, bit for bit.
+pub trait RunObserver: StepObserver {
     /// The twin's ground truth at a log instant, with the down camera's NED position, m.
     fn truth(&mut self, _truth: &Truth, _camera_ned_m: [f64; 3]) {}
 }
@@ -779,7 +776,7 @@ pub fn run_observed(
             if let Some(cmd) = decision.command {
                 twin.apply(&cmd);
             }
-            observer.tick(t, &frame, &decision);
+            observer.tick(t, Some(&frame), &decision);
             watch.tick(t, twin.armed(), !delivered.is_empty(), &decision.events);
             let c = twin.down_camera_ned_m();
             let following = autonomy.phase() == Phase::Follow;

@@ -6,6 +6,7 @@
 use crate::camera::Latest;
 use crate::clock::Clock;
 use crate::log::RunLog;
+use crate::perception::SharedObserver;
 use crate::sonar::SonarMsg;
 use anyhow::{anyhow, bail, Result};
 use cavepi_autonomy::{Autonomy, Observed};
@@ -127,6 +128,8 @@ pub struct LoopInputs<'a> {
     /// The diver's commands as they are read (a QR code's integer, `DiverCommand::from_qr_int`),
     /// if the host has a source of them; the last one of a tick is acted on.
     pub diver: Option<&'a mpsc::Receiver<DiverCommand>>,
+    /// Shown every tick's sensor frame and decision (a dive record), if any.
+    pub observer: Option<&'a SharedObserver>,
 }
 
 /// The attitudes received, to look up the one at a frame's capture.
@@ -319,6 +322,9 @@ pub fn control_loop(
 
         // the autonomy -> the vehicle
         let decision = autonomy.step(t, &delivered, frame.as_ref(), diver)?;
+        if let Some(o) = inputs.observer {
+            o.lock().unwrap_or_else(|p| p.into_inner()).tick(t, frame.as_ref(), &decision);
+        }
         for g in &decision.guidance {
             if let Some(update) = g.follower {
                 log.put(t, "follower_frame", json!(update));

@@ -6,20 +6,24 @@ use crate::camera::Latest;
 use crate::clock::SharedClock;
 use crate::control::Perceived;
 use anyhow::Result;
-use cavepi_autonomy::{Perception, Segmentation};
+use cavepi_autonomy::{Perception, Segmentation, StepObserver};
 use serde_json::json;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// A segmenter the perception thread can own.
 pub type BoxedSegmentation = Box<dyn Segmentation + Send>;
 
+/// An observer the perception thread and the control loop share (a dive record): frames from
+/// the one, ticks from the other.
+pub type SharedObserver = Arc<Mutex<dyn StepObserver + Send>>;
+
 /// Spawns the thread `perception`: each new frame of `latest` (stamped on receipt) becomes a
-/// [`Perceived`] on `tx`, with the mask's and the contours' wall times; a segmenter error is
-/// sent as `Err` and ends the thread. It ends when `stop` is set, the camera ends, or the
-/// receiver is gone.
+/// [`Perceived`] on `tx`, with the mask's and the contours' wall times, and is shown to
+/// `observer` with its observation; a segmenter error is sent as `Err` and ends the thread. It
+/// ends when `stop` is set, the camera ends, or the receiver is gone.
 pub fn start_perception(
     latest: Arc<Latest>,
     mut perception: Perception,
@@ -27,6 +31,7 @@ pub fn start_perception(
     clock: SharedClock,
     tx: mpsc::Sender<Result<Perceived, String>>,
     stop: Arc<AtomicBool>,
+    observer: Option<SharedObserver>,
 ) -> Result<()> {
     std::thread::Builder::new().name("perception".into()).spawn(move || {
         let mut last = 0u64;
@@ -46,6 +51,9 @@ pub fn start_perception(
                 let obs = perception.observe_mask(&mask, f.t_recv_s, clock.now_s());
                 let contours_ms = t1.elapsed().as_secs_f64() * 1e3;
                 let stages_ms = json!({ "mask": mask_ms, "contours": contours_ms, "total": mask_ms + contours_ms });
+                if let Some(o) = &observer {
+                    o.lock().unwrap_or_else(|p| p.into_inner()).frame(f.t_recv_s, &f.image, &obs);
+                }
                 Perceived { obs, seq: f.seq, src_t_us: f.src_t_us, stages_ms }
             });
             let failed = res.is_err();

@@ -187,6 +187,7 @@ impl Rig {
             front: &self.front,
             interrupted: &self.interrupted,
             diver: Some(&self.diver.1),
+            observer: None,
         };
         let end = control_loop(&mut autonomy, link, self.clock.as_ref(), &mut log, &inputs, &cfg);
         log.finish().unwrap();

@@ -1,10 +1,10 @@
 //! Running a mission with a progress bar and writing what it produced.
 
 use anyhow::{Context, Result};
-use cavepi_autonomy::Decision;
+use cavepi_autonomy::{Decision, StepObserver};
 use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
 use cavepi_eval::plots::{time_series, top_view, Series, TopView};
-use cavepi_ros2::record::{DiveRecord, RecordStats};
+use cavepi_ros2::record::{RecordStats, Recorder};
 use cavepi_sim::runner::{run_observed, Outcome, RunConfig, RunObserver, Segmentation, Summary};
 use cavepi_sim::twin::Truth;
 use cavepi_sim::world::World;
@@ -13,45 +13,34 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
-/// A mission's dive record (`--mcap`): the twin's frames, ticks and truth into a
-/// [`DiveRecord`]. The first write error stops the recording, not the mission.
-struct Recording {
-    rec: Option<DiveRecord>,
-    err: Option<anyhow::Error>,
-}
+/// A mission's dive record (`--mcap`), with the twin's ground truth.
+struct SimRecorder(Recorder);
 
-impl Recording {
-    fn keep(&mut self, r: Result<()>) {
-        if let Err(e) = r {
-            self.err.get_or_insert(e);
-            self.rec = None;
-        }
-    }
-
-    fn finish(self) -> Result<Option<RecordStats>> {
-        if let Some(e) = self.err {
-            return Err(e.context("the dive record stopped"));
-        }
-        self.rec.map(DiveRecord::finish).transpose()
-    }
-}
-
-impl RunObserver for Recording {
+impl StepObserver for SimRecorder {
     fn frame(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) {
-        let r = self.rec.as_mut().map_or(Ok(()), |rec| rec.frame(t_s, image, obs));
-        self.keep(r);
+        self.0.frame(t_s, image, obs);
     }
 
-    fn tick(&mut self, t_s: f64, sensors: &SensorFrame, decision: &Decision) {
-        let r = self.rec.as_mut().map_or(Ok(()), |rec| rec.tick(t_s, Some(sensors), decision));
-        self.keep(r);
+    fn tick(&mut self, t_s: f64, sensors: Option<&SensorFrame>, decision: &Decision) {
+        self.0.tick(t_s, sensors, decision);
     }
+}
 
+impl RunObserver for SimRecorder {
     fn truth(&mut self, truth: &Truth, camera_ned_m: [f64; 3]) {
-        let r =
-            self.rec.as_mut().map_or(Ok(()), |rec| rec.truth(truth.t_s, truth, camera_ned_m, truth.tracking_error_cm));
-        self.keep(r);
+        self.0.with(|r| r.truth(truth.t_s, truth, camera_ned_m, truth.tracking_error_cm));
     }
+}
+
+/// The line `sim`, `run` and the nodes print for a finished record.
+pub fn print_record(stats: &RecordStats) {
+    let n: u64 = stats.topics.iter().map(|t| t.messages).sum();
+    println!(
+        "dive record: {} ({} topics, {n} messages, {:.1} MB)",
+        stats.dir.display(),
+        stats.topics.len(),
+        stats.bytes as f64 / 1e6
+    );
 }
 
 /// Runs the mission, prints the summary table and writes the files into `out`. `net`: a
@@ -96,24 +85,22 @@ pub fn run_and_report(
             .expect("template")
             .progress_chars("=> "),
     );
-    let mut recording = Recording { rec: record.map(|d| DiveRecord::create(d, 0.0)).transpose()?, err: None };
+    let mut recording = record.map(|d| Recorder::create(d, 0.0).map(SimRecorder)).transpose()?;
+    let observer: &mut dyn RunObserver = match recording.as_mut() {
+        Some(r) => r,
+        None => &mut (),
+    };
     let wall = Instant::now();
     let mut outcome =
-        run_observed(world, cfg, seed, &mut |t| pb.set_position(t as u64), net.map(|(s, _)| s), &mut recording)?;
-    let stats = recording.finish();
+        run_observed(world, cfg, seed, &mut |t| pb.set_position(t as u64), net.map(|(s, _)| s), observer)?;
+    let stats = recording.map_or(Ok(None), |mut r| r.0.finish());
     pb.finish_and_clear();
     outcome.summary.wall_time_s = wall.elapsed().as_secs_f64();
     write_outputs(world, &outcome, out, plots, &perception)?;
     print_table(&outcome.summary);
     println!("wrote {}", out.display());
     if let Some(s) = stats? {
-        let n: u64 = s.topics.iter().map(|t| t.messages).sum();
-        println!(
-            "dive record: {} ({} topics, {n} messages, {:.1} MB)",
-            s.dir.display(),
-            s.topics.len(),
-            s.bytes as f64 / 1e6
-        );
+        print_record(&s);
     }
     Ok(())
 }

@@ -25,16 +25,18 @@ use anyhow::{bail, Context, Result};
 use cavepi_autonomy::{Autonomy, Perception};
 use cavepi_core::messages::RgbImage;
 use cavepi_mavlink::{Vehicle, VehicleConfig};
+use cavepi_ros2::record::Recorder;
 use cavepi_sim::runner::RunConfig;
 use cavepi_vehicle::{
     start_camera, start_perception, start_sonar, CameraSource, End, FramePlayer, Latest, LoopConfig, LoopInputs,
-    RunLog, SharedClock, WallClock,
+    RunLog, SharedClock, SharedObserver, WallClock,
 };
 use serde_json::json;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
+use std::sync::Mutex;
 
 /// Exit status when the vehicle's heartbeat was lost (after the shutdown sequence).
 pub(crate) const EXIT_HEARTBEAT_LOST: i32 = 3;
@@ -78,6 +80,11 @@ pub(crate) struct RunArgs {
     /// Output folder for run-log.jsonl.
     #[arg(long, default_value = "runs/run")]
     out: PathBuf,
+    /// Write a dive record into <out>/dive/: a rosbag2 directory (metadata.yaml and an MCAP
+    /// file) of the processed frames, overlays, observations, sensors, decisions, commands and
+    /// events, stamped with UNIX time (docs/record.md).
+    #[arg(long)]
+    mcap: bool,
     /// No status line.
     #[arg(long, short)]
     quiet: bool,
@@ -274,8 +281,13 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     }
     let (sonar_tx, sonar_rx) = mpsc::channel();
     let have_sonar = start_sonar(&a.sonar, clock.clone(), sonar_tx, stop.clone())?;
+    // the record's times are UNIX times: the wall clock's epoch is now, less its reading
+    let epoch_unix_s = cavepi_ros2::msg::Time::now().as_secs_f64() - clock.now_s();
+    let recorder = a.mcap.then(|| Recorder::create(&a.out.join("dive"), epoch_unix_s)).transpose()?;
+    let recorder = recorder.map(|r| Arc::new(Mutex::new(r)));
+    let observer: Option<SharedObserver> = recorder.clone().map(|r| r as SharedObserver);
     let (obs_tx, obs_rx) = mpsc::channel();
-    start_perception(latest.clone(), perception, segmenter, clock.clone(), obs_tx, stop.clone())?;
+    start_perception(latest.clone(), perception, segmenter, clock.clone(), obs_tx, stop.clone(), observer.clone())?;
 
     let vehicle = connect(&a.mavlink, &clock, &mut log)?;
     let (mut autonomy, loop_cfg) = autonomy_from(&cfg, a.duration, arm_after_s, have_sonar, a.quiet);
@@ -286,8 +298,17 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         front: &front_latest,
         interrupted: &interrupted,
         diver: None,
+        observer: observer.as_ref(),
     };
     let res = cavepi_vehicle::control_loop(&mut autonomy, &vehicle, clock.as_ref(), &mut log, &inputs, &loop_cfg);
     stop.store(true, Ordering::Relaxed);
+    if let Some(r) = recorder {
+        // the record is closed before the shutdown, which may end the process
+        match r.lock().unwrap_or_else(|p| p.into_inner()).finish() {
+            Ok(Some(s)) => crate::report::print_record(&s),
+            Ok(None) => {}
+            Err(e) => eprintln!("run: {e:#}"),
+        }
+    }
     shut_down("run", vehicle, &clock, log, res, a.quiet)
 }

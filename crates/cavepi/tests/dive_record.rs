@@ -50,11 +50,6 @@ fn same_series(what: &str, theirs: &Value, ours: &[f64], decimals: i32) {
 
 #[test]
 fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
-    let python = cavepi_testkit::peer_python(
-        env!("CARGO_MANIFEST_DIR"),
-        "rosbags, mcap, mcap_ros2, cv2",
-        "rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 opencv-python-headless",
-    );
     let dir = cavepi_testkit::temp_dir("dive-record");
     let (a, b, plain) = (dir.join("a"), dir.join("b"), dir.join("plain"));
     sim(&a, true);
@@ -70,14 +65,7 @@ fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
     assert!(ma == mb, "two runs of one seed wrote different records ({} and {} bytes)", ma.len(), mb.len());
     assert!(!plain.join("dive").exists(), "a record without --mcap");
 
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/peers/dive_record.py");
-    let o = Command::new(&python).arg(&script).arg(a.join("dive")).output().expect("run the dive-record peer");
-    let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    let r: Value =
-        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("no report ({e}):\n{stdout}\n{stderr}"));
-    assert_eq!(r["problems"], serde_json::json!([]), "{r}");
-    assert!(o.status.success(), "{stdout}\n{stderr}");
-
+    let r = common::read_dive_record(&a.join("dive"));
     let rb = &r["rosbags"];
     let mc = &r["mcap"];
     let count = |t: &str| rb["topics"][t].as_u64().unwrap_or_else(|| panic!("no {t} in {}", rb["topics"]));

@@ -35,7 +35,7 @@ fn interrupt(child: &Child) {
 fn two_processes_fly_the_default_mission() {
     let dir = cavepi_testkit::temp_dir("sitl-mission");
     let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "80"]);
-    let mut run = start_run(&sitl, &dir.join("run"), &["--classical", "--duration", "42"]);
+    let mut run = start_run(&sitl, &dir.join("run"), &["--classical", "--duration", "42", "--mcap"]);
     let st = wait_for(&mut run, Duration::from_secs(70), "cavepi run");
     let run_err = stderr_of(&mut run);
     assert!(st.success(), "run failed ({st}):\n{run_err}");
@@ -85,6 +85,23 @@ fn two_processes_fly_the_default_mission() {
     assert!(hops["frame_in"] > 100, "{hops:?}");
     let last = log.lines().last().unwrap();
     assert!(last.contains("shutdown_done") && last.contains("\"ok\":true"), "{last}");
+
+    // the dive record holds what the run log holds: every perceived frame (the perception
+    // thread may finish one more after the loop's last tick), every tick's telemetry and
+    // command, stamped with UNIX time
+    let r = common::read_dive_record(&dir.join("run/dive"));
+    let rb = &r["rosbags"];
+    let count = |t: &str| rb["topics"][t].as_u64().unwrap_or_else(|| panic!("no {t} in {}", rb["topics"])) as usize;
+    let frames = count("/down_camera/image_raw/compressed");
+    assert!((hops["frame_in"]..=hops["frame_in"] + 2).contains(&frames), "{frames} frames, {hops:?}");
+    assert_eq!(rb["frame_shapes"], serde_json::json!([[480, 640, 3]]));
+    assert_eq!(count("/imu"), hops["telemetry"]);
+    assert_eq!(count("/command"), hops["command"]);
+    assert_eq!(count("/angle"), hops["guidance"]);
+    let now_ns = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as f64;
+    let first = rb["first_log_ns"].as_f64().unwrap();
+    assert!(first > now_ns - 300e9 && first < now_ns, "first log time {first} ns, now {now_ns} ns");
+    assert_eq!(rb["stamps_after_log_time"], 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

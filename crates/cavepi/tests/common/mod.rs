@@ -79,3 +79,24 @@ pub fn stderr_of(child: &mut Child) -> String {
     }
     s
 }
+
+/// A dive record (rosbag2 directory) as two readers we did not write see it
+/// (`tests/peers/dive_record.py`: rosbags' AnyReader and the `mcap` package with
+/// `mcap-ros2-support`); fails on a reader's error or when they disagree.
+pub fn read_dive_record(dir: &Path) -> serde_json::Value {
+    let python = cavepi_testkit::peer_python(
+        env!("CARGO_MANIFEST_DIR"),
+        "rosbags, mcap, mcap_ros2, cv2",
+        "rosbags==0.11.9 mcap==1.6.0 mcap-ros2-support==0.6.0 opencv-python-headless",
+    );
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/peers/dive_record.py");
+    let o = Command::new(&python).arg(&script).arg(dir).output().expect("run the dive-record peer");
+    let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("no report ({e}):\n{stdout}\n{stderr}"));
+    assert_eq!(r["problems"], serde_json::json!([]), "{r}");
+    assert!(o.status.success(), "{stdout}\n{stderr}");
+    assert_eq!(r["mcap"]["topics"], r["rosbags"]["topics"]);
+    assert_eq!(r["mcap"]["profile"], "ros2");
+    r
+}
