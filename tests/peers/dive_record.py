@@ -31,6 +31,7 @@ def read_rosbags(d: Path, problems):
     out = {"topics": {}, "types": {}}
     truth_err = []
     truth_depth = []
+    formats = set()
     quat_err = 0.0
     frames = []
     stamps_after_log = 0
@@ -46,8 +47,9 @@ def read_rosbags(d: Path, problems):
             if hasattr(m, "header") and stamp_ns(m.header) > t_ns:
                 stamps_after_log += 1
             if conn.topic == "/down_camera/image_raw/compressed":
-                if m.format != "jpeg":
-                    problems.append(f"camera format {m.format!r}")
+                formats.add(m.format)
+                if m.format not in ("jpeg", "png"):
+                    problems.append(f"camera format {m.format!r} at {t_ns} ns")
                 img = cv2.imdecode(np.frombuffer(bytes(m.data), np.uint8), cv2.IMREAD_COLOR)
                 if img is None:
                     problems.append(f"frame at {t_ns} ns does not decode")
@@ -65,6 +67,7 @@ def read_rosbags(d: Path, problems):
                 if m.type not in (2, 4) or m.header.frame_id != "down_camera":
                     problems.append(f"marker type {m.type} frame {m.header.frame_id!r}")
     out["frames"] = len(frames)
+    out["frame_formats"] = sorted(formats)
     out["frame_shapes"] = sorted({tuple(f[:3]) for f in frames})
     out["frame_mean_min"] = min((f[3] for f in frames), default=None)
     out["frame_mean_max"] = max((f[3] for f in frames), default=None)

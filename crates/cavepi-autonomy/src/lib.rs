@@ -30,7 +30,23 @@ pub use perception::{Perception, PerceptionConfig, PerceptionError, Segmentation
 pub use safety::{Event, EventKind, SafetyConfig};
 pub use step::{Autonomy, AutonomyError, Decision, GuidanceStep, Observed};
 
-use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
+use cavepi_core::messages::{DiverCommand, LineObservation, RgbImage, SensorFrame};
+
+/// One control tick as an observer sees it: everything [`Autonomy::step`] was given, and what
+/// it decided.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick<'a> {
+    /// The tick's time, s.
+    pub t_s: f64,
+    /// The observations delivered in this tick.
+    pub delivered: &'a [Observed],
+    /// The sensor frame, if the host had one.
+    pub sensors: Option<&'a SensorFrame>,
+    /// The diver's command.
+    pub diver: DiverCommand,
+    /// What the autonomy decided.
+    pub decision: &'a Decision,
+}
 
 /// What a host shows an observer (a dive record, a live view) as it runs the autonomy: each
 /// processed frame and each control tick. An observer only looks; a host's run is the same
@@ -38,9 +54,8 @@ use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
 pub trait StepObserver {
     /// A down-camera frame captured at `t_s` and what perception made of it.
     fn frame(&mut self, _t_s: f64, _image: &RgbImage, _obs: &LineObservation) {}
-    /// A control tick at `t_s`: the sensor frame the autonomy was given (if any) and what it
-    /// decided.
-    fn tick(&mut self, _t_s: f64, _sensors: Option<&SensorFrame>, _decision: &Decision) {}
+    /// A control tick.
+    fn tick(&mut self, _tick: &Tick) {}
 }
 
 /// The observer that looks at nothing.

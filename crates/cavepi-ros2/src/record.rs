@@ -16,8 +16,9 @@
 use crate::control_node::quaternion;
 use crate::msg::{Float32, FluidPressure, Header, Imu, Point, Range, RosType, StringMsg, Time, Vector3};
 use anyhow::{anyhow, Context, Result};
-use cavepi_autonomy::{Decision, Event, StepObserver};
-use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
+use cavepi_autonomy::{Event, StepObserver, Tick};
+use cavepi_core::frames::Euler;
+use cavepi_core::messages::{DiverCommand, LineObservation, RgbImage, SensorFrame};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -41,7 +42,7 @@ pub const JPEG_QUALITY: u8 = 80;
 
 /// The record's topics: name, ROS 2 type, and what is on it.
 pub const TOPICS: &[(&str, &str, &str)] = &[
-    ("/down_camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "every processed down-camera frame, JPEG"),
+    ("/down_camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "every processed down-camera frame, JPEG (or PNG)"),
     ("/map/markers", "visualization_msgs/msg/ImageMarker", "the overlay of each frame: the mask's samples (POINTS, green, id 0) and the fitted segments (LINE_LIST, yellow, id 1), px"),
     ("/line_observation", "std_msgs/msg/String", "the whole line observation of the frame, JSON"),
     ("/angle", "std_msgs/msg/Float32", "the planner's heading error psi, deg, per delivered observation"),
@@ -53,6 +54,8 @@ pub const TOPICS: &[(&str, &str, &str)] = &[
     ("/depth_m", "std_msgs/msg/Float32", "the autopilot's depth, m, every control tick"),
     ("/phase", "std_msgs/msg/String", "the autopilot's phase, every control tick"),
     ("/command", "std_msgs/msg/String", "the command sent to the flight controller, JSON, every control tick"),
+    ("/autonomy/inputs", "std_msgs/msg/String", "what each control tick gave the autonomy besides the observations (delivered frames, sensor frame, diver), JSON"),
+    ("/autonomy/decision", "std_msgs/msg/String", "what each control tick decided (guidance steps, command, autopilot status, events), JSON"),
     ("/events", "std_msgs/msg/String", "what the safety layer reported (rejected readings, safe stops), JSON"),
     ("/truth", "std_msgs/msg/String", "the twin's ground truth, JSON (twin only)"),
     ("/truth/camera_ned_m", "geometry_msgs/msg/PointStamped", "the down camera's true position, NED, m (twin only)"),
@@ -305,6 +308,83 @@ pub fn range_msg(header: Header, distance_mm: u32) -> Range {
     }
 }
 
+/// An observation as a tick received it (`/autonomy/inputs`): which frame, when it was
+/// delivered, and what the vehicle knew at its capture.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DeliveredEntry {
+    /// The frame's capture (the `/down_camera` message's stamp), s.
+    pub t_capture_s: f64,
+    /// Its delivery to the planner, s.
+    pub t_s: f64,
+    /// The attitude at capture, if the host had one.
+    pub attitude_at_capture: Option<Euler>,
+    /// The bottom range at capture, m, if the host had one.
+    pub bottom_range_m: Option<f64>,
+}
+
+/// Everything one control tick gave the autonomy except the observations themselves
+/// (`/autonomy/inputs`, JSON): with the frames, what a replay needs to step it again.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TickInputs {
+    /// The tick, s.
+    pub t_s: f64,
+    /// The observations delivered, in order.
+    pub delivered: Vec<DeliveredEntry>,
+    /// The sensor frame, if any.
+    pub sensors: Option<SensorFrame>,
+    /// The diver's command.
+    pub diver: DiverCommand,
+}
+
+/// How camera frames are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameFormat {
+    /// JPEG, quality [`JPEG_QUALITY`]: small; a replay's perception sees the JPEG's losses.
+    #[default]
+    Jpeg,
+    /// PNG: lossless, about 6x larger; a replay sees exactly the frames the run saw.
+    Png,
+}
+
+impl FrameFormat {
+    /// `jpeg` or `png` (`sensor_msgs/CompressedImage.format`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FrameFormat::Jpeg => "jpeg",
+            FrameFormat::Png => "png",
+        }
+    }
+}
+
+impl std::str::FromStr for FrameFormat {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "jpeg" => Ok(FrameFormat::Jpeg),
+            "png" => Ok(FrameFormat::Png),
+            other => Err(format!("{other:?}: expected `jpeg` or `png`")),
+        }
+    }
+}
+
+/// What the record says about the run that wrote it (the MCAP metadata record
+/// [`METADATA_NAME`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordMeta {
+    /// `sim` or `run`.
+    pub host: String,
+    /// The run's effective configuration (`cavepi config`'s keys, as JSON).
+    pub config: serde_json::Value,
+    /// The perception's description.
+    pub perception: String,
+    /// How the frames are stored.
+    pub frames: FrameFormat,
+}
+
+/// The name of the record's metadata record.
+pub const METADATA_NAME: &str = "cavepi";
+
 /// One topic of the record: its MCAP channel and how many messages it has.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TopicCount {
@@ -334,7 +414,7 @@ pub struct RecordStats {
 enum Job {
     Channel { topic: String, msg_type: String, schema: String },
     Message { channel: usize, log_ns: u64, data: Vec<u8> },
-    Jpeg { channel: usize, log_ns: u64, header: Header, image: RgbImage },
+    Image { channel: usize, log_ns: u64, header: Header, image: RgbImage },
 }
 
 /// A dive record being written (see the module docs).
@@ -348,20 +428,31 @@ pub struct DiveRecord {
 }
 
 impl DiveRecord {
-    /// Creates the directory `dir` (and its parents) and starts the record in it; a record
-    /// already there is replaced. Time `t_s` is written as `epoch_unix_s + t_s`.
-    pub fn create(dir: &Path, epoch_unix_s: f64) -> Result<Self> {
+    /// Creates the directory `dir` (and its parents) and starts the record in it, beginning
+    /// with `meta`; a record already there is replaced. Time `t_s` is written as
+    /// `epoch_unix_s + t_s`.
+    pub fn create(dir: &Path, epoch_unix_s: f64, meta: &RecordMeta) -> Result<Self> {
         if !epoch_unix_s.is_finite() || epoch_unix_s < 0.0 {
             anyhow::bail!("record epoch {epoch_unix_s} s: must be a finite time after 1970");
         }
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let path = dir.join(MCAP_FILE);
         let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        let writer = mcap::WriteOptions::new()
+        let mut writer = mcap::WriteOptions::new()
             .profile("ros2")
             .library(concat!("cavepi ", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::new(file))
             .with_context(|| format!("cannot start {}", path.display()))?;
+        let metadata = BTreeMap::from([
+            ("host".to_string(), meta.host.clone()),
+            ("config".to_string(), serde_json::to_string(&meta.config)?),
+            ("perception".to_string(), meta.perception.clone()),
+            ("frames".to_string(), meta.frames.as_str().to_string()),
+        ]);
+        writer
+            .write_metadata(&mcap::records::Metadata { name: METADATA_NAME.into(), metadata })
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        let frames = meta.frames;
         // a bounded queue (about 256 frames' worth of messages): a host faster than the
         // writer waits instead of growing without bound
         let (tx, rx) = sync_channel(4096);
@@ -370,7 +461,7 @@ impl DiveRecord {
             .name("dive-record".into())
             .spawn(move || {
                 lowest_priority();
-                write_all(writer, rx, d)
+                write_all(writer, rx, d, frames)
             })
             .context("cannot start the record's thread")?;
         Ok(Self {
@@ -432,7 +523,7 @@ impl DiveRecord {
     pub fn frame(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) -> Result<()> {
         let (header, log_ns) = self.header(t_s, crate::observation::DOWN_CAMERA_FRAME);
         let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
-        self.send(Job::Jpeg { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
+        self.send(Job::Image { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
         for m in overlay_markers(header, obs) {
             self.put("/map/markers", t_s, &m)?;
         }
@@ -440,8 +531,22 @@ impl DiveRecord {
         self.put("/line_observation", t_s, &StringMsg { data: json })
     }
 
-    /// One control tick at `t_s`: the sensor frame the autonomy was given and what it decided.
-    pub fn tick(&mut self, t_s: f64, sensors: Option<&SensorFrame>, d: &Decision) -> Result<()> {
+    /// One control tick: what the autonomy was given and what it decided.
+    pub fn tick(&mut self, tick: &Tick) -> Result<()> {
+        let (t_s, sensors, d) = (tick.t_s, tick.sensors, tick.decision);
+        let delivered: Vec<DeliveredEntry> = tick
+            .delivered
+            .iter()
+            .map(|o| DeliveredEntry {
+                t_capture_s: o.obs.t_capture_s,
+                t_s: o.obs.t_s,
+                attitude_at_capture: o.attitude_at_capture,
+                bottom_range_m: o.bottom_range_m,
+            })
+            .collect();
+        let inputs = TickInputs { t_s, delivered, sensors: sensors.copied(), diver: tick.diver };
+        self.put("/autonomy/inputs", t_s, &StringMsg { data: serde_json::to_string(&inputs)? })?;
+        self.put("/autonomy/decision", t_s, &StringMsg { data: serde_json::to_string(d)? })?;
         for g in &d.guidance {
             let g = g.guidance;
             self.put("/angle", t_s, &Float32 { data: g.psi_deg as f32 })?;
@@ -513,8 +618,8 @@ pub struct Recorder {
 
 impl Recorder {
     /// Starts a record in `dir` ([`DiveRecord::create`]).
-    pub fn create(dir: &Path, epoch_unix_s: f64) -> Result<Self> {
-        Ok(Self { rec: Some(DiveRecord::create(dir, epoch_unix_s)?), err: None })
+    pub fn create(dir: &Path, epoch_unix_s: f64, meta: &RecordMeta) -> Result<Self> {
+        Ok(Self { rec: Some(DiveRecord::create(dir, epoch_unix_s, meta)?), err: None })
     }
 
     /// Writes with `f` unless an earlier write failed.
@@ -540,8 +645,8 @@ impl StepObserver for Recorder {
         self.with(|r| r.frame(t_s, image, obs));
     }
 
-    fn tick(&mut self, t_s: f64, sensors: Option<&SensorFrame>, decision: &Decision) {
-        self.with(|r| r.tick(t_s, sensors, decision));
+    fn tick(&mut self, tick: &Tick) {
+        self.with(|r| r.tick(tick));
     }
 }
 
@@ -565,6 +670,19 @@ fn lowest_priority() {
     }
 }
 
+fn png(image: &RgbImage) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, image.width, image.height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
+    enc.set_filter(png::FilterType::Sub);
+    let mut w = enc.write_header().context("PNG")?;
+    w.write_image_data(&image.data).context("PNG")?;
+    w.finish().context("PNG")?;
+    Ok(out)
+}
+
 fn jpeg(image: &RgbImage) -> Result<Vec<u8>> {
     let (w, h) = (u16::try_from(image.width), u16::try_from(image.height));
     let (Ok(w), Ok(h)) = (w, h) else { anyhow::bail!("JPEG: {}x{} is too large", image.width, image.height) };
@@ -576,7 +694,12 @@ fn jpeg(image: &RgbImage) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-fn write_all(mut w: mcap::Writer<BufWriter<File>>, rx: Receiver<Job>, dir: PathBuf) -> Result<RecordStats> {
+fn write_all(
+    mut w: mcap::Writer<BufWriter<File>>,
+    rx: Receiver<Job>,
+    dir: PathBuf,
+    frames: FrameFormat,
+) -> Result<RecordStats> {
     let mut ids: Vec<u16> = Vec::new();
     let mut topics: Vec<TopicCount> = Vec::new();
     let mut bounds: Option<(u64, u64)> = None;
@@ -602,8 +725,12 @@ fn write_all(mut w: mcap::Writer<BufWriter<File>>, rx: Receiver<Job>, dir: PathB
                 topics.push(TopicCount { topic, msg_type, messages: 0 });
             }
             Job::Message { channel, log_ns, data } => write(&mut w, &ids, &mut topics, channel, log_ns, &data)?,
-            Job::Jpeg { channel, log_ns, header, image } => {
-                let m = CompressedImage { header, format: "jpeg".into(), data: jpeg(&image)? };
+            Job::Image { channel, log_ns, header, image } => {
+                let data = match frames {
+                    FrameFormat::Jpeg => jpeg(&image)?,
+                    FrameFormat::Png => png(&image)?,
+                };
+                let m = CompressedImage { header, format: frames.as_str().into(), data };
                 write(&mut w, &ids, &mut topics, channel, log_ns, &cdr(&m)?)?;
             }
         }
@@ -641,6 +768,121 @@ pub fn metadata_yaml(s: &RecordStats) -> String {
         s.start_ns
     ));
     y
+}
+
+/// A camera frame read back from a record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedFrame {
+    /// The message's log time, ns.
+    pub log_ns: u64,
+    /// `jpeg` or `png`.
+    pub format: String,
+    /// The encoded image.
+    pub data: Vec<u8>,
+}
+
+impl RecordedFrame {
+    /// The frame as RGB.
+    pub fn decode(&self) -> Result<RgbImage> {
+        let img = image::load_from_memory(&self.data)
+            .with_context(|| format!("the {} frame logged at {} ns does not decode", self.format, self.log_ns))?
+            .into_rgb8();
+        Ok(RgbImage { width: img.width(), height: img.height(), data: img.into_raw() })
+    }
+}
+
+/// What a replay needs from a record: the run's metadata, its frames with the observations
+/// perception made of them (one each, in order), and every tick's inputs and decision.
+#[derive(Debug, Clone)]
+pub struct Dive {
+    /// The run's metadata.
+    pub meta: RecordMeta,
+    /// The frames, in capture order.
+    pub frames: Vec<RecordedFrame>,
+    /// The observation of each frame, as the run logged it.
+    pub observations: Vec<LineObservation>,
+    /// Each tick's inputs and its decision (as the run logged it, JSON).
+    pub ticks: Vec<(TickInputs, serde_json::Value)>,
+}
+
+/// Reads a record (its directory or its MCAP file), naming what is missing or malformed.
+pub fn read_dive(path: &Path) -> Result<Dive> {
+    let file = if path.is_dir() { path.join(MCAP_FILE) } else { path.to_path_buf() };
+    let buf = std::fs::read(&file).with_context(|| format!("cannot read {}", file.display()))?;
+    let what = || file.display().to_string();
+    let summary = mcap::read::Summary::read(&buf)
+        .with_context(|| format!("{}: not an MCAP file, or a truncated one", what()))?
+        .ok_or_else(|| anyhow!("{}: no summary section (a record that was not finished)", what()))?;
+    let index = summary
+        .metadata_indexes
+        .iter()
+        .find(|m| m.name == METADATA_NAME)
+        .ok_or_else(|| anyhow!("{}: no `{METADATA_NAME}` metadata: not a cavepi dive record", what()))?;
+    let md = mcap::read::metadata(&buf, index).with_context(|| format!("{}: metadata", what()))?;
+    let field = |k: &str| md.metadata.get(k).ok_or_else(|| anyhow!("{}: metadata has no `{k}`", what()));
+    let meta = RecordMeta {
+        host: field("host")?.clone(),
+        config: serde_json::from_str(field("config")?).with_context(|| format!("{}: metadata `config`", what()))?,
+        perception: field("perception")?.clone(),
+        frames: field("frames")?.parse().map_err(|e: String| anyhow!("{}: metadata `frames`: {e}", what()))?,
+    };
+    let mut dive = Dive { meta, frames: Vec::new(), observations: Vec::new(), ticks: Vec::new() };
+    let mut pending_inputs: Option<TickInputs> = None;
+    for m in mcap::MessageStream::new(&buf).with_context(|| format!("{}: messages", what()))? {
+        let m = m.with_context(|| format!("{}: a message", what()))?;
+        let topic = m.channel.topic.as_str();
+        let cdr_body = |data: &[u8]| -> Result<Vec<u8>> {
+            anyhow::ensure!(data.len() >= 4 && data[..2] == [0, 1], "{topic}: not little-endian CDR");
+            Ok(data[4..].to_vec())
+        };
+        let text = |data: &[u8]| -> Result<String> {
+            let body = cdr_body(data)?;
+            let (s, _) = cdr_encoding::from_bytes::<StringMsg, byteorder::LittleEndian>(&body)
+                .map_err(|e| anyhow!("{topic} at {} ns: {e}", m.log_time))?;
+            Ok(s.data)
+        };
+        match topic {
+            "/down_camera/image_raw/compressed" => {
+                let body = cdr_body(&m.data)?;
+                let (img, _) = cdr_encoding::from_bytes::<CompressedImage, byteorder::LittleEndian>(&body)
+                    .map_err(|e| anyhow!("{topic} at {} ns: {e}", m.log_time))?;
+                dive.frames.push(RecordedFrame { log_ns: m.log_time, format: img.format, data: img.data });
+            }
+            "/line_observation" => {
+                let obs =
+                    serde_json::from_str(&text(&m.data)?).with_context(|| format!("{topic} at {} ns", m.log_time))?;
+                dive.observations.push(obs);
+            }
+            "/autonomy/inputs" => {
+                let i =
+                    serde_json::from_str(&text(&m.data)?).with_context(|| format!("{topic} at {} ns", m.log_time))?;
+                anyhow::ensure!(
+                    pending_inputs.is_none(),
+                    "{}: two tick inputs without a decision at {} ns",
+                    what(),
+                    m.log_time
+                );
+                pending_inputs = Some(i);
+            }
+            "/autonomy/decision" => {
+                let d =
+                    serde_json::from_str(&text(&m.data)?).with_context(|| format!("{topic} at {} ns", m.log_time))?;
+                let i = pending_inputs
+                    .take()
+                    .ok_or_else(|| anyhow!("{}: a decision without its inputs at {} ns", what(), m.log_time))?;
+                dive.ticks.push((i, d));
+            }
+            _ => {}
+        }
+    }
+    anyhow::ensure!(
+        dive.frames.len() == dive.observations.len(),
+        "{}: {} frames but {} observations",
+        what(),
+        dive.frames.len(),
+        dive.observations.len()
+    );
+    Ok(dive)
 }
 
 #[cfg(test)]

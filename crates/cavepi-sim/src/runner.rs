@@ -22,7 +22,7 @@ use crate::sensors::{self, SensorParams};
 use crate::twin::{Losses, Scorer, Truth, Twin};
 use crate::vehicle::VehicleParams;
 use crate::world::World;
-use cavepi_autonomy::{Autonomy, Observed, Perception, StepObserver};
+use cavepi_autonomy::{Autonomy, Observed, Perception, StepObserver, Tick};
 use cavepi_control::autopilot::{AutopilotConfig, Phase};
 use cavepi_control::follower::FollowerConfig;
 use cavepi_control::planner::PlannerConfig;
@@ -776,7 +776,7 @@ pub fn run_observed(
             if let Some(cmd) = decision.command {
                 twin.apply(&cmd);
             }
-            observer.tick(t, Some(&frame), &decision);
+            observer.tick(&Tick { t_s: t, delivered: &delivered, sensors: Some(&frame), diver, decision: &decision });
             watch.tick(t, twin.armed(), !delivered.is_empty(), &decision.events);
             let c = twin.down_camera_ned_m();
             let following = autonomy.phase() == Phase::Follow;

@@ -9,7 +9,7 @@ use crate::log::RunLog;
 use crate::perception::SharedObserver;
 use crate::sonar::SonarMsg;
 use anyhow::{anyhow, bail, Result};
-use cavepi_autonomy::{Autonomy, Observed};
+use cavepi_autonomy::{Autonomy, Observed, Tick};
 use cavepi_core::frames::Euler;
 use cavepi_core::messages::{DiverCommand, ImuReading, LineObservation, ManualControl, PressureReading, SensorFrame};
 use cavepi_mavlink::{Command, LinkEvent, SubMode, Telemetry};
@@ -323,7 +323,8 @@ pub fn control_loop(
         // the autonomy -> the vehicle
         let decision = autonomy.step(t, &delivered, frame.as_ref(), diver)?;
         if let Some(o) = inputs.observer {
-            o.lock().unwrap_or_else(|p| p.into_inner()).tick(t, frame.as_ref(), &decision);
+            let tick = Tick { t_s: t, delivered: &delivered, sensors: frame.as_ref(), diver, decision: &decision };
+            o.lock().unwrap_or_else(|p| p.into_inner()).tick(&tick);
         }
         for g in &decision.guidance {
             if let Some(update) = g.follower {

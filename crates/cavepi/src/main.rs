@@ -6,6 +6,7 @@ mod dataset;
 mod gamepad;
 mod node;
 mod perception;
+mod replay;
 mod report;
 mod run;
 mod sitl;
@@ -91,6 +92,11 @@ enum Cmd {
     /// The autonomy (perception, planner, autopilot) against a vehicle on the wire: the twin's
     /// `cavepi sitl` or ArduSub and a Ping2 (docs/sitl.md). Writes run-log.jsonl into --out.
     Run(run::RunArgs),
+    /// Replay a dive record (`sim --mcap`, `run --mcap`) open loop through the current
+    /// perception and autonomy (the run's configuration, --set on top, or another detector)
+    /// and report where the decisions differ from the logged ones; writes replay.json and the
+    /// replay's own record into --out (docs/record.md).
+    Replay(replay::ReplayArgs),
     /// The autonomy as two ROS 2 nodes (perception, control) linked by DDS topics, with the
     /// authors' UDP JSON fallback (docs/ros2.md).
     Node {
@@ -207,6 +213,10 @@ struct SimArgs {
     /// events and ground truth (docs/record.md).
     #[arg(long)]
     mcap: bool,
+    /// How the record stores camera frames: `jpeg` (small) or `png` (lossless: `cavepi
+    /// replay` then sees exactly the frames the mission saw).
+    #[arg(long, default_value = "jpeg", requires = "mcap")]
+    mcap_frames: cavepi_ros2::record::FrameFormat,
     /// Skip the PNG plots.
     #[arg(long)]
     no_plots: bool,
@@ -335,6 +345,7 @@ fn real_main() -> Result<()> {
         Cmd::Bench(a) => perception::bench(a),
         Cmd::Sitl(a) => sitl::sitl(a),
         Cmd::Run(a) => run::run(a),
+        Cmd::Replay(a) => replay::replay(a),
         Cmd::Node { cmd } => node::node(cmd),
         Cmd::Teleop(a) => teleop::teleop(a),
         Cmd::Dataset(a) => dataset::dataset(a),
@@ -405,14 +416,15 @@ fn sim(a: SimArgs) -> Result<()> {
         other => bail!("--perception {other}: expected `classical`, `onnx:PATH` or `onnx:default`"),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let record = a.mcap.then(|| out.join("dive"));
+    let record_dir = out.join("dive");
+    let record = a.mcap.then_some((record_dir.as_path(), a.mcap_frames));
     match &net {
-        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, record.as_deref()),
+        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, record),
         Some(det) => {
             let mut seg = perception::SimSegmentation(det);
             let desc = det.describe();
             let net = Some((&mut seg as &mut dyn cavepi_sim::runner::Segmentation, desc));
-            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, net, record.as_deref())
+            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, net, record)
         }
     }
 }

@@ -1,10 +1,10 @@
 //! Running a mission with a progress bar and writing what it produced.
 
 use anyhow::{Context, Result};
-use cavepi_autonomy::{Decision, StepObserver};
-use cavepi_core::messages::{LineObservation, RgbImage, SensorFrame};
+use cavepi_autonomy::{StepObserver, Tick};
+use cavepi_core::messages::{LineObservation, RgbImage};
 use cavepi_eval::plots::{time_series, top_view, Series, TopView};
-use cavepi_ros2::record::{RecordStats, Recorder};
+use cavepi_ros2::record::{FrameFormat, RecordMeta, RecordStats, Recorder};
 use cavepi_sim::runner::{run_observed, Outcome, RunConfig, RunObserver, Segmentation, Summary};
 use cavepi_sim::twin::Truth;
 use cavepi_sim::world::World;
@@ -21,8 +21,8 @@ impl StepObserver for SimRecorder {
         self.0.frame(t_s, image, obs);
     }
 
-    fn tick(&mut self, t_s: f64, sensors: Option<&SensorFrame>, decision: &Decision) {
-        self.0.tick(t_s, sensors, decision);
+    fn tick(&mut self, tick: &Tick) {
+        self.0.tick(tick);
     }
 }
 
@@ -56,7 +56,7 @@ pub fn run_and_report(
     plots: bool,
     bar: bool,
     net: Option<(&mut dyn Segmentation, String)>,
-    record: Option<&Path>,
+    record: Option<(&Path, FrameFormat)>,
 ) -> Result<()> {
     let perception =
         net.as_ref().map_or_else(|| cfg.autonomy.perception.classical_detector().describe(), |(_, d)| d.clone());
@@ -85,7 +85,22 @@ pub fn run_and_report(
             .expect("template")
             .progress_chars("=> "),
     );
-    let mut recording = record.map(|d| Recorder::create(d, 0.0).map(SimRecorder)).transpose()?;
+    let mut recording = match record {
+        Some((dir, frames)) => {
+            let mut effective = cfg.clone();
+            let target = cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m);
+            effective.target_depth_m = Some(target);
+            effective.autonomy.autopilot.depth_target_m = target;
+            let meta = RecordMeta {
+                host: "sim".into(),
+                config: serde_json::to_value(&effective)?,
+                perception: perception.clone(),
+                frames,
+            };
+            Some(SimRecorder(Recorder::create(dir, 0.0, &meta)?))
+        }
+        None => None,
+    };
     let observer: &mut dyn RunObserver = match recording.as_mut() {
         Some(r) => r,
         None => &mut (),

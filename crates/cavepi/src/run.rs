@@ -25,7 +25,7 @@ use anyhow::{bail, Context, Result};
 use cavepi_autonomy::{Autonomy, Perception};
 use cavepi_core::messages::RgbImage;
 use cavepi_mavlink::{Vehicle, VehicleConfig};
-use cavepi_ros2::record::Recorder;
+use cavepi_ros2::record::{FrameFormat, RecordMeta, Recorder};
 use cavepi_sim::runner::RunConfig;
 use cavepi_vehicle::{
     start_camera, start_perception, start_sonar, CameraSource, End, FramePlayer, Latest, LoopConfig, LoopInputs,
@@ -85,6 +85,9 @@ pub(crate) struct RunArgs {
     /// events, stamped with UNIX time (docs/record.md).
     #[arg(long)]
     mcap: bool,
+    /// How the record stores camera frames: `jpeg` (small) or `png` (lossless).
+    #[arg(long, default_value = "jpeg", requires = "mcap")]
+    mcap_frames: FrameFormat,
     /// No status line.
     #[arg(long, short)]
     quiet: bool,
@@ -283,7 +286,13 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     let have_sonar = start_sonar(&a.sonar, clock.clone(), sonar_tx, stop.clone())?;
     // the record's times are UNIX times: the wall clock's epoch is now, less its reading
     let epoch_unix_s = cavepi_ros2::msg::Time::now().as_secs_f64() - clock.now_s();
-    let recorder = a.mcap.then(|| Recorder::create(&a.out.join("dive"), epoch_unix_s)).transpose()?;
+    let meta = RecordMeta {
+        host: "run".into(),
+        config: serde_json::to_value(&cfg)?,
+        perception: detector.clone(),
+        frames: a.mcap_frames,
+    };
+    let recorder = a.mcap.then(|| Recorder::create(&a.out.join("dive"), epoch_unix_s, &meta)).transpose()?;
     let recorder = recorder.map(|r| Arc::new(Mutex::new(r)));
     let observer: Option<SharedObserver> = recorder.clone().map(|r| r as SharedObserver);
     let (obs_tx, obs_rx) = mpsc::channel();

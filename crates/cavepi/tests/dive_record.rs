@@ -74,6 +74,7 @@ fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
     assert_eq!(count("/down_camera/image_raw/compressed"), s["perception_frames"].as_u64().unwrap());
     assert_eq!(rb["frames"], s["perception_frames"]);
     assert_eq!(rb["frame_shapes"], serde_json::json!([[480, 640, 3]]));
+    assert_eq!(rb["frame_formats"], serde_json::json!(["jpeg"]));
     assert!(rb["frame_mean_min"].as_f64().unwrap() > 10.0, "{}", rb["frame_mean_min"]);
     assert_eq!(count("/map/markers"), 2 * count("/down_camera/image_raw/compressed"));
     assert_eq!(count("/line_observation"), count("/down_camera/image_raw/compressed"));
@@ -115,5 +116,69 @@ fn a_record_that_cannot_be_created_stops_the_run_before_it_starts() {
     assert!(!o.status.success());
     assert!(stderr.contains("dive"), "{stderr}");
     assert!(!dir.join("summary.json").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn replay(record: &Path, out: &Path, extra: &[&str]) -> Value {
+    let o =
+        Command::new(BIN).arg("replay").arg(record).args(["--quiet", "--out"]).arg(out).args(extra).output().unwrap();
+    assert!(o.status.success(), "{}\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    serde_json::from_str(&std::fs::read_to_string(out.join("replay.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn a_replay_with_unchanged_settings_decides_as_the_run_did_and_a_changed_gain_shows_where() {
+    let dir = cavepi_testkit::temp_dir("dive-replay");
+    for preset in ["paper", "cavepi"] {
+        let run = dir.join(preset);
+        let o = Command::new(BIN)
+            .args(["sim", "--duration", "30", "--seed", "2", "--no-plots", "--quiet", "--mcap", "--mcap-frames", "png"])
+            .args(["--preset", preset, "--out"])
+            .arg(&run)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s = summary(&run);
+        let follow_start = s["follow_start_s"].as_f64().expect("the mission followed the line");
+
+        // lossless frames and the logged inputs: every observation and every decision again
+        let same = replay(&run.join("dive"), &run.join("same"), &[]);
+        assert_eq!(same["frames"], s["perception_frames"], "{preset}");
+        assert_eq!(same["ticks"], 600, "{preset}");
+        assert_eq!(same["frames_observed_differently"], 0, "{preset}: {same}");
+        assert_eq!(same["ticks_differing"], 0, "{preset}: {}", same["first_difference"]);
+        // the replay's own record holds what the replay did
+        let r = common::read_dive_record(&run.join("same/dive"));
+        assert_eq!(r["rosbags"]["topics"]["/down_camera/image_raw/compressed"], s["perception_frames"]);
+        assert_eq!(r["rosbags"]["topics"]["/command"], 600);
+        assert_eq!(r["rosbags"]["frame_formats"], serde_json::json!(["png"]));
+
+        // a weaker heading gain changes the yaw command, and only once it steers: the paper's
+        // PD from the follow phase, our follower from arming (it holds the line from then on)
+        let gain = if preset == "paper" { "autopilot.heading_kp=1.0" } else { "follower.yaw_rate_per_rad=0.3" };
+        let changed = replay(&run.join("dive"), &run.join("changed"), &["--set", gain]);
+        assert_eq!(changed["frames_observed_differently"], 0, "{preset}");
+        assert!(changed["ticks_differing"].as_u64().unwrap() > 10, "{preset}: {changed}");
+        let by_field = changed["differences_by_field"].as_object().unwrap();
+        assert!(by_field.contains_key("command.manual.r"), "{preset}: {by_field:?}");
+        let t0 = changed["first_difference"]["t_s"].as_f64().unwrap();
+        let steers_from = if preset == "paper" { follow_start } else { s["config"]["arm_at_s"].as_f64().unwrap() };
+        assert!(t0 >= steers_from - 1e-9, "{preset}: first difference at {t0} s, steering from {steers_from} s");
+        assert!(t0 < steers_from + 2.0, "{preset}: first difference at {t0} s, steering from {steers_from} s");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_file_that_is_not_a_record_is_named() {
+    let dir = cavepi_testkit::temp_dir("dive-replay-bad");
+    let junk = dir.join("junk.mcap");
+    std::fs::write(&junk, b"not an mcap file at all").unwrap();
+    for (path, want) in [(junk.clone(), "junk.mcap"), (dir.join("missing"), "missing")] {
+        let o = Command::new(BIN).arg("replay").arg(&path).output().unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && stderr.contains(want), "{stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
