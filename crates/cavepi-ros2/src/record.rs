@@ -415,6 +415,7 @@ enum Job {
     Channel { topic: String, msg_type: String, schema: String },
     Message { channel: usize, log_ns: u64, data: Vec<u8> },
     Image { channel: usize, log_ns: u64, header: Header, image: RgbImage },
+    Later { channel: usize, log_ns: u64, encode: Box<dyn FnOnce() -> Result<Vec<u8>> + Send> },
 }
 
 /// A dive record being written (see the module docs).
@@ -510,6 +511,19 @@ impl DiveRecord {
         Ok(c)
     }
 
+    /// Writes the message `make` makes on `topic` at `t_s`, making and encoding it on the
+    /// writer's thread (for messages whose text or size costs more than a copy of their data).
+    pub fn put_later<M: Schema + 'static>(
+        &mut self,
+        topic: &'static str,
+        t_s: f64,
+        make: impl FnOnce() -> Result<M> + Send + 'static,
+    ) -> Result<()> {
+        let channel = self.channel::<M>(topic)?;
+        let (_, log_ns) = self.stamp(t_s);
+        self.send(Job::Later { channel, log_ns, encode: Box::new(move || cdr(&make()?)) })
+    }
+
     /// Writes `msg` on `topic` at `t_s`.
     pub fn put<M: Schema>(&mut self, topic: &'static str, t_s: f64, msg: &M) -> Result<()> {
         let channel = self.channel::<M>(topic)?;
@@ -524,11 +538,14 @@ impl DiveRecord {
         let (header, log_ns) = self.header(t_s, crate::observation::DOWN_CAMERA_FRAME);
         let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
         self.send(Job::Image { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
-        for m in overlay_markers(header, obs) {
-            self.put("/map/markers", t_s, &m)?;
+        let obs = std::sync::Arc::new(obs.clone());
+        for i in 0..2 {
+            let (h, o) = (header.clone(), obs.clone());
+            self.put_later("/map/markers", t_s, move || Ok(overlay_markers(h, &o)[i].clone()))?;
         }
-        let json = serde_json::to_string(obs).context("observation JSON")?;
-        self.put("/line_observation", t_s, &StringMsg { data: json })
+        self.put_later("/line_observation", t_s, move || {
+            Ok(StringMsg { data: serde_json::to_string(&*obs).context("observation JSON")? })
+        })
     }
 
     /// One control tick: what the autonomy was given and what it decided.
@@ -545,8 +562,9 @@ impl DiveRecord {
             })
             .collect();
         let inputs = TickInputs { t_s, delivered, sensors: sensors.copied(), diver: tick.diver };
-        self.put("/autonomy/inputs", t_s, &StringMsg { data: serde_json::to_string(&inputs)? })?;
-        self.put("/autonomy/decision", t_s, &StringMsg { data: serde_json::to_string(d)? })?;
+        self.put_later("/autonomy/inputs", t_s, move || Ok(StringMsg { data: serde_json::to_string(&inputs)? }))?;
+        let decision = d.clone();
+        self.put_later("/autonomy/decision", t_s, move || Ok(StringMsg { data: serde_json::to_string(&decision)? }))?;
         for g in &d.guidance {
             let g = g.guidance;
             self.put("/angle", t_s, &Float32 { data: g.psi_deg as f32 })?;
@@ -725,6 +743,7 @@ fn write_all(
                 topics.push(TopicCount { topic, msg_type, messages: 0 });
             }
             Job::Message { channel, log_ns, data } => write(&mut w, &ids, &mut topics, channel, log_ns, &data)?,
+            Job::Later { channel, log_ns, encode } => write(&mut w, &ids, &mut topics, channel, log_ns, &encode()?)?,
             Job::Image { channel, log_ns, header, image } => {
                 let data = match frames {
                     FrameFormat::Jpeg => jpeg(&image)?,
