@@ -25,6 +25,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 /// The MCAP file's name inside the record's directory.
@@ -418,11 +419,76 @@ enum Job {
     Later { channel: usize, log_ns: u64, encode: Box<dyn FnOnce() -> Result<Vec<u8>> + Send> },
 }
 
+/// The live view: the record's channels served over the Foxglove WebSocket protocol
+/// (subprotocol `foxglove.sdk.v1`, the `foxglove` crate's server), the same CDR messages with
+/// the same `ros2msg` schemas as the MCAP file, each as it is written.
+pub struct LiveView {
+    ctx: Arc<foxglove::Context>,
+    server: foxglove::WebSocketServerHandle,
+    url: String,
+}
+
+impl LiveView {
+    /// Serves on `addr` (`HOST:PORT`; port 0 picks a free one). Nothing is sent before a
+    /// client subscribes.
+    pub fn start(addr: &str) -> Result<Self> {
+        let (host, port) = addr
+            .rsplit_once(':')
+            .and_then(|(h, p)| Some((h.trim_start_matches('[').trim_end_matches(']'), p.parse::<u16>().ok()?)))
+            .filter(|(h, _)| !h.is_empty())
+            .ok_or_else(|| anyhow!("--foxglove {addr:?}: expected HOST:PORT, e.g. 127.0.0.1:8765"))?;
+        let ctx = foxglove::Context::new();
+        let server = foxglove::WebSocketServer::new()
+            .name("cavepi")
+            .bind(host, port)
+            .context(&ctx)
+            .start_blocking()
+            .map_err(|e| anyhow!("--foxglove {addr}: cannot serve: {e}"))?;
+        let url = format!("ws://{host}:{}", server.port());
+        Ok(Self { ctx, server, url })
+    }
+
+    /// `ws://HOST:PORT`, the address a client opens.
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    /// Waits up to `timeout` for a client; whether one came.
+    pub fn wait_for_client(&self, timeout: std::time::Duration) -> bool {
+        let t0 = std::time::Instant::now();
+        while self.server.client_count() == 0 {
+            if t0.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        true
+    }
+
+    fn channel(&self, topic: &str, msg_type: &str, schema: &str) -> Result<Arc<foxglove::RawChannel>> {
+        foxglove::ChannelBuilder::new(topic)
+            .context(&self.ctx)
+            .message_encoding("cdr")
+            .schema(foxglove::Schema::new(msg_type, "ros2msg", schema.as_bytes().to_vec()))
+            .build_raw()
+            .map_err(|e| anyhow!("live view channel {topic}: {e}"))
+    }
+}
+
+/// Where a record's messages go: a rosbag2 directory, a live view, or both.
+#[derive(Default)]
+pub struct Outputs {
+    /// The rosbag2 directory (metadata.yaml and the MCAP file).
+    pub dir: Option<PathBuf>,
+    /// The live view.
+    pub live: Option<LiveView>,
+}
+
 /// A dive record being written (see the module docs).
 pub struct DiveRecord {
-    dir: PathBuf,
+    dir: Option<PathBuf>,
     tx: Option<SyncSender<Job>>,
-    worker: Option<JoinHandle<Result<RecordStats>>>,
+    worker: Option<JoinHandle<Result<Option<RecordStats>>>>,
     channels: BTreeMap<&'static str, usize>,
     epoch_unix_s: f64,
     last_sonar_t_s: Option<f64>,
@@ -433,40 +499,52 @@ impl DiveRecord {
     /// with `meta`; a record already there is replaced. Time `t_s` is written as
     /// `epoch_unix_s + t_s`.
     pub fn create(dir: &Path, epoch_unix_s: f64, meta: &RecordMeta) -> Result<Self> {
+        Self::create_with(Outputs { dir: Some(dir.to_path_buf()), live: None }, epoch_unix_s, meta)
+    }
+
+    /// [`DiveRecord::create`] into `outputs`: the directory, the live view, or both.
+    pub fn create_with(outputs: Outputs, epoch_unix_s: f64, meta: &RecordMeta) -> Result<Self> {
         if !epoch_unix_s.is_finite() || epoch_unix_s < 0.0 {
             anyhow::bail!("record epoch {epoch_unix_s} s: must be a finite time after 1970");
         }
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let path = dir.join(MCAP_FILE);
-        let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-        let mut writer = mcap::WriteOptions::new()
-            .profile("ros2")
-            .library(concat!("cavepi ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(file))
-            .with_context(|| format!("cannot start {}", path.display()))?;
-        let metadata = BTreeMap::from([
-            ("host".to_string(), meta.host.clone()),
-            ("config".to_string(), serde_json::to_string(&meta.config)?),
-            ("perception".to_string(), meta.perception.clone()),
-            ("frames".to_string(), meta.frames.as_str().to_string()),
-        ]);
-        writer
-            .write_metadata(&mcap::records::Metadata { name: METADATA_NAME.into(), metadata })
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        anyhow::ensure!(outputs.dir.is_some() || outputs.live.is_some(), "a record needs a directory or a live view");
+        let file = match &outputs.dir {
+            Some(dir) => {
+                std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+                let path = dir.join(MCAP_FILE);
+                let file = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+                let mut writer = mcap::WriteOptions::new()
+                    .profile("ros2")
+                    .library(concat!("cavepi ", env!("CARGO_PKG_VERSION")))
+                    .create(BufWriter::new(file))
+                    .with_context(|| format!("cannot start {}", path.display()))?;
+                let metadata = BTreeMap::from([
+                    ("host".to_string(), meta.host.clone()),
+                    ("config".to_string(), serde_json::to_string(&meta.config)?),
+                    ("perception".to_string(), meta.perception.clone()),
+                    ("frames".to_string(), meta.frames.as_str().to_string()),
+                ]);
+                writer
+                    .write_metadata(&mcap::records::Metadata { name: METADATA_NAME.into(), metadata })
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+                Some((writer, dir.clone()))
+            }
+            None => None,
+        };
         let frames = meta.frames;
         // a bounded queue (about 256 frames' worth of messages): a host faster than the
         // writer waits instead of growing without bound
         let (tx, rx) = sync_channel(4096);
-        let d = dir.to_path_buf();
+        let live = outputs.live;
         let worker = std::thread::Builder::new()
             .name("dive-record".into())
             .spawn(move || {
                 lowest_priority();
-                write_all(writer, rx, d, frames)
+                write_all(file, live, rx, frames)
             })
             .context("cannot start the record's thread")?;
         Ok(Self {
-            dir: dir.to_path_buf(),
+            dir: outputs.dir,
             tx: Some(tx),
             worker: Some(worker),
             channels: BTreeMap::new(),
@@ -475,15 +553,16 @@ impl DiveRecord {
         })
     }
 
-    /// The record's directory.
-    pub fn dir(&self) -> &Path {
-        &self.dir
+    /// The record's directory, if it has one.
+    pub fn dir(&self) -> Option<&Path> {
+        self.dir.as_deref()
     }
 
     fn stamp(&self, t_s: f64) -> (Time, u64) {
-        let stamp = Time::from_secs_f64(self.epoch_unix_s + t_s.max(0.0));
-        // the log time is the stamp itself, so a message's header and log time agree to the ns
-        (stamp, stamp.sec as u64 * 1_000_000_000 + stamp.nanosec as u64)
+        // to the nearest ns; the log time is the stamp itself, so a message's header and log
+        // time agree to the ns
+        let ns = ((self.epoch_unix_s + t_s.max(0.0)) * 1e9).round() as u64;
+        (Time { sec: (ns / 1_000_000_000) as i32, nanosec: (ns % 1_000_000_000) as u32 }, ns)
     }
 
     fn header(&self, t_s: f64, frame: &str) -> (Header, u64) {
@@ -619,8 +698,9 @@ impl DiveRecord {
         self.put("/truth/tracking_error_cm", t_s, &Float32 { data: tracking_error_cm as f32 })
     }
 
-    /// Closes the MCAP file and writes `metadata.yaml`; the first error of the writer, if any.
-    pub fn finish(mut self) -> Result<RecordStats> {
+    /// Closes the MCAP file and writes `metadata.yaml` (what the directory holds; `None`
+    /// without one), and stops the live view; the first error of the writer, if any.
+    pub fn finish(mut self) -> Result<Option<RecordStats>> {
         self.tx = None;
         let worker = self.worker.take().expect("a record finishes once");
         worker.join().map_err(|_| anyhow!("the record's writer panicked"))?
@@ -640,6 +720,11 @@ impl Recorder {
         Ok(Self { rec: Some(DiveRecord::create(dir, epoch_unix_s, meta)?), err: None })
     }
 
+    /// Starts a record into `outputs` ([`DiveRecord::create_with`]).
+    pub fn create_with(outputs: Outputs, epoch_unix_s: f64, meta: &RecordMeta) -> Result<Self> {
+        Ok(Self { rec: Some(DiveRecord::create_with(outputs, epoch_unix_s, meta)?), err: None })
+    }
+
     /// Writes with `f` unless an earlier write failed.
     pub fn with(&mut self, f: impl FnOnce(&mut DiveRecord) -> Result<()>) {
         let Some(rec) = self.rec.as_mut() else { return };
@@ -654,7 +739,10 @@ impl Recorder {
         if let Some(e) = self.err.take() {
             return Err(e.context("the dive record stopped"));
         }
-        self.rec.take().map(DiveRecord::finish).transpose()
+        match self.rec.take() {
+            Some(r) => r.finish(),
+            None => Ok(None),
+        }
     }
 }
 
@@ -712,57 +800,85 @@ fn jpeg(image: &RgbImage) -> Result<Vec<u8>> {
     Ok(out)
 }
 
+/// The MCAP writer and the directory it writes into.
+type McapOut = (mcap::Writer<BufWriter<File>>, PathBuf);
+
+/// One message to the file and the live view.
+struct Sinks {
+    file: Option<McapOut>,
+    ids: Vec<u16>,
+    live: Vec<Arc<foxglove::RawChannel>>,
+    topics: Vec<TopicCount>,
+    bounds: Option<(u64, u64)>,
+    seq: u32,
+}
+
+impl Sinks {
+    fn write(&mut self, c: usize, ns: u64, data: &[u8]) -> Result<()> {
+        self.seq = self.seq.wrapping_add(1);
+        self.bounds = Some(self.bounds.map_or((ns, ns), |(a, b)| (a.min(ns), b.max(ns))));
+        self.topics[c].messages += 1;
+        if let Some((w, _)) = self.file.as_mut() {
+            let h = mcap::records::MessageHeader {
+                channel_id: self.ids[c],
+                sequence: self.seq,
+                log_time: ns,
+                publish_time: ns,
+            };
+            w.write_to_known_channel(&h, data)?;
+        }
+        if let Some(ch) = self.live.get(c) {
+            ch.log_with_meta(data, foxglove::PartialMetadata { log_time: Some(ns) });
+        }
+        Ok(())
+    }
+}
+
 fn write_all(
-    mut w: mcap::Writer<BufWriter<File>>,
+    file: Option<McapOut>,
+    live: Option<LiveView>,
     rx: Receiver<Job>,
-    dir: PathBuf,
     frames: FrameFormat,
-) -> Result<RecordStats> {
-    let mut ids: Vec<u16> = Vec::new();
-    let mut topics: Vec<TopicCount> = Vec::new();
-    let mut bounds: Option<(u64, u64)> = None;
-    let mut seq = 0u32;
-    let mut write = |w: &mut mcap::Writer<BufWriter<File>>,
-                     ids: &[u16],
-                     topics: &mut [TopicCount],
-                     c: usize,
-                     ns: u64,
-                     data: &[u8]| {
-        seq = seq.wrapping_add(1);
-        bounds = Some(bounds.map_or((ns, ns), |(a, b)| (a.min(ns), b.max(ns))));
-        topics[c].messages += 1;
-        let h = mcap::records::MessageHeader { channel_id: ids[c], sequence: seq, log_time: ns, publish_time: ns };
-        w.write_to_known_channel(&h, data)
-    };
+) -> Result<Option<RecordStats>> {
+    let mut out = Sinks { file, ids: Vec::new(), live: Vec::new(), topics: Vec::new(), bounds: None, seq: 0 };
     for job in rx {
         match job {
             Job::Channel { topic, msg_type, schema } => {
-                let s = w.add_schema(&msg_type, "ros2msg", schema.as_bytes())?;
-                let id = w.add_channel(s, &topic, "cdr", &BTreeMap::new())?;
-                ids.push(id);
-                topics.push(TopicCount { topic, msg_type, messages: 0 });
+                if let Some((w, _)) = out.file.as_mut() {
+                    let s = w.add_schema(&msg_type, "ros2msg", schema.as_bytes())?;
+                    out.ids.push(w.add_channel(s, &topic, "cdr", &BTreeMap::new())?);
+                }
+                if let Some(l) = &live {
+                    out.live.push(l.channel(&topic, &msg_type, &schema)?);
+                }
+                out.topics.push(TopicCount { topic, msg_type, messages: 0 });
             }
-            Job::Message { channel, log_ns, data } => write(&mut w, &ids, &mut topics, channel, log_ns, &data)?,
-            Job::Later { channel, log_ns, encode } => write(&mut w, &ids, &mut topics, channel, log_ns, &encode()?)?,
+            Job::Message { channel, log_ns, data } => out.write(channel, log_ns, &data)?,
+            Job::Later { channel, log_ns, encode } => out.write(channel, log_ns, &encode()?)?,
             Job::Image { channel, log_ns, header, image } => {
                 let data = match frames {
                     FrameFormat::Jpeg => jpeg(&image)?,
                     FrameFormat::Png => png(&image)?,
                 };
                 let m = CompressedImage { header, format: frames.as_str().into(), data };
-                write(&mut w, &ids, &mut topics, channel, log_ns, &cdr(&m)?)?;
+                out.write(channel, log_ns, &cdr(&m)?)?;
             }
         }
     }
+    if let Some(l) = live {
+        out.live.clear();
+        l.server.stop().wait_blocking();
+    }
+    let Some((mut w, dir)) = out.file else { return Ok(None) };
     w.finish()?;
     drop(w);
-    let (start_ns, end_ns) = bounds.unwrap_or((0, 0));
+    let (start_ns, end_ns) = out.bounds.unwrap_or((0, 0));
     let path = dir.join(MCAP_FILE);
     let bytes = std::fs::metadata(&path).with_context(|| format!("{}", path.display()))?.len();
-    let stats = RecordStats { dir: dir.clone(), bytes, topics, start_ns, end_ns };
+    let stats = RecordStats { dir: dir.clone(), bytes, topics: out.topics, start_ns, end_ns };
     let yaml = dir.join("metadata.yaml");
     std::fs::write(&yaml, metadata_yaml(&stats)).with_context(|| format!("cannot write {}", yaml.display()))?;
-    Ok(stats)
+    Ok(Some(stats))
 }
 
 /// rosbag2's `metadata.yaml` (version 5) for the record.

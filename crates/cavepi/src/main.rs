@@ -217,6 +217,13 @@ struct SimArgs {
     /// replay` then sees exactly the frames the mission saw).
     #[arg(long, default_value = "jpeg", requires = "mcap")]
     mcap_frames: cavepi_ros2::record::FrameFormat,
+    /// Serve the record's channels live over the Foxglove WebSocket protocol on HOST:PORT
+    /// (e.g. 127.0.0.1:8765; port 0 picks one and prints it); with or without --mcap.
+    #[arg(long, value_name = "HOST:PORT")]
+    foxglove: Option<String>,
+    /// With --foxglove: wait up to this many seconds for a client before the mission starts.
+    #[arg(long, value_name = "S", requires = "foxglove")]
+    foxglove_wait: Option<f64>,
     /// Skip the PNG plots.
     #[arg(long)]
     no_plots: bool,
@@ -416,15 +423,22 @@ fn sim(a: SimArgs) -> Result<()> {
         other => bail!("--perception {other}: expected `classical`, `onnx:PATH` or `onnx:default`"),
     };
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let record_dir = out.join("dive");
-    let record = a.mcap.then_some((record_dir.as_path(), a.mcap_frames));
+    if a.foxglove_wait.is_some_and(|w| !(w.is_finite() && w >= 0.0)) {
+        bail!("--foxglove-wait must be a number of seconds >= 0");
+    }
+    let record = report::RecordArgs {
+        dir: a.mcap.then(|| out.join("dive")),
+        frames: a.mcap_frames,
+        foxglove: a.foxglove.clone(),
+        foxglove_wait_s: a.foxglove_wait.unwrap_or(0.0),
+    };
     match &net {
-        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, record),
+        None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, &record),
         Some(det) => {
             let mut seg = perception::SimSegmentation(det);
             let desc = det.describe();
             let net = Some((&mut seg as &mut dyn cavepi_sim::runner::Segmentation, desc));
-            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, net, record)
+            report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, net, &record)
         }
     }
 }

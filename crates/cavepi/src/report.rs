@@ -4,7 +4,7 @@ use anyhow::{Context, Result};
 use cavepi_autonomy::{StepObserver, Tick};
 use cavepi_core::messages::{LineObservation, RgbImage};
 use cavepi_eval::plots::{time_series, top_view, Series, TopView};
-use cavepi_ros2::record::{FrameFormat, RecordMeta, RecordStats, Recorder};
+use cavepi_ros2::record::{FrameFormat, LiveView, Outputs, RecordMeta, RecordStats, Recorder};
 use cavepi_sim::runner::{run_observed, Outcome, RunConfig, RunObserver, Segmentation, Summary};
 use cavepi_sim::twin::Truth;
 use cavepi_sim::world::World;
@@ -32,6 +32,44 @@ impl RunObserver for SimRecorder {
     }
 }
 
+/// Where a host's record goes: a rosbag2 directory, a live Foxglove view, or both.
+#[derive(Debug, Clone, Default)]
+pub struct RecordArgs {
+    /// The rosbag2 directory.
+    pub dir: Option<std::path::PathBuf>,
+    /// How frames are stored.
+    pub frames: FrameFormat,
+    /// `HOST:PORT` of the live view.
+    pub foxglove: Option<String>,
+    /// Wait this long for a live-view client before starting, s.
+    pub foxglove_wait_s: f64,
+}
+
+impl RecordArgs {
+    /// The outputs, with the live view started (its address printed, and a client waited
+    /// for); `None` when there is nothing to record.
+    pub fn outputs(&self) -> Result<Option<Outputs>> {
+        if self.dir.is_none() && self.foxglove.is_none() {
+            return Ok(None);
+        }
+        let live = match &self.foxglove {
+            Some(addr) => {
+                let live = LiveView::start(addr)?;
+                eprintln!("live view: {} (Foxglove: Open connection, Foxglove WebSocket)", live.url());
+                if self.foxglove_wait_s > 0.0 {
+                    eprintln!("waiting up to {} s for a live-view client", self.foxglove_wait_s);
+                    if !live.wait_for_client(std::time::Duration::from_secs_f64(self.foxglove_wait_s)) {
+                        eprintln!("no live-view client came; starting anyway");
+                    }
+                }
+                Some(live)
+            }
+            None => None,
+        };
+        Ok(Some(Outputs { dir: self.dir.clone(), live }))
+    }
+}
+
 /// The line `sim`, `run` and the nodes print for a finished record.
 pub fn print_record(stats: &RecordStats) {
     let n: u64 = stats.topics.iter().map(|t| t.messages).sum();
@@ -56,7 +94,7 @@ pub fn run_and_report(
     plots: bool,
     bar: bool,
     net: Option<(&mut dyn Segmentation, String)>,
-    record: Option<(&Path, FrameFormat)>,
+    record: &RecordArgs,
 ) -> Result<()> {
     let perception =
         net.as_ref().map_or_else(|| cfg.autonomy.perception.classical_detector().describe(), |(_, d)| d.clone());
@@ -85,8 +123,8 @@ pub fn run_and_report(
             .expect("template")
             .progress_chars("=> "),
     );
-    let mut recording = match record {
-        Some((dir, frames)) => {
+    let mut recording = match record.outputs()? {
+        Some(outputs) => {
             let mut effective = cfg.clone();
             let target = cfg.target_depth_m.unwrap_or(world.spec.mission.target_depth_m);
             effective.target_depth_m = Some(target);
@@ -95,9 +133,9 @@ pub fn run_and_report(
                 host: "sim".into(),
                 config: serde_json::to_value(&effective)?,
                 perception: perception.clone(),
-                frames,
+                frames: record.frames,
             };
-            Some(SimRecorder(Recorder::create(dir, 0.0, &meta)?))
+            Some(SimRecorder(Recorder::create_with(outputs, 0.0, &meta)?))
         }
         None => None,
     };

@@ -88,6 +88,10 @@ pub(crate) struct RunArgs {
     /// How the record stores camera frames: `jpeg` (small) or `png` (lossless).
     #[arg(long, default_value = "jpeg", requires = "mcap")]
     mcap_frames: FrameFormat,
+    /// Serve the record's channels live over the Foxglove WebSocket protocol on HOST:PORT
+    /// (e.g. 127.0.0.1:8765); with or without --mcap.
+    #[arg(long, value_name = "HOST:PORT")]
+    foxglove: Option<String>,
     /// No status line.
     #[arg(long, short)]
     quiet: bool,
@@ -292,7 +296,13 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         perception: detector.clone(),
         frames: a.mcap_frames,
     };
-    let recorder = a.mcap.then(|| Recorder::create(&a.out.join("dive"), epoch_unix_s, &meta)).transpose()?;
+    let record = crate::report::RecordArgs {
+        dir: a.mcap.then(|| a.out.join("dive")),
+        frames: a.mcap_frames,
+        foxglove: a.foxglove.clone(),
+        foxglove_wait_s: 0.0,
+    };
+    let recorder = record.outputs()?.map(|o| Recorder::create_with(o, epoch_unix_s, &meta)).transpose()?;
     let recorder = recorder.map(|r| Arc::new(Mutex::new(r)));
     let observer: Option<SharedObserver> = recorder.clone().map(|r| r as SharedObserver);
     let (obs_tx, obs_rx) = mpsc::channel();

@@ -116,6 +116,15 @@ fn a_record_that_cannot_be_created_stops_the_run_before_it_starts() {
     assert!(!o.status.success());
     assert!(stderr.contains("dive"), "{stderr}");
     assert!(!dir.join("summary.json").exists());
+    for bad in ["8765", "localhost", ":8765", "127.0.0.1:port"] {
+        let o = Command::new(BIN)
+            .args(["sim", "--duration", "5", "--quiet", "--foxglove", bad, "--out"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && stderr.contains("expected HOST:PORT"), "{bad}: {stderr}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -180,5 +189,70 @@ fn a_file_that_is_not_a_record_is_named() {
         assert!(!o.status.success() && stderr.contains(want), "{stderr}");
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_foxglove_client_receives_images_and_depth_while_the_mission_runs() {
+    use std::io::{BufRead, BufReader};
+    use std::process::Stdio;
+    let python = cavepi_testkit::peer_python(
+        env!("CARGO_MANIFEST_DIR"),
+        "websockets, mcap_ros2, cv2",
+        "websockets==17.4 mcap==1.6.0 mcap-ros2-support==0.6.0 opencv-python-headless",
+    );
+    let dir = cavepi_testkit::temp_dir("dive-live");
+    let mut sim = Command::new(BIN)
+        .args(["sim", "--duration", "60", "--no-plots", "--quiet", "--foxglove", "127.0.0.1:0"])
+        .args(["--foxglove-wait", "60", "--mcap", "--out"])
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = BufReader::new(sim.stderr.take().unwrap());
+    let mut seen = String::new();
+    let url = loop {
+        let mut line = String::new();
+        assert!(err.read_line(&mut line).unwrap() > 0, "sim ended before serving: {seen}");
+        seen.push_str(&line);
+        if let Some(rest) = line.strip_prefix("live view: ") {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    assert!(url.starts_with("ws://127.0.0.1:"), "{url}");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/peers/foxglove_client.py");
+    let o = Command::new(&python).arg(&script).args([&url, "3", "20"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let r: Value = serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("no report ({e}): {stdout}\n{}", String::from_utf8_lossy(&o.stderr)));
+    assert_eq!(r["problems"], serde_json::json!([]), "{r}");
+    let st = common::wait_for(&mut sim, std::time::Duration::from_secs(300), "cavepi sim");
+    assert!(st.success(), "{seen}");
+
+    assert_eq!(r["subprotocol"], "foxglove.sdk.v1");
+    assert_eq!(r["server_info"]["name"], "cavepi");
+    assert_eq!(r["advertised"]["/imu"], serde_json::json!(["sensor_msgs/msg/Imu", "ros2msg", "cdr"]));
+    let images = r["images"].as_array().unwrap();
+    assert!(images.len() >= 3, "{r}");
+    for im in images {
+        assert_eq!(im[1], "jpeg");
+        assert_eq!(im[2], serde_json::json!([480, 640, 3]));
+        assert!(im[3].as_f64().unwrap() > 10.0, "a blank frame: {im}");
+    }
+    let depths = r["depths"].as_array().unwrap();
+    assert!(depths.len() >= 20, "{r}");
+    let mut last_ns = 0;
+    for d in depths {
+        let (ns, depth_m) = (d[0].as_u64().unwrap(), d[1].as_f64().unwrap());
+        assert!(ns > last_ns, "log times not increasing: {depths:?}");
+        assert!((0.0..2.0).contains(&depth_m), "{depth_m}");
+        // a control tick every 50 ms of mission time
+        assert_eq!(ns % 50_000_000, 0, "{ns}");
+        last_ns = ns;
+    }
+    // the same messages went into the file
+    let rec = common::read_dive_record(&dir.join("dive"));
+    assert_eq!(rec["rosbags"]["topics"]["/depth_m"], 1200);
     let _ = std::fs::remove_dir_all(&dir);
 }
