@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
@@ -410,13 +410,34 @@ pub struct RecordStats {
     pub start_ns: u64,
     /// Last log time, ns.
     pub end_ns: u64,
+    /// Frames and ticks dropped because the writer fell behind (a lossy record only).
+    pub dropped: u64,
 }
 
 enum Job {
-    Channel { topic: String, msg_type: String, schema: String },
-    Message { channel: usize, log_ns: u64, data: Vec<u8> },
-    Image { channel: usize, log_ns: u64, header: Header, image: RgbImage },
-    Later { channel: usize, log_ns: u64, encode: Box<dyn FnOnce() -> Result<Vec<u8>> + Send> },
+    Channel {
+        topic: String,
+        msg_type: String,
+        schema: String,
+    },
+    Message {
+        channel: usize,
+        log_ns: u64,
+        data: Vec<u8>,
+    },
+    Image {
+        channel: usize,
+        log_ns: u64,
+        header: Header,
+        image: RgbImage,
+    },
+    Later {
+        channel: usize,
+        log_ns: u64,
+        encode: Box<dyn FnOnce() -> Result<Vec<u8>> + Send>,
+    },
+    /// The messages of one frame or one tick, kept or dropped together.
+    Batch(Vec<Job>),
 }
 
 /// The live view: the record's channels served over the Foxglove WebSocket protocol
@@ -482,7 +503,15 @@ pub struct Outputs {
     pub dir: Option<PathBuf>,
     /// The live view.
     pub live: Option<LiveView>,
+    /// When the writer falls [`QUEUE_LEN`] frames and ticks behind, drop (and count) whole
+    /// frames and ticks instead of waiting: a vehicle's loop must never wait for its record. Off, the host
+    /// waits, and the record holds every message (the twin: the same file every time).
+    pub lossy: bool,
 }
+
+/// Frames and ticks the writer may fall behind by (at 20 Hz ticks and 3.6 Hz frames, about
+/// 10 s and 40 frames).
+pub const QUEUE_LEN: usize = 256;
 
 /// A dive record being written (see the module docs).
 pub struct DiveRecord {
@@ -492,6 +521,9 @@ pub struct DiveRecord {
     channels: BTreeMap<&'static str, usize>,
     epoch_unix_s: f64,
     last_sonar_t_s: Option<f64>,
+    lossy: bool,
+    dropped: u64,
+    batch: Option<Vec<Job>>,
 }
 
 impl DiveRecord {
@@ -499,7 +531,7 @@ impl DiveRecord {
     /// with `meta`; a record already there is replaced. Time `t_s` is written as
     /// `epoch_unix_s + t_s`.
     pub fn create(dir: &Path, epoch_unix_s: f64, meta: &RecordMeta) -> Result<Self> {
-        Self::create_with(Outputs { dir: Some(dir.to_path_buf()), live: None }, epoch_unix_s, meta)
+        Self::create_with(Outputs { dir: Some(dir.to_path_buf()), live: None, lossy: false }, epoch_unix_s, meta)
     }
 
     /// [`DiveRecord::create`] into `outputs`: the directory, the live view, or both.
@@ -532,9 +564,9 @@ impl DiveRecord {
             None => None,
         };
         let frames = meta.frames;
-        // a bounded queue (about 256 frames' worth of messages): a host faster than the
-        // writer waits instead of growing without bound
-        let (tx, rx) = sync_channel(4096);
+        // a bounded queue: a host faster than the writer waits (or drops, `lossy`) instead of
+        // growing without bound
+        let (tx, rx) = sync_channel(QUEUE_LEN);
         let live = outputs.live;
         let worker = std::thread::Builder::new()
             .name("dive-record".into())
@@ -550,6 +582,9 @@ impl DiveRecord {
             channels: BTreeMap::new(),
             epoch_unix_s,
             last_sonar_t_s: None,
+            lossy: outputs.lossy,
+            dropped: 0,
+            batch: None,
         })
     }
 
@@ -570,8 +605,38 @@ impl DiveRecord {
         (Header { stamp, frame_id: frame.into() }, ns)
     }
 
+    /// Runs `f` with its messages collected into one job, sent (or dropped) whole.
+    fn batch(&mut self, f: impl FnOnce(&mut Self) -> Result<()>) -> Result<()> {
+        self.batch = Some(Vec::new());
+        let r = f(self);
+        let jobs = self.batch.take().unwrap_or_default();
+        r?;
+        if jobs.is_empty() {
+            return Ok(());
+        }
+        self.send(Job::Batch(jobs))
+    }
+
     fn send(&mut self, job: Job) -> Result<()> {
+        // a channel goes at once: the messages after it refer to it
+        if let (Some(b), false) = (self.batch.as_mut(), matches!(job, Job::Channel { .. })) {
+            b.push(job);
+            return Ok(());
+        }
         let tx = self.tx.as_ref().ok_or_else(|| anyhow!("the record is finished"))?;
+        if self.lossy && !matches!(job, Job::Channel { .. }) {
+            match tx.try_send(job) {
+                Ok(()) => return Ok(()),
+                Err(TrySendError::Full(_)) => {
+                    self.dropped += 1;
+                    return Ok(());
+                }
+                Err(TrySendError::Disconnected(_)) => {
+                    self.tx = None;
+                    return Err(anyhow!("the record's writer stopped (see the error at the end)"));
+                }
+            }
+        }
         if tx.send(job).is_err() {
             // the writer stopped on an error: finish() reports it
             self.tx = None;
@@ -614,6 +679,10 @@ impl DiveRecord {
     /// A down-camera frame captured at `t_s`, with what perception made of it: the frame
     /// (JPEG), the overlay of the observation (image markers) and the observation (JSON).
     pub fn frame(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) -> Result<()> {
+        self.batch(|r| r.frame_messages(t_s, image, obs))
+    }
+
+    fn frame_messages(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) -> Result<()> {
         let (header, log_ns) = self.header(t_s, crate::observation::DOWN_CAMERA_FRAME);
         let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
         self.send(Job::Image { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
@@ -629,6 +698,10 @@ impl DiveRecord {
 
     /// One control tick: what the autonomy was given and what it decided.
     pub fn tick(&mut self, tick: &Tick) -> Result<()> {
+        self.batch(|r| r.tick_messages(tick))
+    }
+
+    fn tick_messages(&mut self, tick: &Tick) -> Result<()> {
         let (t_s, sensors, d) = (tick.t_s, tick.sensors, tick.decision);
         let delivered: Vec<DeliveredEntry> = tick
             .delivered
@@ -703,7 +776,8 @@ impl DiveRecord {
     pub fn finish(mut self) -> Result<Option<RecordStats>> {
         self.tx = None;
         let worker = self.worker.take().expect("a record finishes once");
-        worker.join().map_err(|_| anyhow!("the record's writer panicked"))?
+        let stats = worker.join().map_err(|_| anyhow!("the record's writer panicked"))??;
+        Ok(stats.map(|s| RecordStats { dropped: self.dropped, ..s }))
     }
 }
 
@@ -841,14 +915,14 @@ fn write_all(
     frames: FrameFormat,
 ) -> Result<Option<RecordStats>> {
     let mut out = Sinks { file, ids: Vec::new(), live: Vec::new(), topics: Vec::new(), bounds: None, seq: 0 };
-    for job in rx {
+    fn handle(out: &mut Sinks, live: &Option<LiveView>, job: Job, frames: FrameFormat) -> Result<()> {
         match job {
             Job::Channel { topic, msg_type, schema } => {
                 if let Some((w, _)) = out.file.as_mut() {
                     let s = w.add_schema(&msg_type, "ros2msg", schema.as_bytes())?;
                     out.ids.push(w.add_channel(s, &topic, "cdr", &BTreeMap::new())?);
                 }
-                if let Some(l) = &live {
+                if let Some(l) = live {
                     out.live.push(l.channel(&topic, &msg_type, &schema)?);
                 }
                 out.topics.push(TopicCount { topic, msg_type, messages: 0 });
@@ -863,7 +937,16 @@ fn write_all(
                 let m = CompressedImage { header, format: frames.as_str().into(), data };
                 out.write(channel, log_ns, &cdr(&m)?)?;
             }
+            Job::Batch(jobs) => {
+                for j in jobs {
+                    handle(out, live, j, frames)?;
+                }
+            }
         }
+        Ok(())
+    }
+    for job in rx {
+        handle(&mut out, &live, job, frames)?;
     }
     if let Some(l) = live {
         out.live.clear();
@@ -875,7 +958,7 @@ fn write_all(
     let (start_ns, end_ns) = out.bounds.unwrap_or((0, 0));
     let path = dir.join(MCAP_FILE);
     let bytes = std::fs::metadata(&path).with_context(|| format!("{}", path.display()))?.len();
-    let stats = RecordStats { dir: dir.clone(), bytes, topics: out.topics, start_ns, end_ns };
+    let stats = RecordStats { dir: dir.clone(), bytes, topics: out.topics, start_ns, end_ns, dropped: 0 };
     let yaml = dir.join("metadata.yaml");
     std::fs::write(&yaml, metadata_yaml(&stats)).with_context(|| format!("cannot write {}", yaml.display()))?;
     Ok(Some(stats))
@@ -1047,6 +1130,55 @@ mod tests {
         check::<FluidPressure>();
         check::<Range>();
         check::<ImageMarker>();
+    }
+
+    fn flood(lossy: bool) -> (RecordStats, Dive) {
+        let dir = std::env::temp_dir().join(format!("cavepi-record-flood-{lossy}-{}", std::process::id()));
+        let meta = RecordMeta {
+            host: "sim".into(),
+            config: serde_json::json!({}),
+            perception: "test".into(),
+            frames: FrameFormat::Png,
+        };
+        let mut rec =
+            DiveRecord::create_with(Outputs { dir: Some(dir.clone()), live: None, lossy }, 0.0, &meta).unwrap();
+        let image = RgbImage { width: 64, height: 48, data: (0..64 * 48 * 3).map(|i| (i * 7 % 251) as u8).collect() };
+        for k in 0..20_000 {
+            let t = k as f64 * 0.01;
+            let obs = LineObservation {
+                t_capture_s: t,
+                t_s: t + 0.25,
+                width_px: 64,
+                height_px: 48,
+                contours: vec![],
+                regions: vec![],
+                mask_samples_px: vec![[1.0, 2.0]; 50],
+            };
+            rec.frame(t, &image, &obs).unwrap();
+        }
+        let stats = rec.finish().unwrap().unwrap();
+        let dive = read_dive(&dir).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        (stats, dive)
+    }
+
+    #[test]
+    fn a_lossy_record_drops_whole_frames_when_its_writer_falls_behind_and_a_lossless_one_waits() {
+        // the writer (nice 19, PNG) is far slower than a loop that only copies frames
+        let (stats, dive) = flood(true);
+        assert!(stats.dropped > 0, "nothing dropped: {stats:?}");
+        let kept = dive.frames.len() as u64;
+        assert_eq!(kept + stats.dropped, 20_000);
+        // a frame is kept with its observation and its two markers, or dropped with them
+        assert_eq!(dive.observations.len() as u64, kept);
+        let count = |t: &str| stats.topics.iter().find(|c| c.topic == t).map_or(0, |c| c.messages);
+        assert_eq!(count("/map/markers"), 2 * kept);
+        for (f, o) in dive.frames.iter().zip(&dive.observations) {
+            assert_eq!(f.log_ns, (o.t_capture_s * 1e9).round() as u64);
+        }
+        let (stats, dive) = flood(false);
+        assert_eq!(stats.dropped, 0);
+        assert_eq!(dive.frames.len(), 20_000);
     }
 
     #[test]

@@ -431,6 +431,7 @@ fn sim(a: SimArgs) -> Result<()> {
         frames: a.mcap_frames,
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: a.foxglove_wait.unwrap_or(0.0),
+        lossy: false,
     };
     match &net {
         None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, &record),

@@ -144,22 +144,23 @@ pub(crate) fn replay(a: ReplayArgs) -> Result<()> {
     let mut diffs: Vec<Difference> = Vec::new();
     let mut by_field: BTreeMap<String, usize> = BTreeMap::new();
     let mut ticks_differing = 0usize;
+    let mut frames_missing = 0usize;
     for (inputs, logged) in &dive.ticks {
+        // a vehicle's record may have dropped frames (its writer fell behind): the tick is
+        // stepped with the frames the record has, and the missing ones are counted
         let delivered: Vec<Observed> = inputs
             .delivered
             .iter()
-            .map(|e| {
-                let i = by_capture.get(&e.t_capture_s.to_bits()).with_context(|| {
-                    format!(
-                        "the tick at {:.3} s received a frame captured at {} s that is not in the record",
-                        inputs.t_s, e.t_capture_s
-                    )
-                })?;
-                let mut obs = observations[*i].clone();
+            .filter_map(|e| {
+                let Some(&i) = by_capture.get(&e.t_capture_s.to_bits()) else {
+                    frames_missing += 1;
+                    return None;
+                };
+                let mut obs = observations[i].clone();
                 obs.t_s = e.t_s;
-                Ok(Observed { obs, attitude_at_capture: e.attitude_at_capture, bottom_range_m: e.bottom_range_m })
+                Some(Observed { obs, attitude_at_capture: e.attitude_at_capture, bottom_range_m: e.bottom_range_m })
             })
-            .collect::<Result<_>>()?;
+            .collect();
         let decision = autonomy.step(inputs.t_s, &delivered, inputs.sensors.as_ref(), inputs.diver)?;
         rec.tick(&Tick {
             t_s: inputs.t_s,
@@ -202,6 +203,7 @@ pub(crate) fn replay(a: ReplayArgs) -> Result<()> {
         "frames_observed_differently": perception_diffs,
         "ticks": dive.ticks.len(),
         "ticks_differing": ticks_differing,
+        "delivered_frames_missing": frames_missing,
         "differences_by_field": by_field,
         "first_difference": first,
         "differences": diffs.iter().take(a.max_listed).collect::<Vec<_>>(),
@@ -213,6 +215,9 @@ pub(crate) fn replay(a: ReplayArgs) -> Result<()> {
 
     println!("frames: {} ({} observed differently)", dive.frames.len(), perception_diffs);
     println!("ticks:  {} ({} with a different decision)", dive.ticks.len(), ticks_differing);
+    if frames_missing > 0 {
+        println!("{frames_missing} delivered frames are not in the record (dropped when its writer fell behind): the replay steps without them");
+    }
     if by_field.is_empty() {
         println!("the replay decides as the run did, tick for tick");
     } else {

@@ -43,6 +43,8 @@ pub struct RecordArgs {
     pub foxglove: Option<String>,
     /// Wait this long for a live-view client before starting, s.
     pub foxglove_wait_s: f64,
+    /// Drop messages rather than wait when the writer falls behind (a vehicle).
+    pub lossy: bool,
 }
 
 impl RecordArgs {
@@ -66,7 +68,7 @@ impl RecordArgs {
             }
             None => None,
         };
-        Ok(Some(Outputs { dir: self.dir.clone(), live }))
+        Ok(Some(Outputs { dir: self.dir.clone(), live, lossy: self.lossy }))
     }
 }
 
@@ -74,10 +76,11 @@ impl RecordArgs {
 pub fn print_record(stats: &RecordStats) {
     let n: u64 = stats.topics.iter().map(|t| t.messages).sum();
     println!(
-        "dive record: {} ({} topics, {n} messages, {:.1} MB)",
+        "dive record: {} ({} topics, {n} messages, {:.1} MB{})",
         stats.dir.display(),
         stats.topics.len(),
-        stats.bytes as f64 / 1e6
+        stats.bytes as f64 / 1e6,
+        if stats.dropped > 0 { format!("; {} dropped: the writer fell behind", stats.dropped) } else { String::new() }
     );
 }
 

@@ -301,6 +301,8 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         frames: a.mcap_frames,
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: 0.0,
+        // the control loop never waits for its record
+        lossy: true,
     };
     let recorder = record.outputs()?.map(|o| Recorder::create_with(o, epoch_unix_s, &meta)).transpose()?;
     let recorder = recorder.map(|r| Arc::new(Mutex::new(r)));
