@@ -18,7 +18,7 @@ use crate::fallback::{ReceiveSwitch, Transport, UdpReceiver};
 use crate::logtap::{self, SharedFile, TapWriter};
 use crate::msg::{Float32, FluidPressure, Header, Imu, Int32, Point, Quaternion, Range, RosType, StringMsg, Time};
 use crate::observation::StampedObservation;
-use crate::record;
+use crate::record::{self, MakeObserver};
 use crate::topics::{self, RosNode, Topic};
 use anyhow::{Context, Result};
 use cavepi_autonomy::Autonomy;
@@ -354,8 +354,10 @@ pub fn run_control_node(
     log_path: &Path,
     start: Value,
     interrupted: &AtomicBool,
+    make_observer: MakeObserver,
 ) -> Result<(Result<End>, RunLog)> {
     let epoch_unix_s = Time::now().as_secs_f64() - clock.now_s();
+    let observer = make_observer(epoch_unix_s)?;
     let file: SharedFile = logtap::create(log_path)?;
     let name = log_path.display().to_string();
     let side_log = || RunLog::to_writer(Box::new(TapWriter::new(file.clone(), None)), &name);
@@ -405,7 +407,7 @@ pub fn run_control_node(
         front: &front,
         interrupted,
         diver: Some(&diver_rx),
-        observer: None,
+        observer: observer.as_ref(),
     };
     let res = control_loop(autonomy, link, clock.as_ref(), &mut log, &inputs, loop_cfg);
     stop.store(true, Ordering::Relaxed);

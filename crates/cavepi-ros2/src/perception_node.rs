@@ -13,6 +13,7 @@
 use crate::fallback::{Transport, UdpSender};
 use crate::msg::{Float32MultiArray, Header, Image, Point, StringMsg, Time};
 use crate::observation::{self, StampedObservation, DOWN_CAMERA_FRAME};
+use crate::record::MakeObserver;
 use crate::topics::{self, RosNode, Topic};
 use anyhow::{bail, Result};
 use cavepi_autonomy::Perception;
@@ -181,6 +182,7 @@ impl<M: Serialize> Out<M> {
 
 /// Runs the node until the duration, an interrupt or the camera's end; `Err` when perception
 /// failed or DDS could not start.
+#[allow(clippy::too_many_arguments)]
 pub fn run_perception_node(
     camera: DownCamera,
     front: Option<CameraSource>,
@@ -189,9 +191,11 @@ pub fn run_perception_node(
     cfg: &PerceptionNodeConfig,
     log: &mut RunLog,
     interrupted: &AtomicBool,
+    make_observer: MakeObserver,
 ) -> Result<PerceptionEnd> {
     let clock: SharedClock = Arc::new(WallClock::start());
     let epoch_unix_s = Time::now().as_secs_f64();
+    let observer = make_observer(epoch_unix_s)?;
     let stamp =
         |t_s: f64| Header { stamp: Time::from_secs_f64(epoch_unix_s + t_s), frame_id: DOWN_CAMERA_FRAME.into() };
     let mut node = RosNode::in_namespace("cavepi_perception", cfg.domain_id, &cfg.namespace)?;
@@ -236,7 +240,7 @@ pub fn run_perception_node(
     let mut front_seq = 0u64;
     let to_perception = Arc::new(Latest::default());
     let (tx, rx) = mpsc::channel();
-    start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone(), None)?;
+    start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone(), observer)?;
 
     let mut kept: VecDeque<Frame> = VecDeque::with_capacity(KEPT_FRAMES);
     let (mut last_seq, mut camera_ended) = (0u64, false);

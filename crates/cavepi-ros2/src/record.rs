@@ -509,6 +509,10 @@ pub struct Outputs {
     pub lossy: bool,
 }
 
+/// How a node makes its record once it knows its clock: called with the UNIX time at which
+/// the node's clock reads 0; `None`: no record.
+pub type MakeObserver<'a> = Box<dyn FnOnce(f64) -> Result<Option<cavepi_vehicle::SharedObserver>> + 'a>;
+
 /// Frames and ticks the writer may fall behind by (at 20 Hz ticks and 3.6 Hz frames, about
 /// 10 s and 40 frames).
 pub const QUEUE_LEN: usize = 256;

@@ -114,6 +114,7 @@ fn perception_node(python: &Path, dir: &Path) {
         &cfg,
         &mut log,
         &AtomicBool::new(false),
+        Box::new(|_| Ok(None)),
     )
     .unwrap();
     log.finish().unwrap();
@@ -235,6 +236,7 @@ fn control_node(python: &Path, dir: &Path) {
         &log_path,
         serde_json::json!({ "test": TEST_NAME }),
         &AtomicBool::new(false),
+        Box::new(|_| Ok(None)),
     )
     .unwrap();
     log.finish().unwrap();

@@ -7,13 +7,15 @@ use crate::perception::ModelArgs;
 use crate::run::{self, parse_camera};
 use crate::ConfigArgs;
 use anyhow::{bail, Context, Result};
+use cavepi_ros2::record::{FrameFormat, MakeObserver, RecordMeta, Recorder};
 use cavepi_ros2::{ControlNodeConfig, DownCamera, PerceptionEnd, PerceptionNodeConfig};
-use cavepi_vehicle::{start_sonar, RunLog, SharedClock, WallClock};
+use cavepi_vehicle::{start_sonar, RunLog, SharedClock, SharedObserver, WallClock};
 use serde_json::json;
+use std::cell::RefCell;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::{mpsc, Arc, Mutex};
 
 /// Exit status when the perception node's camera ended or was lost.
 const EXIT_CAMERA_ENDED: i32 = 4;
@@ -30,6 +32,52 @@ pub(crate) enum NodeCmd {
     /// `waypoints`, `phase`, `depth_m`, `pressure`, `sonar` and `imu`. Writes run-log.jsonl into
     /// --out.
     Control(ControlArgs),
+}
+
+/// A node's dive record and live view (docs/record.md).
+#[derive(clap::Args)]
+pub(crate) struct NodeRecordArgs {
+    /// Write a dive record into <out>/dive/ (rosbag2 + MCAP): the perception node its frames,
+    /// overlays and observations, the control node its ticks (sensors, decisions, commands).
+    #[arg(long)]
+    mcap: bool,
+    /// Serve the record's channels live over the Foxglove WebSocket protocol on HOST:PORT.
+    #[arg(long, value_name = "HOST:PORT")]
+    foxglove: Option<String>,
+}
+
+/// The node's record, made when the node knows its clock; `slot` keeps it to finish.
+fn node_recorder<'a>(
+    r: &NodeRecordArgs,
+    out: &std::path::Path,
+    meta: RecordMeta,
+    slot: &'a RefCell<Option<Arc<Mutex<Recorder>>>>,
+) -> MakeObserver<'a> {
+    let record = crate::report::RecordArgs {
+        dir: r.mcap.then(|| out.join("dive")),
+        frames: FrameFormat::Jpeg,
+        foxglove: r.foxglove.clone(),
+        foxglove_wait_s: 0.0,
+        // a node's loop never waits for its record
+        lossy: true,
+    };
+    Box::new(move |epoch_unix_s| {
+        let Some(outputs) = record.outputs()? else { return Ok(None) };
+        let rec = Arc::new(Mutex::new(Recorder::create_with(outputs, epoch_unix_s, &meta)?));
+        *slot.borrow_mut() = Some(rec.clone());
+        Ok(Some(rec as SharedObserver))
+    })
+}
+
+/// Closes a node's record and says what it holds.
+fn finish_record(who: &str, slot: RefCell<Option<Arc<Mutex<Recorder>>>>) {
+    if let Some(r) = slot.into_inner() {
+        match r.lock().unwrap_or_else(|p| p.into_inner()).finish() {
+            Ok(Some(s)) => crate::report::print_record(&s),
+            Ok(None) => {}
+            Err(e) => eprintln!("{who}: {e:#}"),
+        }
+    }
 }
 
 /// Flags both nodes have.
@@ -126,6 +174,8 @@ pub(crate) struct PerceptionArgs {
     /// Output folder for node-log.jsonl.
     #[arg(long, default_value = "runs/node-perception")]
     out: PathBuf,
+    #[command(flatten)]
+    record: NodeRecordArgs,
 }
 
 #[derive(clap::Args)]
@@ -159,6 +209,8 @@ pub(crate) struct ControlArgs {
     /// Output folder for run-log.jsonl.
     #[arg(long, default_value = "runs/node-control")]
     out: PathBuf,
+    #[command(flatten)]
+    record: NodeRecordArgs,
 }
 
 pub(crate) fn node(cmd: NodeCmd) -> Result<()> {
@@ -196,7 +248,17 @@ fn perception(a: PerceptionArgs) -> Result<()> {
         quiet: a.dds.quiet,
     };
     eprintln!("perception node on DDS domain {domain_id}: {detector} on {}", a.down_camera);
-    let res = cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted);
+    let meta = RecordMeta {
+        host: "node perception".into(),
+        config: serde_json::to_value(&cfg)?,
+        perception: detector.clone(),
+        frames: FrameFormat::Jpeg,
+    };
+    let slot = RefCell::new(None);
+    let make = node_recorder(&a.record, &a.out, meta, &slot);
+    let res =
+        cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted, make);
+    finish_record("perception node", slot);
     log.put(0.0, "end", json!(format!("{res:?}")));
     log.finish()?;
     match res? {
@@ -238,6 +300,14 @@ fn control(a: ControlArgs) -> Result<()> {
     let start = json!({ "node": "control", "mavlink": a.mavlink, "vehicle": vehicle.url(), "sonar": a.sonar,
         "arm": if a.arm_on_qr { json!("qr_info") } else { json!({ "after_s": arm_after_s }) }, "controller": cfg.autonomy.controller.as_str(), "config": cfg });
     eprintln!("control node on DDS domain {domain_id}");
+    let meta = RecordMeta {
+        host: "node control".into(),
+        config: serde_json::to_value(&cfg)?,
+        perception: "the perception node's (line_observation)".into(),
+        frames: FrameFormat::Jpeg,
+    };
+    let slot = RefCell::new(None);
+    let make = node_recorder(&a.record, &a.out, meta, &slot);
     let out = cavepi_ros2::run_control_node(
         &mut autonomy,
         &vehicle,
@@ -248,8 +318,11 @@ fn control(a: ControlArgs) -> Result<()> {
         &a.out.join("run-log.jsonl"),
         start,
         &interrupted,
+        make,
     );
     stop.store(true, Ordering::Relaxed);
+    // the record is closed before the shutdown, which may end the process
+    finish_record("control node", slot);
     let (res, log) = match out {
         Ok(v) => v,
         Err(e) => {

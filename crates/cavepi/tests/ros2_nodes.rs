@@ -50,9 +50,21 @@ fn fly(dir: &Path) {
         .expect("start the cyclonedds peer");
     let mut sitl = common::start_sitl(&dir.join("sitl"), &["--duration", "80", "--ros2"], Stdio::piped());
     let camera = "ros2:/sitl/down_camera/image_raw";
-    let mut perception = node(&["perception", "--quiet", "--classical", "--down-camera", camera], &dir.join("p"));
+    let mut perception =
+        node(&["perception", "--quiet", "--classical", "--down-camera", camera, "--mcap"], &dir.join("p"));
     let mut control = node(
-        &["control", "--quiet", "--mavlink", &sitl.mavlink, "--sonar", &sitl.sonar, "--duration", "36", "--arm-on-qr"],
+        &[
+            "control",
+            "--quiet",
+            "--mavlink",
+            &sitl.mavlink,
+            "--sonar",
+            &sitl.sonar,
+            "--duration",
+            "36",
+            "--arm-on-qr",
+            "--mcap",
+        ],
         &dir.join("c"),
     );
     let st = wait_for(&mut control, Duration::from_secs(60), "cavepi node control");
@@ -144,6 +156,22 @@ fn fly(dir: &Path) {
         .filter_map(|l| l["data"]["capture_to_receipt_ms"].as_f64())
         .collect();
     assert!(c2r.len() > 60 && c2r.iter().all(|&ms| ms >= 0.0), "{c2r:?}");
+
+    // each node's dive record, read by rosbags and the mcap package: the perception node's
+    // frames with their observations, the control node's ticks
+    let p = common::read_dive_record(&dir.join("p/dive"));
+    let pt = &p["rosbags"]["topics"];
+    let frames = pt["/down_camera/image_raw/compressed"].as_u64().unwrap() as usize;
+    let published = plog.matches("observation_out").count();
+    assert!((published.saturating_sub(2)..=published + 2).contains(&frames), "{frames} frames, {published} published");
+    assert_eq!(pt["/line_observation"].as_u64(), Some(frames as u64));
+    assert_eq!(p["rosbags"]["frame_shapes"], serde_json::json!([[480, 640, 3]]));
+    assert!(pt.get("/command").is_none(), "{pt}");
+    let c = common::read_dive_record(&dir.join("c/dive"));
+    let ct = &c["rosbags"]["topics"];
+    assert_eq!(ct["/command"].as_u64(), Some(count("command") as u64), "{ct}");
+    assert_eq!(ct["/autonomy/decision"], ct["/autonomy/inputs"]);
+    assert!(ct.get("/down_camera/image_raw/compressed").is_none(), "{ct}");
 }
 
 #[test]
