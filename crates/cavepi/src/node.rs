@@ -69,17 +69,6 @@ fn node_recorder<'a>(
     })
 }
 
-/// Closes a node's record and says what it holds.
-fn finish_record(who: &str, slot: RefCell<Option<Arc<Mutex<Recorder>>>>) {
-    if let Some(r) = slot.into_inner() {
-        match r.lock().unwrap_or_else(|p| p.into_inner()).finish() {
-            Ok(Some(s)) => crate::report::print_record(&s),
-            Ok(None) => {}
-            Err(e) => eprintln!("{who}: {e:#}"),
-        }
-    }
-}
-
 /// Flags both nodes have.
 #[derive(clap::Args)]
 pub(crate) struct DdsArgs {
@@ -258,7 +247,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
     let make = node_recorder(&a.record, &a.out, meta, &slot);
     let res =
         cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted, make);
-    finish_record("perception node", slot);
+    crate::report::finish_record("perception node", slot.into_inner());
     log.put(0.0, "end", json!(format!("{res:?}")));
     log.finish()?;
     match res? {
@@ -322,7 +311,7 @@ fn control(a: ControlArgs) -> Result<()> {
     );
     stop.store(true, Ordering::Relaxed);
     // the record is closed before the shutdown, which may end the process
-    finish_record("control node", slot);
+    crate::report::finish_record("control node", slot.into_inner());
     let (res, log) = match out {
         Ok(v) => v,
         Err(e) => {

@@ -72,6 +72,18 @@ impl RecordArgs {
     }
 }
 
+/// Closes a vehicle's or a node's record (shared with its threads) and says what it holds; a
+/// write error is reported, not returned: the run's own end matters more.
+pub fn finish_record(who: &str, recorder: Option<std::sync::Arc<std::sync::Mutex<Recorder>>>) {
+    if let Some(r) = recorder {
+        match r.lock().unwrap_or_else(|p| p.into_inner()).finish() {
+            Ok(Some(s)) => print_record(&s),
+            Ok(None) => {}
+            Err(e) => eprintln!("{who}: {e:#}"),
+        }
+    }
+}
+
 /// The line `sim`, `run` and the nodes print for a finished record.
 pub fn print_record(stats: &RecordStats) {
     let n: u64 = stats.topics.iter().map(|t| t.messages).sum();

@@ -323,13 +323,7 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     };
     let res = cavepi_vehicle::control_loop(&mut autonomy, &vehicle, clock.as_ref(), &mut log, &inputs, &loop_cfg);
     stop.store(true, Ordering::Relaxed);
-    if let Some(r) = recorder {
-        // the record is closed before the shutdown, which may end the process
-        match r.lock().unwrap_or_else(|p| p.into_inner()).finish() {
-            Ok(Some(s)) => crate::report::print_record(&s),
-            Ok(None) => {}
-            Err(e) => eprintln!("run: {e:#}"),
-        }
-    }
+    // the record is closed before the shutdown, which may end the process
+    crate::report::finish_record("run", recorder);
     shut_down("run", vehicle, &clock, log, res, a.quiet)
 }
