@@ -3,11 +3,15 @@
 //! `ros2 bag record -s mcap` writes. `ros2 bag`, rosbags' `AnyReader`, the `mcap` Python
 //! package with `mcap-ros2-support`, and Foxglove open it (docs/record.md).
 //!
-//! A [`DiveRecord`] takes the autonomy's own values ([`SensorFrame`], [`Decision`],
+//! A [`DiveRecord`] takes the autonomy's own values ([`SensorFrame`], [`Decision`](cavepi_autonomy::Decision),
 //! [`LineObservation`], camera frames) at the time the host saw them and writes them on a
-//! thread of its own: the caller's loop pays for a copy and a CDR encoding, the JPEG encoding
-//! and the file happen beside it. Messages are written in the order they are given, so the
-//! same run gives the same file, byte for byte.
+//! thread of its own at the lowest priority: the caller's loop pays for copies and the CDR of
+//! the small messages; the JPEG or PNG encoding, the JSON texts and the file happen beside it.
+//! A frame's messages and a tick's messages go as one job, kept or (in a lossy record, when the
+//! writer falls behind) dropped together. Messages are written in the order they are given,
+//! so the same run gives the same file, byte for byte. A [`LiveView`] serves the same
+//! messages over the Foxglove WebSocket protocol; [`read_dive`] reads a record back for a
+//! replay.
 //!
 //! Time: `log_time` and every header stamp are `epoch_unix_s + t_s` (the host's clock, s):
 //! the twin records with epoch 0 (its clock is the mission's), a vehicle with the UNIX time at
