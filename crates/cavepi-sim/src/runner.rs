@@ -904,11 +904,15 @@ fn merge_tables(base: &mut toml::Table, over: toml::Table) {
 
 impl RunConfig {
     /// This configuration with the keys of `table` (a configuration file, whole or in part)
-    /// in place of its own. Unknown keys and wrong types are errors naming them.
+    /// in place of its own, validated ([`RunConfig::validate`]). Unknown keys, wrong types and
+    /// invalid values are errors naming them.
     pub fn with_table(&self, table: toml::Table) -> Result<RunConfig, KeysError> {
         let mut root = toml::Table::try_from(self).map_err(|e| KeysError(e.to_string()))?;
         merge_tables(&mut root, table);
-        toml::Value::Table(root).try_into().map_err(|e: toml::de::Error| KeysError(e.message().to_string()))
+        let cfg: RunConfig =
+            toml::Value::Table(root).try_into().map_err(|e: toml::de::Error| KeysError(e.message().to_string()))?;
+        cfg.validate().map_err(|e| KeysError(e.to_string()))?;
+        Ok(cfg)
     }
 
     /// Applies `key=value` overrides (dotted keys into this struct, values in TOML syntax;
@@ -1056,6 +1060,12 @@ mod tests {
         assert_eq!(cavepi.with_table(whole).unwrap(), RunConfig::default());
         let bad: toml::Table = toml::from_str("[planner]\nselekt = \"tracked\"").unwrap();
         assert!(cavepi.with_table(bad).unwrap_err().to_string().contains("selekt"));
+        // a value out of range is refused with its key, as --set refuses it
+        let bad: toml::Table = toml::from_str("physics_dt_s = 0.5").unwrap();
+        assert!(cavepi.with_table(bad).unwrap_err().to_string().contains("physics_dt_s"));
+        let bad: toml::Table = toml::from_str("[vehicle.thrusters]\ncurve_reverse = [[0.0, 0.0], [1.0, 0.5]]").unwrap();
+        let e = cavepi.with_table(bad).map(|_| ()).unwrap_err().to_string();
+        assert!(e.contains("thrusters.curve_reverse"), "{e}");
     }
 
     #[test]
