@@ -150,18 +150,25 @@ impl ImageMarker {
     pub const POINTS: i32 = 4;
 }
 
-/// The overlay of a frame's observation: the mask's samples (POINTS, green) and the fitted
-/// segments (LINE_LIST, yellow), the two views `map` draws into the image.
+/// The overlay of a frame's observation: the mask's samples (POINTS, green, id 0) and the
+/// fitted segments (LINE_LIST, yellow, id 1), the two views `map` draws into the image.
 pub fn overlay_markers(header: Header, obs: &LineObservation) -> [ImageMarker; 2] {
-    let samples = obs.mask_samples_px.iter().map(|p| Point { x: p[0] as f64, y: p[1] as f64, z: 0.0 }).collect();
-    let segments = obs
-        .contours
-        .iter()
-        .filter_map(|c| c.segment)
-        .flat_map(|s| [Point { x: s.x1, y: s.y1, z: 0.0 }, Point { x: s.x2, y: s.y2, z: 0.0 }])
-        .collect();
-    let marker = |id, kind, scale, (r, g, b), points| ImageMarker {
-        header: header.clone(),
+    [overlay_marker(header.clone(), obs, 0), overlay_marker(header, obs, 1)]
+}
+
+/// Marker `id` of [`overlay_markers`] (0: the mask's samples, else the segments).
+pub fn overlay_marker(header: Header, obs: &LineObservation, id: i32) -> ImageMarker {
+    let p = |x: f64, y: f64| Point { x, y, z: 0.0 };
+    let (kind, scale, (r, g, b), points) = if id == 0 {
+        let samples = obs.mask_samples_px.iter().map(|q| p(q[0] as f64, q[1] as f64)).collect();
+        (ImageMarker::POINTS, 4.0, (0.0, 0.8, 0.0), samples)
+    } else {
+        let segments =
+            obs.contours.iter().filter_map(|c| c.segment).flat_map(|s| [p(s.x1, s.y1), p(s.x2, s.y2)]).collect();
+        (ImageMarker::LINE_LIST, 2.0, (1.0, 1.0, 0.0), segments)
+    };
+    ImageMarker {
+        header,
         ns: "line".into(),
         id,
         kind,
@@ -169,11 +176,7 @@ pub fn overlay_markers(header: Header, obs: &LineObservation) -> [ImageMarker; 2
         outline_color: ColorRgba { r, g, b, a: 1.0 },
         points,
         ..Default::default()
-    };
-    [
-        marker(0, ImageMarker::POINTS, 4.0, (0.0, 0.8, 0.0), samples),
-        marker(1, ImageMarker::LINE_LIST, 2.0, (1.0, 1.0, 0.0), segments),
-    ]
+    }
 }
 
 impl RosType for ImageMarker {
@@ -348,7 +351,7 @@ pub enum FrameFormat {
     /// JPEG, quality [`JPEG_QUALITY`]: small; a replay's perception sees the JPEG's losses.
     #[default]
     Jpeg,
-    /// PNG: lossless, about 6x larger; a replay sees exactly the frames the run saw.
+    /// PNG: lossless, about 10x larger; a replay sees exactly the frames the run saw.
     Png,
 }
 
@@ -523,7 +526,6 @@ pub const QUEUE_LEN: usize = 256;
 
 /// A dive record being written (see the module docs).
 pub struct DiveRecord {
-    dir: Option<PathBuf>,
     tx: Option<SyncSender<Job>>,
     worker: Option<JoinHandle<Result<Option<RecordStats>>>>,
     channels: BTreeMap<&'static str, usize>,
@@ -584,7 +586,6 @@ impl DiveRecord {
             })
             .context("cannot start the record's thread")?;
         Ok(Self {
-            dir: outputs.dir,
             tx: Some(tx),
             worker: Some(worker),
             channels: BTreeMap::new(),
@@ -594,11 +595,6 @@ impl DiveRecord {
             dropped: 0,
             batch: None,
         })
-    }
-
-    /// The record's directory, if it has one.
-    pub fn dir(&self) -> Option<&Path> {
-        self.dir.as_deref()
     }
 
     fn stamp(&self, t_s: f64) -> (Time, u64) {
@@ -695,9 +691,9 @@ impl DiveRecord {
         let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
         self.send(Job::Image { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
         let obs = std::sync::Arc::new(obs.clone());
-        for i in 0..2 {
+        for id in 0..2 {
             let (h, o) = (header.clone(), obs.clone());
-            self.put_later("/map/markers", t_s, move || Ok(overlay_markers(h, &o)[i].clone()))?;
+            self.put_later("/map/markers", t_s, move || Ok(overlay_marker(h, &o, id)))?;
         }
         self.put_later("/line_observation", t_s, move || {
             Ok(StringMsg { data: serde_json::to_string(&*obs).context("observation JSON")? })
@@ -1031,6 +1027,12 @@ pub struct Dive {
     pub ticks: Vec<(TickInputs, serde_json::Value)>,
 }
 
+/// A stored message's CDR after its little-endian encapsulation header.
+fn cdr_body<'a>(topic: &str, data: &'a [u8]) -> Result<&'a [u8]> {
+    anyhow::ensure!(data.len() >= 4 && data[..2] == [0, 1], "{topic}: not little-endian CDR");
+    Ok(&data[4..])
+}
+
 /// Reads a record (its directory or its MCAP file), naming what is missing or malformed.
 pub fn read_dive(path: &Path) -> Result<Dive> {
     let file = if path.is_dir() { path.join(MCAP_FILE) } else { path.to_path_buf() };
@@ -1057,20 +1059,15 @@ pub fn read_dive(path: &Path) -> Result<Dive> {
     for m in mcap::MessageStream::new(&buf).with_context(|| format!("{}: messages", what()))? {
         let m = m.with_context(|| format!("{}: a message", what()))?;
         let topic = m.channel.topic.as_str();
-        let cdr_body = |data: &[u8]| -> Result<Vec<u8>> {
-            anyhow::ensure!(data.len() >= 4 && data[..2] == [0, 1], "{topic}: not little-endian CDR");
-            Ok(data[4..].to_vec())
-        };
         let text = |data: &[u8]| -> Result<String> {
-            let body = cdr_body(data)?;
-            let (s, _) = cdr_encoding::from_bytes::<StringMsg, byteorder::LittleEndian>(&body)
+            let (s, _) = cdr_encoding::from_bytes::<StringMsg, byteorder::LittleEndian>(cdr_body(topic, data)?)
                 .map_err(|e| anyhow!("{topic} at {} ns: {e}", m.log_time))?;
             Ok(s.data)
         };
         match topic {
             "/down_camera/image_raw/compressed" => {
-                let body = cdr_body(&m.data)?;
-                let (img, _) = cdr_encoding::from_bytes::<CompressedImage, byteorder::LittleEndian>(&body)
+                let body = cdr_body(topic, &m.data)?;
+                let (img, _) = cdr_encoding::from_bytes::<CompressedImage, byteorder::LittleEndian>(body)
                     .map_err(|e| anyhow!("{topic} at {} ns: {e}", m.log_time))?;
                 dive.frames.push(RecordedFrame { log_ns: m.log_time, format: img.format, data: img.data });
             }
