@@ -14,6 +14,8 @@
 //!   contrast against the background, then only regions shaped like a line.
 //! * [`rope`]: the red-rope threshold ([`rope_mask`], [`detect`]), for red lines.
 //! * [`classical`]: which of the two makes the mask ([`ClassicalKind`]).
+//! * [`odometry`]: the floor's motion between two frames by phase correlation (visual
+//!   odometry for the dive's survey).
 //!
 //! Everything is a pure function of its inputs: no I/O, clocks or threads, so the twin
 //! stays reproducible and the functions can run inside replay and tests.
@@ -36,6 +38,7 @@ pub mod classical;
 pub mod contours;
 pub mod contrast;
 pub mod linefit;
+pub mod odometry;
 pub mod pipeline;
 pub mod rope;
 
