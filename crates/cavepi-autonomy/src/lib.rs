@@ -25,10 +25,12 @@
 mod perception;
 pub mod safety;
 mod step;
+pub mod survey;
 
 pub use perception::{Perception, PerceptionConfig, PerceptionError, Segmentation};
 pub use safety::{Event, EventKind, SafetyConfig};
 pub use step::{Autonomy, AutonomyError, Decision, GuidanceStep, Observed};
+pub use survey::{Survey, SurveyConfig};
 
 use cavepi_core::messages::{DiverCommand, LineObservation, RgbImage, SensorFrame};
 
@@ -120,6 +122,8 @@ pub struct AutonomyConfig {
     pub follower: FollowerConfig,
     /// The safety layer: sensor checks and the safe stop (the same in both presets).
     pub safety: SafetyConfig,
+    /// Where the dive's survey puts its stations ([`survey::Survey`]).
+    pub survey: SurveyConfig,
 }
 
 /// A named autonomy configuration.
@@ -204,6 +208,7 @@ impl AutonomyConfig {
         if let Err(why) = self.perception.contrast.check() {
             return bad("perception.contrast", &why);
         }
+        self.survey.check()?;
         self.safety.check()
     }
 }

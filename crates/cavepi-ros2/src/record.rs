@@ -1025,6 +1025,9 @@ pub struct Dive {
     pub observations: Vec<LineObservation>,
     /// Each tick's inputs and its decision (as the run logged it, JSON).
     pub ticks: Vec<(TickInputs, serde_json::Value)>,
+    /// The twin's true down-camera position (NED, m) at its stamps (s; a twin's record is
+    /// stamped with twin time); empty in a vehicle's record.
+    pub truth_camera_ned_m: Vec<(f64, [f64; 3])>,
 }
 
 /// A stored message's CDR after its little-endian encapsulation header.
@@ -1054,7 +1057,8 @@ pub fn read_dive(path: &Path) -> Result<Dive> {
         perception: field("perception")?.clone(),
         frames: field("frames")?.parse().map_err(|e: String| anyhow!("{}: metadata `frames`: {e}", what()))?,
     };
-    let mut dive = Dive { meta, frames: Vec::new(), observations: Vec::new(), ticks: Vec::new() };
+    let mut dive =
+        Dive { meta, frames: Vec::new(), observations: Vec::new(), ticks: Vec::new(), truth_camera_ned_m: Vec::new() };
     let mut pending_inputs: Option<TickInputs> = None;
     for m in mcap::MessageStream::new(&buf).with_context(|| format!("{}: messages", what()))? {
         let m = m.with_context(|| format!("{}: a message", what()))?;
@@ -1094,6 +1098,13 @@ pub fn read_dive(path: &Path) -> Result<Dive> {
                     .take()
                     .ok_or_else(|| anyhow!("{}: a decision without its inputs at {} ns", what(), m.log_time))?;
                 dive.ticks.push((i, d));
+            }
+            "/truth/camera_ned_m" => {
+                let (p, _) =
+                    cdr_encoding::from_bytes::<PointStamped, byteorder::LittleEndian>(cdr_body(topic, &m.data)?)
+                        .map_err(|e| anyhow!("{topic} at {} ns: {e}", m.log_time))?;
+                let t_s = f64::from(p.header.stamp.sec) + 1e-9 * f64::from(p.header.stamp.nanosec);
+                dive.truth_camera_ned_m.push((t_s, [p.point.x, p.point.y, p.point.z]));
             }
             _ => {}
         }

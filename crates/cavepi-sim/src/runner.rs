@@ -35,7 +35,9 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 pub use crate::faults::{Breach, FaultKind, FaultSpec, Invariants};
-pub use cavepi_autonomy::{AutonomyConfig, ControllerKind, PerceptionConfig, Preset, SafetyConfig, Segmentation};
+pub use cavepi_autonomy::{
+    AutonomyConfig, ControllerKind, PerceptionConfig, Preset, SafetyConfig, Segmentation, SurveyConfig,
+};
 use cavepi_autonomy::{Event, EventKind};
 
 /// Everything a run depends on besides the world and the seed: the twin's own keys and the
@@ -138,6 +140,7 @@ struct RunConfigKeys {
     controller: ControllerKind,
     follower: FollowerConfig,
     safety: SafetyConfig,
+    survey: SurveyConfig,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     faults: Vec<FaultSpec>,
     invariants: Invariants,
@@ -151,7 +154,7 @@ impl Default for RunConfigKeys {
 
 impl From<RunConfig> for RunConfigKeys {
     fn from(c: RunConfig) -> Self {
-        let AutonomyConfig { perception, planner, autopilot, controller, follower, safety } = c.autonomy;
+        let AutonomyConfig { perception, planner, autopilot, controller, follower, safety, survey } = c.autonomy;
         Self {
             physics_dt_s: c.physics_dt_s,
             control_period_s: c.control_period_s,
@@ -173,6 +176,7 @@ impl From<RunConfig> for RunConfigKeys {
             controller,
             follower,
             safety,
+            survey,
             faults: c.faults,
             invariants: c.invariants,
         }
@@ -203,6 +207,7 @@ impl From<RunConfigKeys> for RunConfig {
                 controller: k.controller,
                 follower: k.follower,
                 safety: k.safety,
+                survey: k.survey,
             },
             faults: k.faults,
             invariants: k.invariants,
