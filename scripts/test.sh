@@ -3,8 +3,8 @@
 #   0. environment: a Python virtual environment with the peers we test against
 #      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
 #      imageio-ffmpeg, cyclonedds, rosbags), created here if missing; from Debian gcc + linux-libc-dev
-#      (the V4L2 layout test) and iproute2 + util-linux (the DDS tests' private network
-#      namespace, `unshare -rn`) if missing
+#      (the V4L2 layout test), iproute2 + util-linux (the DDS tests' private network
+#      namespace, `unshare -rn`) and survex (`cavern` and `dump3d` for the survey test) if missing
 #   1. formatting and lints, warnings as errors; the main job builds with no system library
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin
@@ -30,6 +30,11 @@ if ! command -v ip >/dev/null 2>&1 || ! command -v unshare >/dev/null 2>&1; then
   # the DDS tests run inside `unshare -rn` with `ip` setting up its loopback (docs/ros2.md)
   echo "ip or unshare missing: installing iproute2 and util-linux with apt-get" >&2
   apt-get update -q && apt-get install -y -q iproute2 util-linux
+fi
+if ! command -v cavern >/dev/null 2>&1 || ! command -v dump3d >/dev/null 2>&1; then
+  # the survey test checks survey.svx with Survex's own cavern and dump3d (docs/survey.md)
+  echo "cavern or dump3d missing: installing survex with apt-get" >&2
+  apt-get update -q && apt-get install -y -q --no-install-recommends survex
 fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv || { apt-get update -q && apt-get install -y -q python3-venv && python3 -m venv .venv; }

@@ -10,6 +10,7 @@ mod replay;
 mod report;
 mod run;
 mod sitl;
+mod survey;
 mod teleop;
 mod train;
 mod tune;
@@ -97,6 +98,10 @@ enum Cmd {
     /// and report where the decisions differ from the logged ones; writes replay.json and the
     /// replay's own record into --out (docs/record.md).
     Replay(replay::ReplayArgs),
+    /// The cave survey of a dive record (any host's `--mcap`): its stations from the vehicle's
+    /// own heading, depth and speed model, as Survex's survey.svx and survey.csv
+    /// (docs/survey.md). `cavepi sim` writes the same files into its run folder.
+    Survey(survey::SurveyArgs),
     /// The autonomy as two ROS 2 nodes (perception, control) linked by DDS topics, with the
     /// authors' UDP JSON fallback (docs/ros2.md).
     Node {
@@ -353,6 +358,7 @@ fn real_main() -> Result<()> {
         Cmd::Sitl(a) => sitl::sitl(a),
         Cmd::Run(a) => run::run(a),
         Cmd::Replay(a) => replay::replay(a),
+        Cmd::Survey(a) => survey::survey(a),
         Cmd::Node { cmd } => node::node(cmd),
         Cmd::Teleop(a) => teleop::teleop(a),
         Cmd::Dataset(a) => dataset::dataset(a),

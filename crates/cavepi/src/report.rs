@@ -1,5 +1,6 @@
 //! Running a mission with a progress bar and writing what it produced.
 
+use crate::survey::{print_survey, write_survey, BackgroundSurvey, Both, SurveySummary};
 use anyhow::{Context, Result};
 use cavepi_autonomy::{StepObserver, Tick};
 use cavepi_core::messages::{LineObservation, RgbImage};
@@ -154,9 +155,14 @@ pub fn run_and_report(
         }
         None => None,
     };
+    let mut survey = BackgroundSurvey::start(cfg)?;
+    let mut both;
     let observer: &mut dyn RunObserver = match recording.as_mut() {
-        Some(r) => r,
-        None => &mut (),
+        Some(r) => {
+            both = Both(r, &mut survey);
+            &mut both
+        }
+        None => &mut survey,
     };
     let wall = Instant::now();
     let mut outcome =
@@ -164,8 +170,21 @@ pub fn run_and_report(
     let stats = recording.map_or(Ok(None), |mut r| r.0.finish());
     pb.finish_and_clear();
     outcome.summary.wall_time_s = wall.elapsed().as_secs_f64();
-    write_outputs(world, &outcome, out, plots, &perception)?;
+    let survey = survey.finish()?;
+    let (sv, stations, truth) = survey.finish();
+    let survey = crate::survey::summary(sv, cfg.autonomy.survey, &stations, truth.as_ref().map(|t| t.1.clone()));
+    if !stations.is_empty() {
+        let header = vec![format!(
+            "cavepi sim: world {}, seed {seed}, preset/controller {}",
+            world.spec.name,
+            cfg.autonomy.controller.as_str()
+        )];
+        let d = cfg.autonomy.survey.distance;
+        write_survey(out, &world.spec.name, &header, d, &stations, truth.as_ref().map(|t| t.0.as_slice()))?;
+    }
+    write_outputs(world, &outcome, out, plots, &perception, &survey)?;
     print_table(&outcome.summary);
+    print_survey(&survey);
     println!("wrote {}", out.display());
     if let Some(s) = stats? {
         print_record(&s);
@@ -173,10 +192,18 @@ pub fn run_and_report(
     Ok(())
 }
 
-fn write_outputs(world: &World, o: &Outcome, out: &Path, plots: bool, perception: &str) -> Result<()> {
+fn write_outputs(
+    world: &World,
+    o: &Outcome,
+    out: &Path,
+    plots: bool,
+    perception: &str,
+    survey: &SurveySummary,
+) -> Result<()> {
     let s = &o.summary;
     let mut value = serde_json::to_value(s)?;
     value["perception"] = serde_json::Value::String(perception.to_string());
+    value["survey"] = serde_json::to_value(survey)?;
     let json = serde_json::to_string_pretty(&value)?;
     std::fs::write(out.join("summary.json"), json + "\n").context("writing summary.json")?;
     let cfg: RunConfig = serde_json::from_value(s.config.clone())?;
