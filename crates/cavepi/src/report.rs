@@ -170,21 +170,27 @@ pub fn run_and_report(
     let stats = recording.map_or(Ok(None), |mut r| r.0.finish());
     pb.finish_and_clear();
     outcome.summary.wall_time_s = wall.elapsed().as_secs_f64();
-    let survey = survey.finish()?;
-    let (sv, stations, truth) = survey.finish();
-    let survey = crate::survey::summary(sv, cfg.autonomy.survey, &stations, truth.as_ref().map(|t| t.1.clone()));
-    if !stations.is_empty() {
+    // the survey only looks: if its thread failed, that is reported and the mission's own
+    // files are still written
+    let survey = survey.finish().map_err(|e| eprintln!("cavepi sim: {e:#}: no survey written")).ok();
+    let survey = survey.as_ref().map(|s| s.finish());
+    let summary = survey.as_ref().map(|(sv, stations, truth)| {
+        crate::survey::summary(sv, cfg.autonomy.survey, stations, truth.as_ref().map(|t| t.1.clone()))
+    });
+    write_outputs(world, &outcome, out, plots, &perception, summary.as_ref())?;
+    if let Some((_, stations, truth)) = survey.as_ref().filter(|s| !s.1.is_empty()) {
         let header = vec![format!(
-            "cavepi sim: world {}, seed {seed}, preset/controller {}",
+            "cavepi sim: world {}, seed {seed}, controller {}",
             world.spec.name,
             cfg.autonomy.controller.as_str()
         )];
         let d = cfg.autonomy.survey.distance;
-        write_survey(out, &world.spec.name, &header, d, &stations, truth.as_ref().map(|t| t.0.as_slice()))?;
+        write_survey(out, &world.spec.name, &header, d, stations, truth.as_ref().map(|t| t.0.as_slice()))?;
     }
-    write_outputs(world, &outcome, out, plots, &perception, &survey)?;
     print_table(&outcome.summary);
-    print_survey(&survey);
+    if let Some(s) = &summary {
+        print_survey(s);
+    }
     println!("wrote {}", out.display());
     if let Some(s) = stats? {
         print_record(&s);
@@ -198,12 +204,14 @@ fn write_outputs(
     out: &Path,
     plots: bool,
     perception: &str,
-    survey: &SurveySummary,
+    survey: Option<&SurveySummary>,
 ) -> Result<()> {
     let s = &o.summary;
     let mut value = serde_json::to_value(s)?;
     value["perception"] = serde_json::Value::String(perception.to_string());
-    value["survey"] = serde_json::to_value(survey)?;
+    if let Some(survey) = survey {
+        value["survey"] = serde_json::to_value(survey)?;
+    }
     let json = serde_json::to_string_pretty(&value)?;
     std::fs::write(out.join("summary.json"), json + "\n").context("writing summary.json")?;
     let cfg: RunConfig = serde_json::from_value(s.config.clone())?;

@@ -167,7 +167,7 @@ impl StepObserver for BackgroundSurvey {
 
 impl RunObserver for BackgroundSurvey {
     fn truth(&mut self, truth: &Truth, camera_ned_m: [f64; 3]) {
-        self.send(Job::Truth(truth.clone(), camera_ned_m));
+        self.send(Job::Truth(*truth, camera_ned_m));
     }
 }
 
