@@ -33,8 +33,9 @@ struct Cli {
 enum Cmd {
     /// Run a closed-loop mission in the digital twin and report how well the line was followed.
     ///
-    /// Writes summary.json, config.toml, samples.csv, tracking.png, depth.png and
-    /// trajectory.png into --out and prints a summary table.
+    /// Writes summary.json, config.toml, samples.csv, tracking.png, depth.png, trajectory.png
+    /// and the dive's cave survey (survey.svx for Survex, survey.csv; docs/survey.md) into
+    /// --out and prints a summary table.
     Sim(SimArgs),
     /// List the built-in worlds.
     Worlds,
@@ -99,8 +100,9 @@ enum Cmd {
     /// replay's own record into --out (docs/record.md).
     Replay(replay::ReplayArgs),
     /// The cave survey of a dive record (any host's `--mcap`): its stations from the vehicle's
-    /// own heading, depth and speed model, as Survex's survey.svx and survey.csv
-    /// (docs/survey.md). `cavepi sim` writes the same files into its run folder.
+    /// own heading, depth and visual odometry on the recorded frames (or its speed model), as
+    /// Survex's survey.svx, survey.csv and survey.json (docs/survey.md). `cavepi sim` writes
+    /// the same survey into its run folder.
     Survey(survey::SurveyArgs),
     /// The autonomy as two ROS 2 nodes (perception, control) linked by DDS topics, with the
     /// authors' UDP JSON fallback (docs/ros2.md).
