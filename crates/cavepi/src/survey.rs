@@ -339,7 +339,15 @@ pub(crate) fn survey(a: SurveyArgs) -> Result<()> {
     let dive = read_dive(&a.record)?;
     let base: RunConfig = serde_json::from_value(dive.meta.config.clone())
         .with_context(|| format!("{}: the recorded configuration", a.record.display()))?;
-    let cfg = base.with_overrides(&a.sets)?;
+    let mut cfg = base.with_overrides(&a.sets)?;
+    if cfg.autonomy.survey.distance == DistanceSource::Visual && dive.frames.is_empty() {
+        // a control node's record: its frames are in the perception node's
+        eprintln!(
+            "cavepi survey: {} holds no camera frames: the distance comes from the surge model",
+            a.record.display()
+        );
+        cfg.autonomy.survey.distance = DistanceSource::SurgeModel;
+    }
     let record_dir =
         if a.record.is_dir() { a.record.clone() } else { a.record.parent().map(PathBuf::from).unwrap_or_default() };
     let out = a.out.clone().unwrap_or_else(|| record_dir.parent().map(PathBuf::from).unwrap_or_else(|| ".".into()));
