@@ -260,6 +260,11 @@ impl Survey {
         }
     }
 
+    /// The settings.
+    pub fn config(&self) -> &SurveyConfig {
+        &self.cfg
+    }
+
     /// How many frame intervals the camera measured and how many the surge model bridged.
     pub fn visual_stats(&self) -> VisualStats {
         self.visual_stats

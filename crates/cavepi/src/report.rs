@@ -174,9 +174,9 @@ pub fn run_and_report(
     // files are still written
     let survey = survey.finish().map_err(|e| eprintln!("cavepi sim: {e:#}: no survey written")).ok();
     let survey = survey.as_ref().map(|s| s.finish());
-    let summary = survey.as_ref().map(|(sv, stations, truth)| {
-        crate::survey::summary(sv, cfg.autonomy.survey, stations, truth.as_ref().map(|t| t.1.clone()))
-    });
+    let summary = survey
+        .as_ref()
+        .map(|(sv, stations, truth)| crate::survey::summary(sv, stations, truth.as_ref().map(|t| t.1.clone())));
     write_outputs(world, &outcome, out, plots, &perception, summary.as_ref())?;
     if let Some((_, stations, truth)) = survey.as_ref().filter(|s| !s.1.is_empty()) {
         let header = vec![format!(

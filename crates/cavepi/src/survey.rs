@@ -87,11 +87,21 @@ impl SimSurvey {
     }
 }
 
+/// A [`Tick`] with its parts owned, to cross to the survey's thread.
+struct OwnedTick {
+    t_s: f64,
+    delivered: Vec<Observed>,
+    sensors: Option<SensorFrame>,
+    diver: DiverCommand,
+    decision: Decision,
+}
+
 /// What the survey's thread is given, in the run's order.
 enum Job {
     Frame(f64, RgbImage),
-    Tick { t_s: f64, delivered: Vec<Observed>, sensors: Option<SensorFrame>, diver: DiverCommand, decision: Decision },
-    Truth(Truth, [f64; 3]),
+    Tick(Box<OwnedTick>),
+    /// The twin's time and the camera's true position (NED).
+    Truth(f64, [f64; 3]),
 }
 
 /// A [`SimSurvey`] on its own thread: the mission hands it copies of each frame and tick, in
@@ -115,14 +125,14 @@ impl BackgroundSurvey {
                 for job in rx {
                     match job {
                         Job::Frame(t_s, image) => s.survey.frame(t_s, &image),
-                        Job::Tick { t_s, delivered, sensors, diver, decision } => s.survey.tick(&Tick {
-                            t_s,
-                            delivered: &delivered,
-                            sensors: sensors.as_ref(),
-                            diver,
-                            decision: &decision,
+                        Job::Tick(t) => s.survey.tick(&Tick {
+                            t_s: t.t_s,
+                            delivered: &t.delivered,
+                            sensors: t.sensors.as_ref(),
+                            diver: t.diver,
+                            decision: &t.decision,
                         }),
-                        Job::Truth(truth, cam) => s.truth(&truth, cam),
+                        Job::Truth(t_s, cam) => s.truth.push((t_s, cam)),
                     }
                 }
                 s
@@ -155,19 +165,19 @@ impl StepObserver for BackgroundSurvey {
     }
 
     fn tick(&mut self, tick: &Tick) {
-        self.send(Job::Tick {
+        self.send(Job::Tick(Box::new(OwnedTick {
             t_s: tick.t_s,
             delivered: tick.delivered.to_vec(),
             sensors: tick.sensors.copied(),
             diver: tick.diver,
             decision: tick.decision.clone(),
-        });
+        })));
     }
 }
 
 impl RunObserver for BackgroundSurvey {
     fn truth(&mut self, truth: &Truth, camera_ned_m: [f64; 3]) {
-        self.send(Job::Truth(*truth, camera_ned_m));
+        self.send(Job::Truth(truth.t_s, camera_ned_m));
     }
 }
 
@@ -207,22 +217,6 @@ fn hdist(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// The survey a run's configuration asks for.
 pub fn new_survey(cfg: &RunConfig) -> Survey {
     Survey::new(cfg.autonomy.survey, cfg.autonomy.follower, cfg.sensors.down_camera.pinhole())
-}
-
-impl StepObserver for SimSurvey {
-    fn frame(&mut self, t_s: f64, image: &RgbImage, _obs: &LineObservation) {
-        self.survey.frame(t_s, image);
-    }
-
-    fn tick(&mut self, tick: &Tick) {
-        self.survey.tick(tick);
-    }
-}
-
-impl RunObserver for SimSurvey {
-    fn truth(&mut self, truth: &Truth, camera_ned_m: [f64; 3]) {
-        self.truth.push((truth.t_s, camera_ned_m));
-    }
 }
 
 /// Two observers as one (a survey and a dive record).
@@ -281,7 +275,8 @@ pub fn write_survey(
 }
 
 /// The summary of `stations` (and the truth check).
-pub fn summary(survey: &Survey, cfg: SurveyConfig, stations: &[Station], truth: Option<TruthCheck>) -> SurveySummary {
+pub fn summary(survey: &Survey, stations: &[Station], truth: Option<TruthCheck>) -> SurveySummary {
+    let cfg = *survey.config();
     let length_m = match (stations.first(), stations.last()) {
         (Some(a), Some(b)) => b.along_m - a.along_m,
         _ => 0.0,
@@ -373,7 +368,7 @@ pub(crate) fn survey(a: SurveyArgs) -> Result<()> {
         &stations,
         truth.as_ref().map(|t| t.0.as_slice()),
     )?;
-    let s = summary(&sv, cfg.autonomy.survey, &stations, truth.map(|t| t.1));
+    let s = summary(&sv, &stations, truth.map(|t| t.1));
     std::fs::write(out.join("survey.json"), serde_json::to_string_pretty(&s)? + "\n")
         .with_context(|| format!("writing {}/survey.json", out.display()))?;
     print_survey(&s);
