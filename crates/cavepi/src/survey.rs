@@ -87,6 +87,17 @@ impl SimSurvey {
     }
 }
 
+/// SCHED_IDLE for the calling thread (Linux): it runs only on a core nothing else wants. A
+/// failure leaves the priority as it was.
+fn idle_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: sched_setscheduler only reads the parameter passed; pid 0 is the calling thread
+    unsafe {
+        let param = libc::sched_param { sched_priority: 0 };
+        libc::sched_setscheduler(0, libc::SCHED_IDLE, &param);
+    }
+}
+
 /// A [`Tick`] with its parts owned, to cross to the survey's thread.
 struct OwnedTick {
     t_s: f64,
@@ -106,7 +117,8 @@ enum Job {
 
 /// A [`SimSurvey`] on its own thread: the mission hands it copies of each frame and tick, in
 /// order, so the survey is the same as on the mission's thread, and the correlation of the
-/// frames runs beside the twin rather than in its time. The mission waits when the thread
+/// frames runs beside the twin rather than in its time, at the idle priority (below the
+/// record's writer and a live view's clients). The mission waits when the thread
 /// falls 64 jobs behind (nothing is dropped).
 pub struct BackgroundSurvey {
     tx: Option<std::sync::mpsc::SyncSender<Job>>,
@@ -122,6 +134,9 @@ impl BackgroundSurvey {
         let worker = std::thread::Builder::new()
             .name("survey".into())
             .spawn(move || {
+                // below the record's writer (nice 19) and a live view's clients: only the
+                // time nothing else wants
+                idle_priority();
                 for job in rx {
                     match job {
                         Job::Frame(t_s, image) => s.survey.frame(t_s, &image),
