@@ -45,26 +45,50 @@ pub const PING2_MAX_M: f32 = 100.0;
 /// JPEG quality of the recorded camera frames and overlays (0-100).
 pub const JPEG_QUALITY: u8 = 80;
 
-/// The record's topics: name, ROS 2 type, and what is on it.
-pub const TOPICS: &[(&str, &str, &str)] = &[
-    ("/down_camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage", "every processed down-camera frame, JPEG (or PNG)"),
-    ("/map/markers", "visualization_msgs/msg/ImageMarker", "the overlay of each frame: the mask's samples (POINTS, green, id 0) and the fitted segments (LINE_LIST, yellow, id 1), px"),
-    ("/line_observation", "std_msgs/msg/String", "the whole line observation of the frame, JSON"),
-    ("/angle", "std_msgs/msg/Float32", "the planner's heading error psi, deg, per delivered observation"),
-    ("/state", "std_msgs/msg/String", "straight / turn / lost, per delivered observation"),
-    ("/waypoints", "geometry_msgs/msg/Point", "the planner's waypoint, px (x = u, y = v)"),
-    ("/imu", "sensor_msgs/msg/Imu", "attitude (body FRD to NED) and rates, every control tick"),
-    ("/pressure", "sensor_msgs/msg/FluidPressure", "absolute pressure, Pa, every control tick"),
-    ("/sonar", "sensor_msgs/msg/Range", "each new Ping2 reading, m"),
-    ("/depth_m", "std_msgs/msg/Float32", "the autopilot's depth, m, every control tick"),
-    ("/phase", "std_msgs/msg/String", "the autopilot's phase, every control tick"),
-    ("/command", "std_msgs/msg/String", "the command sent to the flight controller, JSON, every control tick"),
-    ("/autonomy/inputs", "std_msgs/msg/String", "what each control tick gave the autonomy besides the observations (delivered frames, sensor frame, diver), JSON"),
-    ("/autonomy/decision", "std_msgs/msg/String", "what each control tick decided (guidance steps, command, autopilot status, events), JSON"),
-    ("/events", "std_msgs/msg/String", "what the safety layer reported (rejected readings, safe stops), JSON"),
-    ("/truth", "std_msgs/msg/String", "the twin's ground truth, JSON (twin only)"),
-    ("/truth/camera_ned_m", "geometry_msgs/msg/PointStamped", "the down camera's true position, NED, m (twin only)"),
-    ("/truth/tracking_error_cm", "std_msgs/msg/Float32", "the true signed distance from the camera to the line, cm (twin only)"),
+/// What part of a run writes a topic: a host advertises the topics of the parts it has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// Each processed down-camera frame (the perception).
+    Frames,
+    /// Each control tick (the autonomy).
+    Ticks,
+    /// The twin's ground truth.
+    Truth,
+}
+
+/// One topic of the record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Topic {
+    /// The topic name.
+    pub name: &'static str,
+    /// `pkg/msg/Name`.
+    pub msg_type: &'static str,
+    /// What is on it.
+    pub about: &'static str,
+    /// What writes it.
+    pub source: Source,
+}
+
+/// The record's topics.
+pub const TOPICS: &[Topic] = &[
+    Topic { name: "/down_camera/image_raw/compressed", msg_type: "sensor_msgs/msg/CompressedImage", about: "every processed down-camera frame, JPEG (or PNG)", source: Source::Frames },
+    Topic { name: "/map/markers", msg_type: "visualization_msgs/msg/ImageMarker", about: "the overlay of each frame: the mask's samples (POINTS, green, id 0) and the fitted segments (LINE_LIST, yellow, id 1), px", source: Source::Frames },
+    Topic { name: "/line_observation", msg_type: "std_msgs/msg/String", about: "the whole line observation of the frame, JSON", source: Source::Frames },
+    Topic { name: "/angle", msg_type: "std_msgs/msg/Float32", about: "the planner's heading error psi, deg, per delivered observation", source: Source::Ticks },
+    Topic { name: "/state", msg_type: "std_msgs/msg/String", about: "straight / turn / lost, per delivered observation", source: Source::Ticks },
+    Topic { name: "/waypoints", msg_type: "geometry_msgs/msg/Point", about: "the planner's waypoint, px (x = u, y = v)", source: Source::Ticks },
+    Topic { name: "/imu", msg_type: "sensor_msgs/msg/Imu", about: "attitude (body FRD to NED) and rates, every control tick", source: Source::Ticks },
+    Topic { name: "/pressure", msg_type: "sensor_msgs/msg/FluidPressure", about: "absolute pressure, Pa, every control tick", source: Source::Ticks },
+    Topic { name: "/sonar", msg_type: "sensor_msgs/msg/Range", about: "each new Ping2 reading, m", source: Source::Ticks },
+    Topic { name: "/depth_m", msg_type: "std_msgs/msg/Float32", about: "the autopilot's depth, m, every control tick", source: Source::Ticks },
+    Topic { name: "/phase", msg_type: "std_msgs/msg/String", about: "the autopilot's phase, every control tick", source: Source::Ticks },
+    Topic { name: "/command", msg_type: "std_msgs/msg/String", about: "the command sent to the flight controller, JSON, every control tick", source: Source::Ticks },
+    Topic { name: "/autonomy/inputs", msg_type: "std_msgs/msg/String", about: "what each control tick gave the autonomy besides the observations (delivered frames, sensor frame, diver), JSON", source: Source::Ticks },
+    Topic { name: "/autonomy/decision", msg_type: "std_msgs/msg/String", about: "what each control tick decided (guidance steps, command, autopilot status, events), JSON", source: Source::Ticks },
+    Topic { name: "/events", msg_type: "std_msgs/msg/String", about: "what the safety layer reported (rejected readings, safe stops), JSON", source: Source::Ticks },
+    Topic { name: "/truth", msg_type: "std_msgs/msg/String", about: "the twin's ground truth, JSON (twin only)", source: Source::Truth },
+    Topic { name: "/truth/camera_ned_m", msg_type: "geometry_msgs/msg/PointStamped", about: "the down camera's true position, NED, m (twin only)", source: Source::Truth },
+    Topic { name: "/truth/tracking_error_cm", msg_type: "std_msgs/msg/Float32", about: "the true signed distance from the camera to the line, cm (twin only)", source: Source::Truth },
 ];
 
 /// `sensor_msgs/CompressedImage`.
@@ -277,6 +301,22 @@ impl Schema for Range {
     const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME];
 }
 
+/// The `ros2msg` schema of a type the record uses, by `pkg/msg/Name`.
+pub fn schema_of(msg_type: &str) -> Option<String> {
+    fn is<M: Schema>(msg_type: &str) -> Option<String> {
+        (M::type_name() == msg_type).then(M::schema)
+    }
+    is::<StringMsg>(msg_type)
+        .or_else(|| is::<Float32>(msg_type))
+        .or_else(|| is::<Point>(msg_type))
+        .or_else(|| is::<PointStamped>(msg_type))
+        .or_else(|| is::<CompressedImage>(msg_type))
+        .or_else(|| is::<ImageMarker>(msg_type))
+        .or_else(|| is::<Imu>(msg_type))
+        .or_else(|| is::<FluidPressure>(msg_type))
+        .or_else(|| is::<Range>(msg_type))
+}
+
 /// A message as CDR with the little-endian encapsulation header (`00 01 00 00`), as a rosbag2
 /// stores it.
 pub fn cdr<M: Serialize>(msg: &M) -> Result<Vec<u8>> {
@@ -449,17 +489,20 @@ enum Job {
 
 /// The live view: the record's channels served over the Foxglove WebSocket protocol
 /// (subprotocol `foxglove.sdk.v1`, the `foxglove` crate's server), the same CDR messages with
-/// the same `ros2msg` schemas as the MCAP file, each as it is written.
+/// the same `ros2msg` schemas as the MCAP file, each as it is written. The topics of the
+/// host's [`Source`]s are advertised from the start, so a client can subscribe before the
+/// first message (and a host can wait for that, [`LiveView::wait_for_subscriber`]).
 pub struct LiveView {
     ctx: Arc<foxglove::Context>,
     server: foxglove::WebSocketServerHandle,
     url: String,
+    advertised: BTreeMap<&'static str, Arc<foxglove::RawChannel>>,
 }
 
 impl LiveView {
-    /// Serves on `addr` (`HOST:PORT`; port 0 picks a free one). Nothing is sent before a
-    /// client subscribes.
-    pub fn start(addr: &str) -> Result<Self> {
+    /// Serves on `addr` (`HOST:PORT`; port 0 picks a free one), advertising every topic of
+    /// `sources`. Nothing is sent before a client subscribes.
+    pub fn start(addr: &str, sources: &[Source]) -> Result<Self> {
         let (host, port) = addr
             .rsplit_once(':')
             .and_then(|(h, p)| Some((h.trim_start_matches('[').trim_end_matches(']'), p.parse::<u16>().ok()?)))
@@ -473,7 +516,13 @@ impl LiveView {
             .start_blocking()
             .map_err(|e| anyhow!("--foxglove {addr}: cannot serve: {e}"))?;
         let url = format!("ws://{host}:{}", server.port());
-        Ok(Self { ctx, server, url })
+        let mut live = Self { ctx, server, url, advertised: BTreeMap::new() };
+        for t in TOPICS.iter().filter(|t| sources.contains(&t.source)) {
+            let schema = schema_of(t.msg_type).ok_or_else(|| anyhow!("{}: no schema for {}", t.name, t.msg_type))?;
+            let ch = live.build(t.name, t.msg_type, &schema)?;
+            live.advertised.insert(t.name, ch);
+        }
+        Ok(live)
     }
 
     /// `ws://HOST:PORT`, the address a client opens.
@@ -481,10 +530,11 @@ impl LiveView {
         &self.url
     }
 
-    /// Waits up to `timeout` for a client; whether one came.
-    pub fn wait_for_client(&self, timeout: std::time::Duration) -> bool {
+    /// Waits up to `timeout` for a client to subscribe to one of the advertised topics;
+    /// whether one did.
+    pub fn wait_for_subscriber(&self, timeout: std::time::Duration) -> bool {
         let t0 = std::time::Instant::now();
-        while self.server.client_count() == 0 {
+        while !self.advertised.values().any(|c| c.has_sinks()) {
             if t0.elapsed() >= timeout {
                 return false;
             }
@@ -493,7 +543,16 @@ impl LiveView {
         true
     }
 
+    /// The channel of `topic`: the advertised one, or a new one for a topic outside the
+    /// host's sources.
     fn channel(&self, topic: &str, msg_type: &str, schema: &str) -> Result<Arc<foxglove::RawChannel>> {
+        match self.advertised.get(topic) {
+            Some(ch) if ch.schema().is_some_and(|s| s.name == msg_type) => Ok(ch.clone()),
+            _ => self.build(topic, msg_type, schema),
+        }
+    }
+
+    fn build(&self, topic: &str, msg_type: &str, schema: &str) -> Result<Arc<foxglove::RawChannel>> {
         foxglove::ChannelBuilder::new(topic)
             .context(&self.ctx)
             .message_encoding("cdr")
@@ -867,7 +926,8 @@ fn png(image: &RgbImage) -> Result<Vec<u8>> {
     Ok(out)
 }
 
-fn jpeg(image: &RgbImage) -> Result<Vec<u8>> {
+/// `image` as JPEG at [`JPEG_QUALITY`], 4:2:0, as the record stores frames.
+pub fn jpeg(image: &RgbImage) -> Result<Vec<u8>> {
     let (w, h) = (u16::try_from(image.width), u16::try_from(image.height));
     let (Ok(w), Ok(h)) = (w, h) else { anyhow::bail!("JPEG: {}x{} is too large", image.width, image.height) };
     let mut out = Vec::new();
@@ -1206,8 +1266,24 @@ mod tests {
     }
 
     #[test]
+    fn every_topic_has_its_schema_and_the_live_view_advertises_them_before_any_message() {
+        for t in TOPICS {
+            let schema = schema_of(t.msg_type).unwrap_or_else(|| panic!("{}: no schema for {}", t.name, t.msg_type));
+            assert!(schema.ends_with('\n'), "{schema}");
+        }
+        assert_eq!(schema_of(Imu::type_name().as_str()), Some(Imu::schema()));
+        assert_eq!(schema_of("sensor_msgs/msg/Image"), None);
+        let live = LiveView::start("127.0.0.1:0", &[Source::Ticks]).unwrap();
+        let names: Vec<&str> = live.advertised.keys().copied().collect();
+        assert!(names.contains(&"/imu") && names.contains(&"/depth_m"), "{names:?}");
+        assert!(!names.iter().any(|n| n.starts_with("/truth") || n.starts_with("/down_camera")), "{names:?}");
+        assert!(!live.wait_for_subscriber(std::time::Duration::from_millis(50)));
+        live.server.stop().wait_blocking();
+    }
+
+    #[test]
     fn every_topic_is_listed_with_its_type() {
-        let names: Vec<&str> = TOPICS.iter().map(|t| t.0).collect();
+        let names: Vec<&str> = TOPICS.iter().map(|t| t.name).collect();
         for (topic, ty) in [
             ("/imu", Imu::type_name()),
             ("/sonar", Range::type_name()),
@@ -1215,8 +1291,9 @@ mod tests {
             ("/down_camera/image_raw/compressed", CompressedImage::type_name()),
             ("/truth/camera_ned_m", PointStamped::type_name()),
         ] {
-            let t = TOPICS.iter().find(|t| t.0 == topic).unwrap_or_else(|| panic!("{topic} not in TOPICS: {names:?}"));
-            assert_eq!(t.1, ty);
+            let t =
+                TOPICS.iter().find(|t| t.name == topic).unwrap_or_else(|| panic!("{topic} not in TOPICS: {names:?}"));
+            assert_eq!(t.msg_type, ty);
         }
     }
 }

@@ -228,7 +228,7 @@ struct SimArgs {
     /// (e.g. 127.0.0.1:8765; port 0 picks one and prints it); with or without --mcap.
     #[arg(long, value_name = "HOST:PORT")]
     foxglove: Option<String>,
-    /// With --foxglove: wait up to this many seconds for a client before the mission starts.
+    /// With --foxglove: wait up to this many seconds for a client to subscribe before the mission starts.
     #[arg(long, value_name = "S", requires = "foxglove")]
     foxglove_wait: Option<f64>,
     /// Skip the PNG plots.
@@ -439,6 +439,11 @@ fn sim(a: SimArgs) -> Result<()> {
         frames: a.mcap_frames,
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: a.foxglove_wait.unwrap_or(0.0),
+        sources: &[
+            cavepi_ros2::record::Source::Frames,
+            cavepi_ros2::record::Source::Ticks,
+            cavepi_ros2::record::Source::Truth,
+        ],
         lossy: false,
     };
     match &net {

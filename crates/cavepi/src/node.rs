@@ -7,7 +7,7 @@ use crate::perception::ModelArgs;
 use crate::run::{self, parse_camera};
 use crate::ConfigArgs;
 use anyhow::{bail, Context, Result};
-use cavepi_ros2::record::{FrameFormat, MakeObserver, RecordMeta, Recorder};
+use cavepi_ros2::record::{FrameFormat, MakeObserver, RecordMeta, Recorder, Source};
 use cavepi_ros2::{ControlNodeConfig, DownCamera, PerceptionEnd, PerceptionNodeConfig};
 use cavepi_vehicle::{start_sonar, RunLog, SharedClock, SharedObserver, WallClock};
 use serde_json::json;
@@ -51,6 +51,7 @@ fn node_recorder<'a>(
     r: &NodeRecordArgs,
     out: &std::path::Path,
     meta: RecordMeta,
+    sources: &'static [Source],
     slot: &'a RefCell<Option<Arc<Mutex<Recorder>>>>,
 ) -> MakeObserver<'a> {
     let record = crate::report::RecordArgs {
@@ -58,6 +59,7 @@ fn node_recorder<'a>(
         frames: FrameFormat::Jpeg,
         foxglove: r.foxglove.clone(),
         foxglove_wait_s: 0.0,
+        sources,
         // a node's loop never waits for its record
         lossy: true,
     };
@@ -244,7 +246,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
         frames: FrameFormat::Jpeg,
     };
     let slot = RefCell::new(None);
-    let make = node_recorder(&a.record, &a.out, meta, &slot);
+    let make = node_recorder(&a.record, &a.out, meta, &[Source::Frames], &slot);
     let res =
         cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted, make);
     crate::report::finish_record("perception node", slot.into_inner());
@@ -296,7 +298,7 @@ fn control(a: ControlArgs) -> Result<()> {
         frames: FrameFormat::Jpeg,
     };
     let slot = RefCell::new(None);
-    let make = node_recorder(&a.record, &a.out, meta, &slot);
+    let make = node_recorder(&a.record, &a.out, meta, &[Source::Ticks], &slot);
     let out = cavepi_ros2::run_control_node(
         &mut autonomy,
         &vehicle,

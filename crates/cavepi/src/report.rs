@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use cavepi_autonomy::{StepObserver, Tick};
 use cavepi_core::messages::{LineObservation, RgbImage};
 use cavepi_eval::plots::{time_series, top_view, Series, TopView};
-use cavepi_ros2::record::{FrameFormat, LiveView, Outputs, RecordMeta, RecordStats, Recorder};
+use cavepi_ros2::record::{FrameFormat, LiveView, Outputs, RecordMeta, RecordStats, Recorder, Source};
 use cavepi_sim::runner::{run_observed, Outcome, RunConfig, RunObserver, Segmentation, Summary};
 use cavepi_sim::twin::Truth;
 use cavepi_sim::world::World;
@@ -42,8 +42,10 @@ pub struct RecordArgs {
     pub frames: FrameFormat,
     /// `HOST:PORT` of the live view.
     pub foxglove: Option<String>,
-    /// Wait this long for a live-view client before starting, s.
+    /// Wait this long for a live-view client to subscribe before starting, s.
     pub foxglove_wait_s: f64,
+    /// What the host writes: the live view advertises these topics from the start.
+    pub sources: &'static [Source],
     /// Drop messages rather than wait when the writer falls behind (a vehicle).
     pub lossy: bool,
 }
@@ -57,12 +59,12 @@ impl RecordArgs {
         }
         let live = match &self.foxglove {
             Some(addr) => {
-                let live = LiveView::start(addr)?;
+                let live = LiveView::start(addr, self.sources)?;
                 eprintln!("live view: {} (Foxglove: Open connection, Foxglove WebSocket)", live.url());
                 if self.foxglove_wait_s > 0.0 {
-                    eprintln!("waiting up to {} s for a live-view client", self.foxglove_wait_s);
-                    if !live.wait_for_client(std::time::Duration::from_secs_f64(self.foxglove_wait_s)) {
-                        eprintln!("no live-view client came; starting anyway");
+                    eprintln!("waiting up to {} s for a live-view client to subscribe", self.foxglove_wait_s);
+                    if !live.wait_for_subscriber(std::time::Duration::from_secs_f64(self.foxglove_wait_s)) {
+                        eprintln!("no live-view client subscribed; starting anyway");
                     }
                 }
                 Some(live)

@@ -25,7 +25,7 @@ use anyhow::{bail, Context, Result};
 use cavepi_autonomy::{Autonomy, Perception};
 use cavepi_core::messages::RgbImage;
 use cavepi_mavlink::{Vehicle, VehicleConfig};
-use cavepi_ros2::record::{FrameFormat, RecordMeta, Recorder};
+use cavepi_ros2::record::{FrameFormat, RecordMeta, Recorder, Source};
 use cavepi_sim::runner::RunConfig;
 use cavepi_vehicle::{
     start_camera, start_perception, start_sonar, CameraSource, End, FramePlayer, Latest, LoopConfig, LoopInputs,
@@ -301,6 +301,7 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         frames: a.mcap_frames,
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: 0.0,
+        sources: &[Source::Frames, Source::Ticks],
         // the control loop never waits for its record
         lossy: true,
     };

@@ -242,17 +242,23 @@ fn a_foxglove_client_receives_images_and_depth_while_the_mission_runs() {
     }
     let depths = r["depths"].as_array().unwrap();
     assert!(depths.len() >= 20, "{r}");
-    let mut last_ns = 0;
+    // the client subscribed before the mission started: it has the first tick
+    assert_eq!(depths[0][0], 0, "{depths:?}");
+    let mut last_ns = None;
     for d in depths {
         let (ns, depth_m) = (d[0].as_u64().unwrap(), d[1].as_f64().unwrap());
-        assert!(ns > last_ns, "log times not increasing: {depths:?}");
+        assert!(last_ns.is_none_or(|l| ns > l), "log times not increasing: {depths:?}");
         assert!((0.0..2.0).contains(&depth_m), "{depth_m}");
         // a control tick every 50 ms of mission time
         assert_eq!(ns % 50_000_000, 0, "{ns}");
-        last_ns = ns;
+        last_ns = Some(ns);
     }
     // the same messages went into the file
     let rec = common::read_dive_record(&dir.join("dive"));
     assert_eq!(rec["rosbags"]["topics"]["/depth_m"], 1200);
+    // every topic of the file was advertised before the mission started, with its type
+    for (topic, ty) in rec["rosbags"]["types"].as_object().unwrap() {
+        assert_eq!(r["advertised"][topic][0], *ty, "{topic}: {r}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
