@@ -4,7 +4,8 @@
 #      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
 #      imageio-ffmpeg, cyclonedds, rosbags), created here if missing; from Debian gcc + linux-libc-dev
 #      (the V4L2 layout test), iproute2 + util-linux (the DDS tests' private network
-#      namespace, `unshare -rn`) and survex (`cavern` and `dump3d` for the survey test) if missing
+#      namespace, `unshare -rn`), survex (`cavern` and `dump3d` for the survey test) and
+#      chromium (headless, the report test) if missing
 #   1. formatting and lints, warnings as errors; the main job builds with no system library
 #   2. every test of the workspace in release mode: unit tests, the OpenCV peer test and
 #      the closed-loop missions in the digital twin
@@ -35,6 +36,11 @@ if ! command -v cavern >/dev/null 2>&1 || ! command -v dump3d >/dev/null 2>&1; t
   # the survey test checks survey.svx with Survex's own cavern and dump3d (docs/survey.md)
   echo "cavern or dump3d missing: installing survex with apt-get" >&2
   apt-get update -q && apt-get install -y -q --no-install-recommends survex
+fi
+if ! command -v chromium >/dev/null 2>&1 && [ -z "${CAVEPI_CHROMIUM:-}" ]; then
+  # the report test reads `cavepi report`'s page with headless Chromium (docs/report.md)
+  echo "chromium missing: installing it with apt-get" >&2
+  apt-get update -q && apt-get install -y -q --no-install-recommends chromium
 fi
 if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv || { apt-get update -q && apt-get install -y -q python3-venv && python3 -m venv .venv; }

@@ -4,6 +4,7 @@ mod campaign;
 mod compare;
 mod dataset;
 mod gamepad;
+mod html_report;
 mod node;
 mod perception;
 mod replay;
@@ -104,6 +105,11 @@ enum Cmd {
     /// Survex's survey.svx, survey.csv and survey.json (docs/survey.md). `cavepi sim` writes
     /// the same survey into its run folder.
     Survey(survey::SurveyArgs),
+    /// One self-contained HTML page of a run folder: the numbers of summary.json, the
+    /// autopilot's phases, the events, plots, a contact sheet of key frames with the
+    /// perception's overlay (from dive/), the survey's plan view; writes RUN_DIR/report.html
+    /// (docs/report.md).
+    Report(html_report::ReportArgs),
     /// The autonomy as two ROS 2 nodes (perception, control) linked by DDS topics, with the
     /// authors' UDP JSON fallback (docs/ros2.md).
     Node {
@@ -361,6 +367,7 @@ fn real_main() -> Result<()> {
         Cmd::Run(a) => run::run(a),
         Cmd::Replay(a) => replay::replay(a),
         Cmd::Survey(a) => survey::survey(a),
+        Cmd::Report(a) => html_report::report(a),
         Cmd::Node { cmd } => node::node(cmd),
         Cmd::Teleop(a) => teleop::teleop(a),
         Cmd::Dataset(a) => dataset::dataset(a),
