@@ -15,9 +15,10 @@
 //!     the floor with the attitude and sonar height at their captures
 //!     ([`follower::ground_point`], the follower's own projection), so the camera moved by
 //!     `R(yaw_0) g_0 - R(yaw_1) g_1` (NED) between the captures, roll, pitch and yaw changes
-//!     included. It sees the motion over the ground, a current's drift included. An
-//!     interval whose correlation is weaker than `min_response`, or without a sonar range,
-//!     is bridged by the surge model.
+//!     included. It sees the motion over the ground, a current's drift included. The shift
+//!     is searched only as far as the floor moves at `max_speed_mps` between the frames (a
+//!     tiled floor correlates one tile off almost as well). An interval whose correlation is
+//!     weaker than `min_response`, or without a sonar range, is bridged by the surge model.
 //!   - `surge-model`: dead reckoning through the water. The sticks go through ArduSub's
 //!     mixer and the T200 curve to the rear thrusters' force `F` (`follower::thrust_n`), then
 //!     `m du/dt = F - X_u u - X_uu u |u|` with the vehicle model of [`FollowerConfig`]; the
@@ -79,6 +80,11 @@ pub struct SurveyConfig {
     /// Visual odometry: a frame pair whose correlation peak is lower than this is bridged
     /// by the surge model. Default 0.1.
     pub min_response: f64,
+    /// Visual odometry: the shift between two frames is searched only as far as the floor
+    /// can move at this speed over the ground in the time between them, at the last known
+    /// camera height (a repeating floor, such as tiles, otherwise correlates one period
+    /// off), m/s. Default 0.5.
+    pub max_speed_mps: f64,
     /// Visual odometry: frames are averaged over blocks of this many pixels a side before
     /// the correlation. Default 1.
     pub downsample: u32,
@@ -90,7 +96,11 @@ pub struct SurveyConfig {
 impl SurveyConfig {
     /// `Err((dotted key, why))` for a value that cannot place stations.
     pub fn check(&self) -> Result<(), (String, String)> {
-        for (key, v) in [("survey.leg_max_m", self.leg_max_m), ("survey.leg_tolerance_m", self.leg_tolerance_m)] {
+        for (key, v) in [
+            ("survey.leg_max_m", self.leg_max_m),
+            ("survey.leg_tolerance_m", self.leg_tolerance_m),
+            ("survey.max_speed_mps", self.max_speed_mps),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err((key.into(), format!("must be a finite number > 0, got {v}")));
             }
@@ -115,6 +125,7 @@ impl Default for SurveyConfig {
             leg_tolerance_m: 0.15,
             distance: DistanceSource::Visual,
             min_response: 0.1,
+            max_speed_mps: 0.5,
             downsample: 1,
             crop_px: 1024,
         }
@@ -202,6 +213,8 @@ pub struct Survey {
     /// The track's first tick (the first one following the line).
     started_s: Option<f64>,
     correlator: Option<PhaseCorrelator>,
+    /// The camera's height over the floor at the latest delivered capture with a range, m.
+    height_m: Option<f64>,
     /// The last frame's capture time.
     last_frame_s: Option<f64>,
     /// Measured shifts waiting for their captures' attitude: (t0, t1, shift).
@@ -247,6 +260,7 @@ impl Survey {
             depth_m: 0.0,
             started_s: None,
             correlator: None,
+            height_m: None,
             last_frame_s: None,
             shifts: VecDeque::new(),
             captures: VecDeque::new(),
@@ -334,7 +348,13 @@ impl Survey {
             self.last_frame_s = None;
             return;
         }
-        if let (Some(shift), Some(t0)) = (corr.push(image), self.last_frame_s) {
+        // how far the floor can have moved in the image since the last frame (none without
+        // a height: the whole window)
+        let reach_px = match (self.last_frame_s, self.height_m) {
+            (Some(t0), Some(h)) => Some(self.cfg.max_speed_mps * (t_s - t0).max(0.0) * c.fx_px / h + 2.0 * ds as f64),
+            _ => None,
+        };
+        if let (Some(shift), Some(t0)) = (corr.push_within(image, reach_px), self.last_frame_s) {
             self.shifts.push_back((t0, t_s, shift));
         }
         self.last_frame_s = Some(t_s);
@@ -344,6 +364,9 @@ impl Survey {
     /// shifts whose two captures are known.
     fn delivered(&mut self, captures: impl Iterator<Item = Capture>) {
         for c in captures {
+            if let Some(r) = c.bottom_range_m.filter(|r| r.is_finite() && *r > 0.0) {
+                self.height_m = Some(follower::camera_height_m(&self.model, Some(r), c.attitude));
+            }
             self.captures.push_back(c);
         }
         let newest = self.captures.back().map_or(f64::NEG_INFINITY, |c| c.t_s);

@@ -109,6 +109,14 @@ impl PhaseCorrelator {
     /// Takes the next frame: its shift against the previous one (`None` for the first frame
     /// or a frame of another size, which starts over).
     pub fn push(&mut self, image: &RgbImage) -> Option<ImageShift> {
+        self.push_within(image, None)
+    }
+
+    /// [`PhaseCorrelator::push`] with the peak searched only among shifts of at most
+    /// `max_shift_px` (full-image pixels) along each axis: a floor that repeats (tiles, a
+    /// grating) correlates almost as well one period off, and a bound on how far the camera
+    /// can have moved rules those peaks out.
+    pub fn push_within(&mut self, image: &RgbImage, max_shift_px: Option<f64>) -> Option<ImageShift> {
         let (w, h, k) = (self.width, self.height, self.downsample);
         if (image.width as usize, image.height as usize) != self.frame
             || image.data.len() < image.width as usize * image.height as usize * 3
@@ -137,9 +145,12 @@ impl PhaseCorrelator {
         fft2(&mut cross, w, h, &self.row_ifft, &self.col_ifft);
         let n = (w * h) as f64;
         let surf: Vec<f64> = cross.iter().map(|c| f64::from(c.re) / n).collect();
+        let wrap = |p: isize, n: usize| if p > n as isize / 2 { p - n as isize } else { p } as f64;
+        let reach = max_shift_px.map_or(f64::INFINITY, |m| m / k as f64);
         let (mut best, mut bi) = (f64::NEG_INFINITY, 0usize);
         for (i, v) in surf.iter().enumerate() {
-            if *v > best {
+            let (x, y) = (wrap((i % w) as isize, w), wrap((i / w) as isize, h));
+            if *v > best && x.abs() <= reach && y.abs() <= reach {
                 (best, bi) = (*v, i);
             }
         }
@@ -158,7 +169,6 @@ impl PhaseCorrelator {
         };
         let fx = sub(value(px - 1, py), value(px + 1, py));
         let fy = sub(value(px, py - 1), value(px, py + 1));
-        let wrap = |p: isize, n: usize| if p > n as isize / 2 { p - n as isize } else { p } as f64;
         Some(ImageShift {
             dx_px: (wrap(px, w) + fx) * k as f64,
             dy_px: (wrap(py, h) + fy) * k as f64,
@@ -257,6 +267,40 @@ mod tests {
         c.push(&noisy());
         let s = c.push(&noisy()).unwrap();
         assert!(s.response < 0.05, "{s:?}");
+    }
+
+    /// Tiles with dark joints every 40 px over a faint texture, seen shifted by (ox, oy).
+    fn tiles(ox: f64, oy: f64) -> RgbImage {
+        let mut img = texture(320, 240, ox, oy);
+        for y in 0..240u32 {
+            for x in 0..320u32 {
+                let (u, v) = ((x as f64 - ox).rem_euclid(40.0), (y as f64 - oy).rem_euclid(40.0));
+                if u < 3.0 || v < 3.0 {
+                    let k = ((y * 320 + x) * 3) as usize;
+                    img.data[k..k + 3].copy_from_slice(&[40, 40, 40]);
+                }
+            }
+        }
+        img
+    }
+
+    #[test]
+    fn a_bounded_search_finds_the_shift_inside_the_bound_and_nothing_beyond_it() {
+        let (dx, dy) = (4.0, -3.0);
+        let mut c = PhaseCorrelator::new(320, 240, 1, 1024);
+        c.push_within(&tiles(0.0, 0.0), Some(15.0));
+        let s = c.push_within(&tiles(dx, dy), Some(15.0)).unwrap();
+        assert!((s.dx_px - dx).abs() < 0.5 && (s.dy_px - dy).abs() < 0.5, "{s:?}");
+        // a shift beyond the bound is not reported as one inside it
+        let shifted = |bound: Option<f64>| {
+            let mut c = PhaseCorrelator::new(320, 240, 1, 1024);
+            c.push(&texture(320, 240, 0.0, 0.0));
+            c.push_within(&texture(320, 240, 13.0, 0.0), bound).unwrap()
+        };
+        let (far, free) = (shifted(Some(8.0)), shifted(None));
+        assert!((free.dx_px - 13.0).abs() < 0.35, "{free:?}");
+        assert!(far.dx_px.abs() <= 8.5 && far.dy_px.abs() <= 8.5, "{far:?}");
+        assert!(far.response < 0.5 * free.response, "{far:?} against {free:?}");
     }
 
     #[test]

@@ -120,6 +120,28 @@ fn the_survey_of_the_built_in_cave_is_within_3_percent_and_cavern_accepts_it() {
     cavern_agrees(&out);
 }
 
+/// The tank's floor is tiles: one tile off correlates almost as well as the true shift, and
+/// only the bound on how far the floor can move between two frames keeps the survey's length
+/// near the distance travelled.
+#[test]
+fn on_the_tanks_tiled_floor_the_survey_does_not_jump_a_tile() {
+    let dir = cavepi_testkit::temp_dir("survey-tiles");
+    let length = |max_speed: &str| -> (f64, f64, Value) {
+        let out = dir.join(max_speed);
+        let set = format!("survey.max_speed_mps={max_speed}");
+        cavepi(&["sim", "--duration", "120", "--no-plots", "--quiet", "--set", &set, "--out", out.to_str().unwrap()]);
+        let sv = summary(&out)["survey"].clone();
+        (sv["length_m"].as_f64().unwrap(), sv["truth"]["true_length_m"].as_f64().unwrap(), sv)
+    };
+    let (bounded, travelled, sv) = length("0.5");
+    assert!(travelled > 5.0, "{sv}");
+    assert!((0.9..=1.12).contains(&(bounded / travelled)), "{bounded} m surveyed for {travelled} m travelled: {sv}");
+    assert!(sv["truth"]["max_station_error_m"].as_f64().unwrap() < 0.4, "{sv}");
+    let (free, _, sv) = length("1000");
+    assert!(free / travelled > 1.3, "without the bound: {free} m surveyed for {travelled} m travelled: {sv}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The survey from a record with lossless frames is the one the mission made while it ran;
 /// with the surge model instead of the camera, another survey that cavern also accepts.
 #[test]
@@ -190,6 +212,13 @@ fn bad_survey_settings_and_inputs_are_named() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("survey.distance"), "{err}");
+    let o = Command::new(BIN)
+        .args(["sim", "--duration", "5", "--no-plots", "--quiet", "--set", "survey.max_speed_mps=-1", "--out"])
+        .arg(dir.join("c"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("survey.max_speed_mps"), "{err}");
     let o = Command::new(BIN).args(["survey"]).arg(dir.join("nothing-here")).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("nothing-here"), "{err}");
