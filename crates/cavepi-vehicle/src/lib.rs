@@ -28,6 +28,6 @@ pub use camera::{start_camera, CameraSource, Frame, FramePlayer, Latest};
 pub use clock::{Clock, ManualClock, SharedClock, WallClock};
 pub use control::{control_loop, End, Link, LoopConfig, LoopInputs, Perceived};
 pub use log::RunLog;
-pub use perception::SharedObserver;
 pub use perception::{start_perception, BoxedSegmentation};
+pub use perception::{Observers, SharedObserver};
 pub use sonar::{start_sonar, SonarMsg};

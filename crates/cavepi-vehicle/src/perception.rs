@@ -20,6 +20,29 @@ pub type BoxedSegmentation = Box<dyn Segmentation + Send>;
 /// the one, ticks from the other.
 pub type SharedObserver = Arc<Mutex<dyn StepObserver + Send>>;
 
+/// Several shared observers as one (a dive record and a survey): each is shown every frame
+/// and every tick, in the order given.
+pub struct Observers(pub Vec<SharedObserver>);
+
+impl StepObserver for Observers {
+    fn frame(
+        &mut self,
+        t_s: f64,
+        image: &cavepi_core::messages::RgbImage,
+        obs: &cavepi_core::messages::LineObservation,
+    ) {
+        for o in &self.0 {
+            o.lock().unwrap_or_else(|p| p.into_inner()).frame(t_s, image, obs);
+        }
+    }
+
+    fn tick(&mut self, tick: &cavepi_autonomy::Tick) {
+        for o in &self.0 {
+            o.lock().unwrap_or_else(|p| p.into_inner()).tick(tick);
+        }
+    }
+}
+
 /// Spawns the thread `perception`: each new frame of `latest` (stamped on receipt) becomes a
 /// [`Perceived`] on `tx`, with the mask's and the contours' wall times, and is shown to
 /// `observer` with its observation; a segmenter error is sent as `Err` and ends the thread. It

@@ -60,6 +60,8 @@ struct StationRow {
 struct RunDir {
     dir: PathBuf,
     summary: Option<Value>,
+    /// A vehicle's survey numbers (`cavepi run`, `cavepi survey`); the twin's are in summary.json.
+    survey: Option<Value>,
     samples: Vec<SampleRow>,
     dive: Option<Dive>,
     decisions: Vec<(f64, Decision)>,
@@ -106,6 +108,7 @@ fn load(dir: &Path) -> Result<RunDir> {
         Ok(Some(serde_json::from_str(&text).with_context(|| format!("{}: not JSON", p.display()))?))
     };
     let summary = read_json("summary.json")?;
+    let survey = read_json("survey.json")?;
     let samples = match dir.join("samples.csv") {
         p if p.exists() => read_samples(&p)?,
         _ => Vec::new(),
@@ -133,13 +136,13 @@ fn load(dir: &Path) -> Result<RunDir> {
             plots.push((file.to_string(), caption.to_string(), bytes));
         }
     }
-    if summary.is_none() && samples.is_empty() && dive.is_none() {
+    if summary.is_none() && samples.is_empty() && dive.is_none() && stations.is_empty() {
         bail!(
-            "{}: not a run folder: no summary.json, samples.csv or dive/ (a record: `--mcap` on sim, run and the nodes)",
+            "{}: not a run folder: no summary.json, samples.csv, survey.csv or dive/ (a record: `--mcap` on sim, run and the nodes)",
             dir.display()
         );
     }
-    Ok(RunDir { dir: dir.to_path_buf(), summary, samples, dive, decisions, stations, plots })
+    Ok(RunDir { dir: dir.to_path_buf(), summary, survey, samples, dive, decisions, stations, plots })
 }
 
 /// The columns of a CSV file by name, checked.
@@ -941,7 +944,8 @@ fn page(run: &RunDir, n_frames: usize, pb: &ProgressBar) -> Result<String> {
     if run.stations.is_empty() {
         h.push_str("<p>No survey.csv (<code>cavepi survey RECORD</code> makes one from a record).</p>\n");
     } else {
-        if let Some(s) = run.summary.as_ref().map(|s| &s["survey"]).filter(|s| !s.is_null()) {
+        let numbers = run.summary.as_ref().map(|s| &s["survey"]).filter(|s| !s.is_null()).or(run.survey.as_ref());
+        if let Some(s) = numbers {
             let mut line = format!(
                 "{} stations, {:.2} m of line, distance from {}",
                 s["stations"],

@@ -319,9 +319,17 @@ fn control(a: ControlArgs) -> Result<()> {
         Err(e) => {
             // DDS or the log could not start: the vehicle is still shut down
             let log = RunLog::to_writer(Box::new(std::io::sink()), "none");
-            let _ = run::shut_down("control node", vehicle, &clock, log, Err(anyhow::anyhow!("{e:#}")), a.dds.quiet);
+            let _ = run::shut_down(
+                "control node",
+                vehicle,
+                &clock,
+                log,
+                Err(anyhow::anyhow!("{e:#}")),
+                a.dds.quiet,
+                &mut || {},
+            );
             return Err(e);
         }
     };
-    run::shut_down("control node", vehicle, &clock, log, res, a.dds.quiet)
+    run::shut_down("control node", vehicle, &clock, log, res, a.dds.quiet, &mut || {})
 }

@@ -157,7 +157,7 @@ pub fn run_and_report(
         }
         None => None,
     };
-    let mut survey = BackgroundSurvey::start(cfg)?;
+    let mut survey = BackgroundSurvey::start(cfg, false)?;
     let mut both;
     let observer: &mut dyn RunObserver = match recording.as_mut() {
         Some(r) => {

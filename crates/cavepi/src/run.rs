@@ -20,6 +20,7 @@
 //! (depth from pressure).
 
 use crate::perception::{expand_inputs, Input, ModelArgs, VideoFrames};
+use crate::survey::{finish_vehicle_survey, BackgroundSurvey};
 use crate::ConfigArgs;
 use anyhow::{bail, Context, Result};
 use cavepi_autonomy::{Autonomy, Perception};
@@ -29,7 +30,7 @@ use cavepi_ros2::record::{FrameFormat, RecordMeta, Recorder, Source};
 use cavepi_sim::runner::RunConfig;
 use cavepi_vehicle::{
     start_camera, start_perception, start_sonar, CameraSource, End, FramePlayer, Latest, LoopConfig, LoopInputs,
-    RunLog, SharedClock, SharedObserver, WallClock,
+    Observers, RunLog, SharedClock, SharedObserver, WallClock,
 };
 use serde_json::json;
 use std::path::PathBuf;
@@ -227,6 +228,7 @@ pub(crate) fn shut_down(
     mut log: RunLog,
     res: Result<End>,
     quiet: bool,
+    after_disarm: &mut dyn FnMut(),
 ) -> Result<()> {
     if !quiet {
         eprintln!();
@@ -238,6 +240,7 @@ pub(crate) fn shut_down(
     let t = clock.now_s();
     log.put(t, "shutdown_done", json!({ "ok": shut.is_ok(), "error": shut.as_ref().err().map(|e| e.to_string()) }));
     log.finish()?;
+    after_disarm();
     let acked = if shut.is_ok() { "acknowledged" } else { "not acknowledged" };
     match res {
         Ok(End::HeartbeatLost) => {
@@ -307,7 +310,13 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     };
     let recorder = record.outputs()?.map(|o| Recorder::create_with(o, epoch_unix_s, &meta)).transpose()?;
     let recorder = recorder.map(|r| Arc::new(Mutex::new(r)));
-    let observer: Option<SharedObserver> = recorder.clone().map(|r| r as SharedObserver);
+    // the dive's survey beside the loops, never holding them up (docs/survey.md)
+    let survey = Arc::new(Mutex::new(BackgroundSurvey::start(&cfg, true)?));
+    let mut observers: Vec<SharedObserver> = vec![survey.clone()];
+    if let Some(r) = &recorder {
+        observers.push(r.clone());
+    }
+    let observer: Option<SharedObserver> = Some(Arc::new(Mutex::new(Observers(observers))));
     let (obs_tx, obs_rx) = mpsc::channel();
     start_perception(latest.clone(), perception, segmenter, clock.clone(), obs_tx, stop.clone(), observer.clone())?;
 
@@ -326,5 +335,11 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
     stop.store(true, Ordering::Relaxed);
     // the record is closed before the shutdown, which may end the process
     crate::report::finish_record("run", recorder);
-    shut_down("run", vehicle, &clock, log, res, a.quiet)
+    // the survey is written once the vehicle is disarmed
+    let header = vec![format!("cavepi run: {}, controller {}", a.out.display(), cfg.autonomy.controller.as_str())];
+    let mut write_survey = || {
+        let mut survey = survey.lock().unwrap_or_else(|p| p.into_inner());
+        finish_vehicle_survey("run", &mut survey, &a.out, &header);
+    };
+    shut_down("run", vehicle, &clock, log, res, a.quiet, &mut write_survey)
 }

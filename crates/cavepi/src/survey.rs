@@ -87,6 +87,16 @@ impl SimSurvey {
     }
 }
 
+/// Nice 19 for the calling thread (on Linux a thread's nice value is its own): below
+/// everything at the default priority, but never starved. A failure leaves it as it was.
+fn nice_19() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: setpriority reads no memory of ours; who = 0 is the calling thread
+    unsafe {
+        libc::setpriority(libc::PRIO_PROCESS, 0, 19);
+    }
+}
+
 /// SCHED_IDLE for the calling thread (Linux): it runs only on a core nothing else wants. A
 /// failure leaves the priority as it was.
 fn idle_priority() {
@@ -115,31 +125,64 @@ enum Job {
     Truth(f64, [f64; 3]),
 }
 
-/// A [`SimSurvey`] on its own thread: the mission hands it copies of each frame and tick, in
-/// order, so the survey is the same as on the mission's thread, and the correlation of the
-/// frames runs beside the twin rather than in its time, at the idle priority (below the
-/// record's writer and a live view's clients). The mission waits when the thread
-/// falls 64 jobs behind (nothing is dropped).
+/// How the jobs reach the survey's thread.
+enum JobSender {
+    /// The twin: the mission waits when the thread falls 64 jobs behind.
+    Waits(std::sync::mpsc::SyncSender<Job>),
+    /// A vehicle: its loops never wait; a frame is dropped while `LOSSY_FRAMES` wait.
+    Never(std::sync::mpsc::Sender<Job>),
+}
+
+/// A vehicle's survey drops a frame while this many wait for the thread.
+const LOSSY_FRAMES: usize = 8;
+
+/// A [`SimSurvey`] on its own thread: the host hands it copies of each frame and tick, in
+/// order, so the survey is the same as on the host's thread, and the correlation of the
+/// frames runs beside the mission rather than in its time. In the twin it runs at the idle
+/// priority (below the record's writer and a live view's clients) and the mission waits when
+/// the thread falls 64 jobs behind (nothing is dropped); on a vehicle it runs at nice 19 and
+/// nothing waits: a frame that comes while 8 wait is dropped and counted (the next one is
+/// correlated with the last one taken, over the longer interval), and ticks always go
+/// through.
 pub struct BackgroundSurvey {
-    tx: Option<std::sync::mpsc::SyncSender<Job>>,
+    tx: Option<JobSender>,
     worker: Option<std::thread::JoinHandle<SimSurvey>>,
     frames: bool,
+    /// Frames sent and not yet taken by the thread.
+    waiting: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    dropped_frames: u64,
 }
 
 impl BackgroundSurvey {
-    /// Starts the thread for `cfg`'s survey.
-    pub fn start(cfg: &RunConfig) -> Result<Self> {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Job>(64);
+    /// Starts the thread for `cfg`'s survey; `lossy`: a vehicle's (see the type).
+    pub fn start(cfg: &RunConfig, lossy: bool) -> Result<Self> {
+        let (tx, rx) = if lossy {
+            let (tx, rx) = std::sync::mpsc::channel::<Job>();
+            (JobSender::Never(tx), rx)
+        } else {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Job>(64);
+            (JobSender::Waits(tx), rx)
+        };
+        let waiting = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let taken = waiting.clone();
         let mut s = SimSurvey::new(cfg);
         let worker = std::thread::Builder::new()
             .name("survey".into())
             .spawn(move || {
-                // below the record's writer (nice 19) and a live view's clients: only the
-                // time nothing else wants
-                idle_priority();
+                if lossy {
+                    // a vehicle's survey must end soon after the dive: never starved
+                    nice_19();
+                } else {
+                    // below the record's writer (nice 19) and a live view's clients: only
+                    // the time nothing else wants
+                    idle_priority();
+                }
                 for job in rx {
                     match job {
-                        Job::Frame(t_s, image) => s.survey.frame(t_s, &image),
+                        Job::Frame(t_s, image) => {
+                            s.survey.frame(t_s, &image);
+                            taken.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+                        }
                         Job::Tick(t) => s.survey.tick(&Tick {
                             t_s: t.t_s,
                             delivered: &t.delivered,
@@ -154,29 +197,47 @@ impl BackgroundSurvey {
             })
             .context("starting the survey's thread")?;
         let frames = cfg.autonomy.survey.distance == DistanceSource::Visual;
-        Ok(Self { tx: Some(tx), worker: Some(worker), frames })
+        Ok(Self { tx: Some(tx), worker: Some(worker), frames, waiting, dropped_frames: 0 })
     }
 
-    /// Waits for the thread to take every job and returns the survey.
-    pub fn finish(mut self) -> Result<SimSurvey> {
+    /// Waits for the thread to take every job and returns the survey (once; an error after).
+    pub fn finish(&mut self) -> Result<SimSurvey> {
         drop(self.tx.take());
-        let worker = self.worker.take().expect("finished once");
+        let worker = self.worker.take().ok_or_else(|| anyhow::anyhow!("the survey was finished before"))?;
         worker.join().map_err(|_| anyhow::anyhow!("the survey's thread panicked"))
     }
 
+    /// Frames a vehicle's survey dropped because the thread was behind.
+    pub fn dropped_frames(&self) -> u64 {
+        self.dropped_frames
+    }
+
     fn send(&self, job: Job) {
-        if let Some(tx) = &self.tx {
-            // a thread that stopped (a panic) is reported by finish
-            let _ = tx.send(job);
+        // a thread that stopped (a panic) is reported by finish
+        match &self.tx {
+            Some(JobSender::Waits(tx)) => {
+                let _ = tx.send(job);
+            }
+            Some(JobSender::Never(tx)) => {
+                let _ = tx.send(job);
+            }
+            None => {}
         }
     }
 }
 
 impl StepObserver for BackgroundSurvey {
     fn frame(&mut self, t_s: f64, image: &RgbImage, _obs: &LineObservation) {
-        if self.frames {
-            self.send(Job::Frame(t_s, image.clone()));
+        if !self.frames {
+            return;
         }
+        use std::sync::atomic::Ordering::Relaxed;
+        if matches!(self.tx, Some(JobSender::Never(_))) && self.waiting.load(Relaxed) >= LOSSY_FRAMES {
+            self.dropped_frames += 1;
+            return;
+        }
+        self.waiting.fetch_add(1, Relaxed);
+        self.send(Job::Frame(t_s, image.clone()));
     }
 
     fn tick(&mut self, tick: &Tick) {
@@ -287,6 +348,39 @@ pub fn write_survey(
     }
     csv.flush()?;
     Ok(())
+}
+
+/// Finishes a vehicle's survey (`cavepi run`) and writes survey.svx, survey.csv and
+/// survey.json into `out`; a survey that failed or found nothing is reported, not an error of
+/// the run.
+pub fn finish_vehicle_survey(who: &str, survey: &mut BackgroundSurvey, out: &Path, header: &[String]) {
+    let dropped = survey.dropped_frames();
+    let sim = match survey.finish() {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("{who}: {e:#}: no survey written");
+            return;
+        }
+    };
+    let (sv, stations, _) = sim.finish();
+    if stations.is_empty() {
+        eprintln!("{who}: the vehicle never followed the line: no survey written");
+        return;
+    }
+    let s = summary(sv, &stations, None);
+    let written = write_survey(out, "dive", header, s.config.distance, &stations, None).and_then(|()| {
+        std::fs::write(out.join("survey.json"), serde_json::to_string_pretty(&s)? + "\n")
+            .with_context(|| format!("writing {}/survey.json", out.display()))
+    });
+    match written {
+        Ok(()) => {
+            print_survey(&s);
+            if dropped > 0 {
+                println!("  {:<28} {dropped} frames dropped while the survey was behind", "");
+            }
+        }
+        Err(e) => eprintln!("{who}: {e:#}"),
+    }
 }
 
 /// The summary of `stations` (and the truth check).

@@ -70,6 +70,24 @@ fn two_processes_fly_the_default_mission() {
     assert!(csv.starts_with("t_s,cam_n_m"), "{}", &csv[..80.min(csv.len())]);
     assert!(csv.lines().count() > 400);
 
+    // the vehicle's own survey of the dive, written once it was disarmed: its length is
+    // about the line it followed
+    let sv: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("run/survey.json")).unwrap()).unwrap();
+    let stations = sv["stations"].as_u64().unwrap() as usize;
+    assert!(stations >= 2, "{sv}");
+    let rows = std::fs::read_to_string(dir.join("run/survey.csv")).unwrap().lines().count();
+    assert_eq!(rows, stations + 1, "{sv}");
+    let (length, progress) = (sv["length_m"].as_f64().unwrap(), score["progress_m"].as_f64().unwrap());
+    assert!(
+        length > 0.5 * progress && length < 2.0 * progress + 0.3,
+        "{length} m surveyed, {progress} m of progress: {sv}"
+    );
+    assert!(std::fs::read_to_string(dir.join("run/survey.svx")).unwrap().contains("*data diving"));
+    let mut run_out = String::new();
+    std::io::Read::read_to_string(&mut run.stdout.take().unwrap(), &mut run_out).unwrap();
+    assert!(run_out.contains("survey (survey.svx)"), "{run_out}");
+
     // every hop is in the run log, and the shutdown was acknowledged
     let log = std::fs::read_to_string(dir.join("run/run-log.jsonl")).unwrap();
     let hops: std::collections::BTreeMap<String, usize> = log
