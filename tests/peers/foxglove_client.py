@@ -3,8 +3,9 @@ live cavepi view: reads serverInfo, the channels' advertisements, subscribes to 
 the down camera, and decodes the binary message frames with `mcap-ros2-support`'s CDR decoder
 built from the schema text each advertisement carries (not from a type store).
 
-Usage: foxglove_client.py ws://HOST:PORT N_IMAGES N_DEPTHS. Prints one JSON report; exits 1
-on a protocol error or when the messages do not decode.
+Usage: foxglove_client.py ws://HOST:PORT N_IMAGES N_DEPTHS (N_DEPTHS 0: the depth need not be
+advertised). Prints one JSON report; exits 1 on a protocol error or when the messages do not
+decode.
 """
 
 import asyncio
@@ -60,6 +61,8 @@ async def main(url, n_images, n_depths):
                 else:
                     report["images"].append([log_ns, value.format, list(img.shape), float(img.mean())])
     for topic, schema in WANT.items():
+        if topic == "/depth_m" and n_depths == 0:
+            continue  # a host without the autonomy (the twin as a vehicle) has no depth to send
         if report["advertised"].get(topic, [None])[0] != schema:
             report["problems"].append(f"{topic} advertised as {report['advertised'].get(topic)}")
     return report

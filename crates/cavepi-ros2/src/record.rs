@@ -48,7 +48,9 @@ pub const JPEG_QUALITY: u8 = 80;
 /// What part of a run writes a topic: a host advertises the topics of the parts it has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Source {
-    /// Each processed down-camera frame (the perception).
+    /// Each down-camera frame (the perception's, or the twin's as it renders them).
+    Camera,
+    /// What the perception made of each frame.
     Frames,
     /// Each control tick (the autonomy).
     Ticks,
@@ -71,7 +73,7 @@ pub struct Topic {
 
 /// The record's topics.
 pub const TOPICS: &[Topic] = &[
-    Topic { name: "/down_camera/image_raw/compressed", msg_type: "sensor_msgs/msg/CompressedImage", about: "every processed down-camera frame, JPEG (or PNG)", source: Source::Frames },
+    Topic { name: "/down_camera/image_raw/compressed", msg_type: "sensor_msgs/msg/CompressedImage", about: "every processed down-camera frame, JPEG (or PNG)", source: Source::Camera },
     Topic { name: "/map/markers", msg_type: "visualization_msgs/msg/ImageMarker", about: "the overlay of each frame: the mask's samples (POINTS, green, id 0) and the fitted segments (LINE_LIST, yellow, id 1), px", source: Source::Frames },
     Topic { name: "/line_observation", msg_type: "std_msgs/msg/String", about: "the whole line observation of the frame, JSON", source: Source::Frames },
     Topic { name: "/angle", msg_type: "std_msgs/msg/Float32", about: "the planner's heading error psi, deg, per delivered observation", source: Source::Ticks },
@@ -745,10 +747,20 @@ impl DiveRecord {
         self.batch(|r| r.frame_messages(t_s, image, obs))
     }
 
-    fn frame_messages(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) -> Result<()> {
+    /// A down-camera frame captured at `t_s` alone (JPEG): the twin's as it renders them.
+    pub fn camera_frame(&mut self, t_s: f64, image: &RgbImage) -> Result<()> {
+        self.batch(|r| r.image_message(t_s, image).map(|_| ()))
+    }
+
+    fn image_message(&mut self, t_s: f64, image: &RgbImage) -> Result<Header> {
         let (header, log_ns) = self.header(t_s, crate::observation::DOWN_CAMERA_FRAME);
         let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
         self.send(Job::Image { channel: cam, log_ns, header: header.clone(), image: image.clone() })?;
+        Ok(header)
+    }
+
+    fn frame_messages(&mut self, t_s: f64, image: &RgbImage, obs: &LineObservation) -> Result<()> {
+        let header = self.image_message(t_s, image)?;
         let obs = std::sync::Arc::new(obs.clone());
         for id in 0..2 {
             let (h, o) = (header.clone(), obs.clone());

@@ -447,6 +447,7 @@ fn sim(a: SimArgs) -> Result<()> {
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: a.foxglove_wait.unwrap_or(0.0),
         sources: &[
+            cavepi_ros2::record::Source::Camera,
             cavepi_ros2::record::Source::Frames,
             cavepi_ros2::record::Source::Ticks,
             cavepi_ros2::record::Source::Truth,

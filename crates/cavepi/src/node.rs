@@ -246,7 +246,7 @@ fn perception(a: PerceptionArgs) -> Result<()> {
         frames: FrameFormat::Jpeg,
     };
     let slot = RefCell::new(None);
-    let make = node_recorder(&a.record, &a.out, meta, &[Source::Frames], &slot);
+    let make = node_recorder(&a.record, &a.out, meta, &[Source::Camera, Source::Frames], &slot);
     let res =
         cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted, make);
     crate::report::finish_record("perception node", slot.into_inner());

@@ -17,6 +17,7 @@ use anyhow::{bail, Context, Result};
 use cavepi_core::units::FlightMode;
 use cavepi_mavlink::{EmulatorConfig, EmulatorEvent, SubState, UdpSub};
 use cavepi_ros2::msg::{Header, Image, StringMsg, Time};
+use cavepi_ros2::record::{FrameFormat, RecordMeta, Recorder, Source};
 use cavepi_ros2::topics::{self, RosNode};
 use cavepi_ros2::Publisher;
 use cavepi_sim::twin::{CameraKind, Score, Scorer, Twin};
@@ -72,6 +73,18 @@ pub(crate) struct SitlArgs {
     /// Output folder for sitl-truth.csv and sitl-summary.json.
     #[arg(long, default_value = "runs/sitl")]
     out: PathBuf,
+    /// Write the twin's dive record into <out>/dive/: a rosbag2 directory (metadata.yaml and an
+    /// MCAP file) of the down-camera frames as rendered (after camera faults) and the ground
+    /// truth, stamped with twin time (docs/record.md). The vehicle's side is `run --mcap`.
+    #[arg(long)]
+    mcap: bool,
+    /// How the record stores camera frames: `jpeg` (small) or `png` (lossless).
+    #[arg(long, default_value = "jpeg", requires = "mcap")]
+    mcap_frames: FrameFormat,
+    /// Serve the record's channels (camera frames and ground truth) live over the Foxglove
+    /// WebSocket protocol on HOST:PORT (e.g. 127.0.0.1:8765); with or without --mcap.
+    #[arg(long, value_name = "HOST:PORT")]
+    foxglove: Option<String>,
     #[command(flatten)]
     config: ConfigArgs,
     #[command(flatten)]
@@ -131,6 +144,10 @@ fn mode_name(m: FlightMode) -> &'static str {
 
 /// Renders and sends `camera`'s frames every `period_s` twin seconds until `stop`, to the TCP
 /// stream's clients and, if given, on an image topic.
+/// The twin's record, shared by the camera thread and the MAVLink loop.
+type SharedRecorder = Arc<Mutex<Recorder>>;
+
+#[allow(clippy::too_many_arguments)]
 fn camera_loop(
     twin: Arc<Mutex<Twin>>,
     server: CameraServer,
@@ -139,6 +156,7 @@ fn camera_loop(
     stop: Arc<AtomicBool>,
     sent: Arc<AtomicU64>,
     topic: Option<Publisher<Image>>,
+    record: Option<SharedRecorder>,
 ) {
     let (world, cfg) = {
         let t = lock(&twin);
@@ -152,7 +170,7 @@ fn camera_loop(
             continue;
         }
         next_t = next_t.max(now - period_s) + period_s;
-        if server.clients() == 0 && topic.is_none() {
+        if server.clients() == 0 && topic.is_none() && record.is_none() {
             continue;
         }
         let snap = lock(&twin).camera_snapshot(camera);
@@ -162,6 +180,10 @@ fn camera_loop(
                 Some(f) => frame = f,
                 None => continue,
             }
+        }
+        if let Some(r) = &record {
+            // a slow writer drops whole frames (counted): the twin never waits for it
+            r.lock().unwrap_or_else(|p| p.into_inner()).with(|r| r.camera_frame(snap.t_s, &frame.image));
         }
         let t_us = (snap.t_s * 1e6).round() as u64;
         let mut delivered = server.broadcast(t_us, &frame.image) > 0;
@@ -245,11 +267,33 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         true => Some(RosNode::new("cavepi_sitl", crate::node::domain_id(a.domain_id)?)?),
         false => None,
     };
+    let record_args = crate::report::RecordArgs {
+        dir: a.mcap.then(|| a.out.join("dive")),
+        frames: a.mcap_frames,
+        foxglove: a.foxglove.clone(),
+        foxglove_wait_s: 0.0,
+        sources: &[Source::Camera, Source::Truth],
+        // the twin runs in real time: it never waits for its record
+        lossy: true,
+    };
+    let meta = RecordMeta {
+        host: "sitl".into(),
+        config: serde_json::to_value(&cfg)?,
+        perception: "none: the twin's own frames, as rendered".into(),
+        frames: a.mcap_frames,
+    };
+    let recorder: Option<SharedRecorder> = record_args
+        .outputs()?
+        .map(|o| Recorder::create_with(o, 0.0, &meta))
+        .transpose()?
+        .map(|r| Arc::new(Mutex::new(r)));
     let frames_sent = Arc::new(AtomicU64::new(0));
     let mut cam_threads = Vec::new();
     let mut ros_txt = String::new();
     for (server, kind) in std::iter::once((cam, CameraKind::Down)).chain(front.map(|f| (f, CameraKind::Front))) {
         let (twin, stop, sent) = (twin.clone(), stop.clone(), frames_sent.clone());
+        // the record holds the down camera
+        let record = recorder.clone().filter(|_| kind == CameraKind::Down);
         let topic = match ros_node.as_mut() {
             Some(node) => {
                 let t = if kind == CameraKind::Down { topics::SITL_DOWN_IMAGE } else { topics::SITL_FRONT_IMAGE };
@@ -265,7 +309,7 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         cam_threads.push(
             std::thread::Builder::new()
                 .name("sitl-camera".into())
-                .spawn(move || camera_loop(twin, server, kind, 1.0 / fps, stop, sent, topic))?,
+                .spawn(move || camera_loop(twin, server, kind, 1.0 / fps, stop, sent, topic, record))?,
         );
     }
 
@@ -344,6 +388,11 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
                 if let (Some(p), Ok(data)) = (&truth_topic, serde_json::to_string(&truth)) {
                     let _ = p.publish(StringMsg { data });
                 }
+                if let Some(r) = &recorder {
+                    let c = tw.down_camera_ned_m();
+                    let mut r = r.lock().unwrap_or_else(|p| p.into_inner());
+                    r.with(|r| r.truth(truth.t_s, &truth, [c.x, c.y, c.z], truth.tracking_error_cm));
+                }
                 next_log_s += log_period_s;
             }
         }
@@ -400,6 +449,7 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         }
     }
     csv.flush()?;
+    crate::report::finish_record("sitl", recorder);
     if let Some(e) = csv_err {
         return Err(e).with_context(|| format!("cannot write {}", csv_path.display()));
     }

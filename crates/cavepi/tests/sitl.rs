@@ -34,7 +34,7 @@ fn interrupt(child: &Child) {
 #[test]
 fn two_processes_fly_the_default_mission() {
     let dir = cavepi_testkit::temp_dir("sitl-mission");
-    let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "80"]);
+    let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "80", "--mcap"]);
     let mut run = start_run(&sitl, &dir.join("run"), &["--classical", "--duration", "42", "--mcap"]);
     let st = wait_for(&mut run, Duration::from_secs(70), "cavepi run");
     let run_err = stderr_of(&mut run);
@@ -69,6 +69,34 @@ fn two_processes_fly_the_default_mission() {
     let csv = std::fs::read_to_string(dir.join("sitl/sitl-truth.csv")).unwrap();
     assert!(csv.starts_with("t_s,cam_n_m"), "{}", &csv[..80.min(csv.len())]);
     assert!(csv.lines().count() > 400);
+
+    // the twin's record, read by rosbags and the mcap package: every frame it sent (and
+    // those it rendered while no client was connected), the truth of sitl-truth.csv
+    let r = common::read_dive_record(&dir.join("sitl/dive"));
+    let rb = &r["rosbags"];
+    let sent = s["camera_frames_sent"].as_u64().unwrap();
+    let recorded = rb["topics"]["/down_camera/image_raw/compressed"].as_u64().unwrap();
+    assert!(recorded >= sent && recorded <= sent + 40, "{recorded} frames recorded, {sent} sent");
+    assert_eq!(rb["frame_shapes"], serde_json::json!([[480, 640, 3]]));
+    let rows: Vec<Vec<f64>> =
+        csv.lines().skip(1).map(|l| l.split(',').take(7).map(|c| c.parse().unwrap()).collect()).collect();
+    let err = rb["truth_tracking_error_cm"].as_array().unwrap();
+    assert_eq!(err.len(), rows.len(), "truth messages against sitl-truth.csv rows");
+    for (e, row) in err.iter().zip(&rows) {
+        assert!((e.as_f64().unwrap() - row[6]).abs() <= 0.0051 + row[6].abs() * 1e-6, "{e} against {row:?}");
+    }
+    let depth = rb["truth_depth_m"].as_array().unwrap();
+    assert!(depth
+        .iter()
+        .zip(&rows)
+        .all(|(d, row)| (d.as_f64().unwrap() - row[3]).abs() <= 0.000051 + row[3].abs() * 1e-6));
+    assert_eq!(r["mcap"]["topics"], rb["topics"]);
+    let topics: Vec<&String> = rb["topics"].as_object().unwrap().keys().collect();
+    assert_eq!(
+        topics,
+        ["/down_camera/image_raw/compressed", "/truth", "/truth/camera_ned_m", "/truth/tracking_error_cm"],
+        "the twin records its frames and its truth only"
+    );
 
     // the vehicle's own survey of the dive, written once it was disarmed: its length is
     // about the line it followed
@@ -120,6 +148,54 @@ fn two_processes_fly_the_default_mission() {
     let first = rb["first_log_ns"].as_f64().unwrap();
     assert!(first > now_ns - 300e9 && first < now_ns, "first log time {first} ns, now {now_ns} ns");
     assert_eq!(rb["stamps_after_log_time"], 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `sitl --foxglove`: a real WebSocket client (tests/peers/foxglove_client.py) receives the
+/// twin's frames as it renders them, with no vehicle connected; the twin advertises its frames
+/// and its truth, nothing of the autonomy's.
+#[test]
+fn a_foxglove_client_sees_the_twins_camera_live() {
+    let python = cavepi_testkit::peer_python(
+        env!("CARGO_MANIFEST_DIR"),
+        "websockets, mcap_ros2, cv2",
+        "websockets==17.4 mcap==1.6.0 mcap-ros2-support==0.6.0 opencv-python-headless",
+    );
+    let dir = cavepi_testkit::temp_dir("sitl-live");
+    let mut sitl = start_sitl(&dir, &["--duration", "60", "--foxglove", "127.0.0.1:0"]);
+    let mut err = std::io::BufReader::new(sitl.child.stderr.take().unwrap());
+    let mut seen = String::new();
+    let url = loop {
+        let mut line = String::new();
+        assert!(std::io::BufRead::read_line(&mut err, &mut line).unwrap() > 0, "sitl said: {seen}");
+        seen.push_str(&line);
+        if let Some(rest) = line.strip_prefix("live view: ") {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/peers/foxglove_client.py");
+    let o = Command::new(&python).arg(&script).args([&url, "3", "0"]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let r: serde_json::Value = serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("no report ({e}): {stdout}\n{}", String::from_utf8_lossy(&o.stderr)));
+    assert_eq!(r["problems"], serde_json::json!([]), "{r}");
+    assert_eq!(r["subprotocol"], "foxglove.sdk.v1");
+    let images = r["images"].as_array().unwrap();
+    assert!(images.len() >= 3, "{r}");
+    for im in images {
+        assert_eq!(im[2], serde_json::json!([480, 640, 3]), "{im}");
+        assert!(im[3].as_f64().unwrap() > 10.0, "a blank frame: {im}");
+    }
+    let topics: Vec<&String> = r["advertised"].as_object().unwrap().keys().collect();
+    assert_eq!(
+        topics,
+        ["/down_camera/image_raw/compressed", "/truth", "/truth/camera_ned_m", "/truth/tracking_error_cm"],
+        "{r}"
+    );
+    interrupt(&sitl.child);
+    let st = wait_for(&mut sitl.child, Duration::from_secs(10), "cavepi sitl");
+    assert!(st.success());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
