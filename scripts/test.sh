@@ -2,7 +2,7 @@
 # The one test command (README.md): exactly what CI runs, in tiers.
 #   0. environment: a Python virtual environment with the peers we test against
 #      (tests/peers/requirements.txt: numpy, OpenCV, onnxruntime, brping, pymavlink,
-#      imageio-ffmpeg, cyclonedds, rosbags), created here if missing; from Debian gcc + linux-libc-dev
+#      imageio-ffmpeg, cyclonedds, rosbags, mcap, websockets, foxglove-sdk), created here if missing; from Debian gcc + linux-libc-dev
 #      (the V4L2 layout test), iproute2 + util-linux (the DDS tests' private network
 #      namespace, `unshare -rn`), survex (`cavern` and `dump3d` for the survey test) and
 #      chromium (headless, the report test) if missing

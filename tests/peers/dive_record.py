@@ -37,6 +37,8 @@ def read_rosbags(d: Path, problems):
     stamps_after_log = 0
     markers = 0
     first_log = last_log = None
+    camera_at = {}
+    paths = {}
     with AnyReader([d], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:
         out["types"] = {c.topic: c.msgtype for c in r.connections}
         for conn, t_ns, raw in r.messages():
@@ -62,6 +64,13 @@ def read_rosbags(d: Path, problems):
                 truth_err.append(float(m.data))
             elif conn.topic == "/truth":
                 truth_depth.append(json.loads(m.data)["depth_m"])
+            elif conn.topic == "/truth/camera_ned_m":
+                camera_at[stamp_ns(m.header)] = [m.point.x, m.point.y, m.point.z]
+            elif conn.topic in ("/truth/camera_path", "/map/caveline"):
+                p = m.poses[-1].pose.position
+                paths[conn.topic] = {"frame_id": m.header.frame_id, "poses": len(m.poses), "last": [p.x, p.y, p.z],
+                                     "pose_frames": sorted({q.header.frame_id for q in m.poses}),
+                                     "camera_ned_m_then": camera_at.get(stamp_ns(m.header))}
             elif conn.topic == "/map/markers":
                 markers += 1
                 if m.type not in (2, 4) or m.header.frame_id != "down_camera":
@@ -76,6 +85,7 @@ def read_rosbags(d: Path, problems):
     out["truth_depth_m"] = truth_depth
     out["stamps_after_log_time"] = stamps_after_log
     out["markers"] = markers
+    out["last_paths"] = paths
     out["first_log_ns"] = first_log
     out["last_log_ns"] = last_log
     return out

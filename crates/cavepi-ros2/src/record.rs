@@ -90,6 +90,8 @@ pub const TOPICS: &[Topic] = &[
     Topic { name: "/events", msg_type: "std_msgs/msg/String", about: "what the safety layer reported (rejected readings, safe stops), JSON", source: Source::Ticks },
     Topic { name: "/truth", msg_type: "std_msgs/msg/String", about: "the twin's ground truth, JSON (twin only)", source: Source::Truth },
     Topic { name: "/truth/camera_ned_m", msg_type: "geometry_msgs/msg/PointStamped", about: "the down camera's true position, NED, m (twin only)", source: Source::Truth },
+    Topic { name: "/truth/camera_path", msg_type: "nav_msgs/msg/Path", about: "the down camera's true track so far, a pose every 0.1 m, ENU (frame `map`, REP 103), m, once a second (twin only)", source: Source::Truth },
+    Topic { name: "/map/caveline", msg_type: "nav_msgs/msg/Path", about: "the guide line as laid in the world, ENU (frame `map`), m, every 5 s (twin only)", source: Source::Truth },
     Topic { name: "/truth/tracking_error_cm", msg_type: "std_msgs/msg/Float32", about: "the true signed distance from the camera to the line, cm (twin only)", source: Source::Truth },
 ];
 
@@ -112,6 +114,49 @@ pub struct PointStamped {
     pub header: Header,
     /// The point.
     pub point: Point,
+}
+
+/// `geometry_msgs/Pose`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Pose {
+    /// Position, m.
+    pub position: Point,
+    /// Orientation.
+    pub orientation: crate::msg::Quaternion,
+}
+
+/// `geometry_msgs/PoseStamped`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct PoseStamped {
+    /// Time and frame of the pose.
+    pub header: Header,
+    /// The pose.
+    pub pose: Pose,
+}
+
+/// `nav_msgs/Path`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct NavPath {
+    /// Time and frame of the path.
+    pub header: Header,
+    /// Its poses, in order.
+    pub poses: Vec<PoseStamped>,
+}
+
+/// Points NED (n, e, d), m, as a path in the ENU frame `map` (x east, y north, z up; REP 103),
+/// each pose unrotated, stamped with the path's header.
+pub fn enu_path(header: Header, points_ned_m: &[[f64; 3]]) -> NavPath {
+    let poses = points_ned_m
+        .iter()
+        .map(|&[n, e, d]| PoseStamped {
+            header: header.clone(),
+            pose: Pose {
+                position: Point { x: e, y: n, z: -d },
+                orientation: crate::msg::Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 },
+            },
+        })
+        .collect();
+    NavPath { header, poses }
 }
 
 /// `std_msgs/ColorRGBA`.
@@ -217,6 +262,14 @@ impl RosType for PointStamped {
     const PACKAGE: &'static str = "geometry_msgs";
     const NAME: &'static str = "PointStamped";
 }
+impl RosType for PoseStamped {
+    const PACKAGE: &'static str = "geometry_msgs";
+    const NAME: &'static str = "PoseStamped";
+}
+impl RosType for NavPath {
+    const PACKAGE: &'static str = "nav_msgs";
+    const NAME: &'static str = "Path";
+}
 
 /// A message type's `ros2msg` schema: its definition and, after it, each type it uses
 /// (`MSG: pkg/Name` blocks), as `ros2 bag` writes them.
@@ -267,6 +320,17 @@ impl Schema for PointStamped {
     const DEFINITION: &'static str = "std_msgs/Header header\ngeometry_msgs/Point point\n";
     const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME, POINT];
 }
+const POSE_STAMPED: (&str, &str) = ("geometry_msgs/PoseStamped", "std_msgs/Header header\ngeometry_msgs/Pose pose\n");
+const POSE: (&str, &str) =
+    ("geometry_msgs/Pose", "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n");
+impl Schema for PoseStamped {
+    const DEFINITION: &'static str = POSE_STAMPED.1;
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME, POSE, POINT, QUATERNION];
+}
+impl Schema for NavPath {
+    const DEFINITION: &'static str = "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n";
+    const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME, POSE_STAMPED, POSE, POINT, QUATERNION];
+}
 impl Schema for CompressedImage {
     const DEFINITION: &'static str = "std_msgs/Header header\nstring format\nuint8[] data\n";
     const USES: &'static [(&'static str, &'static str)] = &[HEADER, TIME];
@@ -312,6 +376,8 @@ pub fn schema_of(msg_type: &str) -> Option<String> {
         .or_else(|| is::<Float32>(msg_type))
         .or_else(|| is::<Point>(msg_type))
         .or_else(|| is::<PointStamped>(msg_type))
+        .or_else(|| is::<PoseStamped>(msg_type))
+        .or_else(|| is::<NavPath>(msg_type))
         .or_else(|| is::<CompressedImage>(msg_type))
         .or_else(|| is::<ImageMarker>(msg_type))
         .or_else(|| is::<Imu>(msg_type))
@@ -585,6 +651,13 @@ pub type MakeObserver<'a> = Box<dyn FnOnce(f64) -> Result<Option<cavepi_vehicle:
 /// 10 s and 40 frames).
 pub const QUEUE_LEN: usize = 256;
 
+/// The camera's true track keeps a point every this far, m.
+const TRACK_STEP_M: f64 = 0.1;
+/// The track is sent this often, s.
+const TRACK_EVERY_S: f64 = 1.0;
+/// The guide line is sent this often (for a live view that connects late), s.
+const CAVELINE_EVERY_S: f64 = 5.0;
+
 /// A dive record being written (see the module docs).
 pub struct DiveRecord {
     tx: Option<SyncSender<Job>>,
@@ -592,6 +665,12 @@ pub struct DiveRecord {
     channels: BTreeMap<&'static str, usize>,
     epoch_unix_s: f64,
     last_sonar_t_s: Option<f64>,
+    /// The camera's true track (NED, m), a point every `TRACK_STEP_M`, and when it was last sent.
+    truth_track: Vec<[f64; 3]>,
+    track_sent_s: Option<f64>,
+    /// The guide line (NED, m), sent every `CAVELINE_EVERY_S` with the truth.
+    caveline_ned_m: Vec<[f64; 3]>,
+    caveline_sent_s: Option<f64>,
     lossy: bool,
     dropped: u64,
     batch: Option<Vec<Job>>,
@@ -652,6 +731,10 @@ impl DiveRecord {
             channels: BTreeMap::new(),
             epoch_unix_s,
             last_sonar_t_s: None,
+            truth_track: Vec::new(),
+            track_sent_s: None,
+            caveline_ned_m: Vec::new(),
+            caveline_sent_s: None,
             lossy: outputs.lossy,
             dropped: 0,
             batch: None,
@@ -830,8 +913,14 @@ impl DiveRecord {
         self.put("/events", t_s, &StringMsg { data: serde_json::to_string(e)? })
     }
 
+    /// The guide line as laid (NED, m): the twin's, sent with its truth (`/map/caveline`).
+    pub fn set_caveline(&mut self, points_ned_m: &[[f64; 3]]) {
+        self.caveline_ned_m = points_ned_m.to_vec();
+    }
+
     /// The twin's ground truth at `t_s`: the whole of it as JSON, the camera's NED position and
-    /// the signed tracking error.
+    /// the signed tracking error; once a second the camera's track so far, every 5 s the
+    /// guide line.
     pub fn truth(
         &mut self,
         t_s: f64,
@@ -843,6 +932,26 @@ impl DiveRecord {
         let (header, _) = self.header(t_s, "ned");
         let [x, y, z] = camera_ned_m;
         self.put("/truth/camera_ned_m", t_s, &PointStamped { header, point: Point { x, y, z } })?;
+        let far = |a: &[f64; 3]| (a[0] - x).hypot(a[1] - y).hypot(a[2] - z) >= TRACK_STEP_M;
+        if self.truth_track.last().is_none_or(far) {
+            self.truth_track.push(camera_ned_m);
+        }
+        if self.track_sent_s.is_none_or(|t0| t_s >= t0 + TRACK_EVERY_S - 1e-9) {
+            self.track_sent_s = Some(t_s);
+            let (header, _) = self.header(t_s, "map");
+            let mut track = self.truth_track.clone();
+            if track.last() != Some(&camera_ned_m) {
+                track.push(camera_ned_m);
+            }
+            self.put_later("/truth/camera_path", t_s, move || Ok(enu_path(header, &track)))?;
+        }
+        if !self.caveline_ned_m.is_empty() && self.caveline_sent_s.is_none_or(|t0| t_s >= t0 + CAVELINE_EVERY_S - 1e-9)
+        {
+            self.caveline_sent_s = Some(t_s);
+            let (header, _) = self.header(t_s, "map");
+            let line = self.caveline_ned_m.clone();
+            self.put_later("/map/caveline", t_s, move || Ok(enu_path(header, &line)))?;
+        }
         self.put("/truth/tracking_error_cm", t_s, &Float32 { data: tracking_error_cm as f32 })
     }
 
@@ -1213,6 +1322,8 @@ mod tests {
         check::<Float32>();
         check::<Point>();
         check::<PointStamped>();
+        check::<PoseStamped>();
+        check::<NavPath>();
         check::<CompressedImage>();
         check::<Imu>();
         check::<FluidPressure>();

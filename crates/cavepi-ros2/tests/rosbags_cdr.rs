@@ -9,7 +9,7 @@ use cavepi_ros2::msg::{
     Float32, Float32MultiArray, FluidPressure, Header, Image, Imu, Int32, MultiArrayDimension, MultiArrayLayout, Point,
     Quaternion, Range, RosType, StringMsg, Time, Vector3,
 };
-use cavepi_ros2::record::{ColorRgba, CompressedImage, Duration, ImageMarker, PointStamped};
+use cavepi_ros2::record::{enu_path, ColorRgba, CompressedImage, Duration, ImageMarker, NavPath, PointStamped};
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::path::Path;
@@ -81,6 +81,8 @@ fn cases() -> Vec<Value> {
             data: vec![0xff, 0xd8, 7, 0xff, 0xd9],
         }),
         case(&PointStamped { header: header("ned"), point: Point { x: 1.5, y: -2.25, z: 0.75 } }),
+        case(&enu_path(header("map"), &[[1.0, 2.0, 3.0], [-0.5, 4.25, 0.125]])),
+        case(&NavPath { header: header("map"), poses: vec![] }),
         case(&ImageMarker {
             header: header("down_camera"),
             ns: "line".into(),
@@ -132,6 +134,7 @@ fn rosbags_reads_and_writes_every_message_as_we_do() {
         "sensor_msgs/msg/FluidPressure",
         "sensor_msgs/msg/CompressedImage",
         "geometry_msgs/msg/PointStamped",
+        "nav_msgs/msg/Path",
         "visualization_msgs/msg/ImageMarker",
     ] {
         assert!(types.contains(t), "{t} not checked");

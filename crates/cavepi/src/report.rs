@@ -33,6 +33,16 @@ impl RunObserver for SimRecorder {
     }
 }
 
+/// The world's guide line as laid (NED, m), a loop closed by its first point.
+pub fn caveline_ned_m(world: &World) -> Vec<[f64; 3]> {
+    let c = &world.caveline;
+    let mut points = c.points.clone();
+    if c.closed {
+        points.extend(c.points.first().copied());
+    }
+    points
+}
+
 /// Where a host's record goes: a rosbag2 directory, a live Foxglove view, or both.
 #[derive(Debug, Clone, Default)]
 pub struct RecordArgs {
@@ -153,7 +163,12 @@ pub fn run_and_report(
                 perception: perception.clone(),
                 frames: record.frames,
             };
-            Some(SimRecorder(Recorder::create_with(outputs, 0.0, &meta)?))
+            let mut r = Recorder::create_with(outputs, 0.0, &meta)?;
+            r.with(|r| {
+                r.set_caveline(&caveline_ned_m(world));
+                Ok(())
+            });
+            Some(SimRecorder(r))
         }
         None => None,
     };

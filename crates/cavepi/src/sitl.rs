@@ -282,11 +282,14 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         perception: "none: the twin's own frames, as rendered".into(),
         frames: a.mcap_frames,
     };
-    let recorder: Option<SharedRecorder> = record_args
-        .outputs()?
-        .map(|o| Recorder::create_with(o, 0.0, &meta))
-        .transpose()?
-        .map(|r| Arc::new(Mutex::new(r)));
+    let recorder: Option<SharedRecorder> =
+        record_args.outputs()?.map(|o| Recorder::create_with(o, 0.0, &meta)).transpose()?.map(|mut r| {
+            r.with(|r| {
+                r.set_caveline(&crate::report::caveline_ned_m(&world));
+                Ok(())
+            });
+            Arc::new(Mutex::new(r))
+        });
     let frames_sent = Arc::new(AtomicU64::new(0));
     let mut cam_threads = Vec::new();
     let mut ros_txt = String::new();

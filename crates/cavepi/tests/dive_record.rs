@@ -48,6 +48,59 @@ fn same_series(what: &str, theirs: &Value, ours: &[f64], decimals: i32) {
     }
 }
 
+/// The topics docs/foxglove-layout.json shows and the type each panel needs; the file must be
+/// what scripts/foxglove_layout.py makes with the Foxglove SDK's layout types (PyPI
+/// `foxglove-sdk`), so every panel and setting in it is one the SDK knows.
+fn layout_topics() -> Vec<(String, &'static str)> {
+    let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "foxglove.layouts", "foxglove-sdk==0.30.3");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let o = Command::new(&python).arg(root.join("scripts/foxglove_layout.py")).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let shipped = std::fs::read_to_string(root.join("docs/foxglove-layout.json")).unwrap();
+    assert!(
+        String::from_utf8_lossy(&o.stdout) == shipped,
+        "docs/foxglove-layout.json is not scripts/foxglove_layout.py's output: run it with the file as its argument"
+    );
+    let layout: Value = serde_json::from_str(&shipped).unwrap();
+    let mut out = Vec::new();
+    fn walk(v: &Value, out: &mut Vec<(String, &'static str)>) {
+        match v {
+            Value::Object(m) => {
+                if let Some(t) = m.get("imageTopic").and_then(Value::as_str) {
+                    out.push((t.into(), "sensor_msgs/msg/CompressedImage"));
+                }
+                for t in m.get("annotations").and_then(Value::as_object).into_iter().flat_map(|a| a.keys()) {
+                    out.push((t.clone(), "visualization_msgs/msg/ImageMarker"));
+                }
+                if m.get("panelType").and_then(Value::as_str) == Some("ThreeDee") {
+                    for t in m["config"]["topics"].as_object().unwrap().keys() {
+                        out.push((t.clone(), "nav_msgs/msg/Path"));
+                    }
+                }
+                let field = match m.get("panelType").and_then(Value::as_str) {
+                    Some("Plot") => Some("std_msgs/msg/Float32"),
+                    Some("StateTransitions") => Some("std_msgs/msg/String"),
+                    _ => None,
+                };
+                if let Some(ty) = field {
+                    for p in m["config"]["paths"].as_array().unwrap() {
+                        let value = p["value"].as_str().unwrap();
+                        let (topic, field) = value.split_once('.').unwrap();
+                        assert_eq!(field, "data", "{value}");
+                        out.push((topic.into(), ty));
+                    }
+                }
+                m.values().for_each(|x| walk(x, out));
+            }
+            Value::Array(a) => a.iter().for_each(|x| walk(x, out)),
+            _ => {}
+        }
+    }
+    walk(&layout, &mut out);
+    assert_eq!(out.len(), 8, "{out:?}");
+    out
+}
+
 #[test]
 fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
     let dir = cavepi_testkit::temp_dir("dive-record");
@@ -90,6 +143,21 @@ fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
     let depth = column(&a, "depth_m");
     same_series("depth_m", &rb["truth_depth_m"], &depth, 4);
     assert!(depth.iter().fold(0.0f64, |m, d| m.max(*d)) > 0.3, "the vehicle never dived");
+    // the paths Foxglove's 3D panel draws, ENU in `map`: the last track ends where the camera
+    // was when it was sent, the line is the world's (tank-rectangle: a closed rectangle, 5 points)
+    let track = &rb["last_paths"]["/truth/camera_path"];
+    assert_eq!((&track["frame_id"], &track["pose_frames"]), (&serde_json::json!("map"), &serde_json::json!(["map"])));
+    let [n, e, d] = [0, 1, 2].map(|k| track["camera_ned_m_then"][k].as_f64().unwrap());
+    assert_eq!(track["last"], serde_json::json!([e, n, -d]), "{track}");
+    assert!(track["poses"].as_u64().unwrap() >= 5, "{track}");
+    assert_eq!(count("/truth/camera_path"), 30, "once a second");
+    let line = &rb["last_paths"]["/map/caveline"];
+    assert_eq!(line["poses"], 5, "{line}");
+    assert_eq!(count("/map/caveline"), 6, "every 5 s");
+    // every topic of the shipped Foxglove layout is in the record, with a type its panel draws
+    for (topic, want) in layout_topics() {
+        assert_eq!(rb["types"][&topic], want, "{topic} of docs/foxglove-layout.json");
+    }
     // the mcap package decoded every message from the file's own schemas, ros2 profile
     assert_eq!(mc["profile"], "ros2");
     assert_eq!(mc["topics"], rb["topics"]);

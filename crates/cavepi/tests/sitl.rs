@@ -94,7 +94,14 @@ fn two_processes_fly_the_default_mission() {
     let topics: Vec<&String> = rb["topics"].as_object().unwrap().keys().collect();
     assert_eq!(
         topics,
-        ["/down_camera/image_raw/compressed", "/truth", "/truth/camera_ned_m", "/truth/tracking_error_cm"],
+        [
+            "/down_camera/image_raw/compressed",
+            "/map/caveline",
+            "/truth",
+            "/truth/camera_ned_m",
+            "/truth/camera_path",
+            "/truth/tracking_error_cm"
+        ],
         "the twin records its frames and its truth only"
     );
 
@@ -190,7 +197,14 @@ fn a_foxglove_client_sees_the_twins_camera_live() {
     let topics: Vec<&String> = r["advertised"].as_object().unwrap().keys().collect();
     assert_eq!(
         topics,
-        ["/down_camera/image_raw/compressed", "/truth", "/truth/camera_ned_m", "/truth/tracking_error_cm"],
+        [
+            "/down_camera/image_raw/compressed",
+            "/map/caveline",
+            "/truth",
+            "/truth/camera_ned_m",
+            "/truth/camera_path",
+            "/truth/tracking_error_cm"
+        ],
         "{r}"
     );
     interrupt(&sitl.child);
