@@ -39,6 +39,7 @@ def read_rosbags(d: Path, problems):
     first_log = last_log = None
     camera_at = {}
     paths = {}
+    faults = []
     with AnyReader([d], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as r:
         out["types"] = {c.topic: c.msgtype for c in r.connections}
         for conn, t_ns, raw in r.messages():
@@ -64,6 +65,8 @@ def read_rosbags(d: Path, problems):
                 truth_err.append(float(m.data))
             elif conn.topic == "/truth":
                 truth_depth.append(json.loads(m.data)["depth_m"])
+            elif conn.topic == "/truth/faults":
+                faults.append(json.loads(m.data))
             elif conn.topic == "/truth/camera_ned_m":
                 camera_at[stamp_ns(m.header)] = [m.point.x, m.point.y, m.point.z]
             elif conn.topic in ("/truth/camera_path", "/map/caveline"):
@@ -86,6 +89,7 @@ def read_rosbags(d: Path, problems):
     out["stamps_after_log_time"] = stamps_after_log
     out["markers"] = markers
     out["last_paths"] = paths
+    out["faults"] = faults
     out["first_log_ns"] = first_log
     out["last_log_ns"] = last_log
     return out

@@ -58,6 +58,8 @@ pub trait StepObserver {
     fn frame(&mut self, _t_s: f64, _image: &RgbImage, _obs: &LineObservation) {}
     /// A control tick.
     fn tick(&mut self, _tick: &Tick) {}
+    /// A front-camera frame the host received at `t_s` (the camera the diver shows QR codes to).
+    fn front_frame(&mut self, _t_s: f64, _image: &RgbImage) {}
 }
 
 /// The observer that looks at nothing.

@@ -240,6 +240,7 @@ pub fn run_perception_node(
     let mut front_seq = 0u64;
     let to_perception = Arc::new(Latest::default());
     let (tx, rx) = mpsc::channel();
+    let front_observer = observer.clone();
     start_perception(to_perception.clone(), perception, segmenter, clock.clone(), tx, stop.clone(), observer)?;
 
     let mut kept: VecDeque<Frame> = VecDeque::with_capacity(KEPT_FRAMES);
@@ -269,6 +270,9 @@ pub fn run_perception_node(
                 let header =
                     Header { stamp: Time::from_secs_f64(epoch_unix_s + f.t_recv_s), frame_id: "front_camera".into() };
                 out.put(observation::rgb_image(header, &f.image), log, t);
+                if let Some(o) = &front_observer {
+                    o.lock().unwrap_or_else(|p| p.into_inner()).front_frame(f.t_recv_s, &f.image);
+                }
             }
         }
         if let Some(c) = from_topic.as_mut() {

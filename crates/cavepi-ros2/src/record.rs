@@ -50,6 +50,8 @@ pub const JPEG_QUALITY: u8 = 80;
 pub enum Source {
     /// Each down-camera frame (the perception's, or the twin's as it renders them).
     Camera,
+    /// Each front-camera frame, where the host has a front camera.
+    FrontCamera,
     /// What the perception made of each frame.
     Frames,
     /// Each control tick (the autonomy).
@@ -74,6 +76,7 @@ pub struct Topic {
 /// The record's topics.
 pub const TOPICS: &[Topic] = &[
     Topic { name: "/down_camera/image_raw/compressed", msg_type: "sensor_msgs/msg/CompressedImage", about: "every processed down-camera frame, JPEG (or PNG)", source: Source::Camera },
+    Topic { name: "/front_camera/image_raw/compressed", msg_type: "sensor_msgs/msg/CompressedImage", about: "every front-camera frame received (the camera the diver shows QR codes to), JPEG (or PNG)", source: Source::FrontCamera },
     Topic { name: "/map/markers", msg_type: "visualization_msgs/msg/ImageMarker", about: "the overlay of each frame: the mask's samples (POINTS, green, id 0) and the fitted segments (LINE_LIST, yellow, id 1), px", source: Source::Frames },
     Topic { name: "/line_observation", msg_type: "std_msgs/msg/String", about: "the whole line observation of the frame, JSON", source: Source::Frames },
     Topic { name: "/angle", msg_type: "std_msgs/msg/Float32", about: "the planner's heading error psi, deg, per delivered observation", source: Source::Ticks },
@@ -92,6 +95,7 @@ pub const TOPICS: &[Topic] = &[
     Topic { name: "/truth/camera_ned_m", msg_type: "geometry_msgs/msg/PointStamped", about: "the down camera's true position, NED, m (twin only)", source: Source::Truth },
     Topic { name: "/truth/camera_path", msg_type: "nav_msgs/msg/Path", about: "the down camera's true track so far, a pose every 0.1 m, ENU (frame `map`, REP 103), m, once a second (twin only)", source: Source::Truth },
     Topic { name: "/map/caveline", msg_type: "nav_msgs/msg/Path", about: "the guide line as laid in the world, ENU (frame `map`), m, every 5 s (twin only)", source: Source::Truth },
+    Topic { name: "/truth/faults", msg_type: "std_msgs/msg/String", about: "each injected fault as it starts and ends, JSON (twin only)", source: Source::Truth },
     Topic { name: "/truth/tracking_error_cm", msg_type: "std_msgs/msg/Float32", about: "the true signed distance from the camera to the line, cm (twin only)", source: Source::Truth },
 ];
 
@@ -651,6 +655,20 @@ pub type MakeObserver<'a> = Box<dyn FnOnce(f64) -> Result<Option<cavepi_vehicle:
 /// 10 s and 40 frames).
 pub const QUEUE_LEN: usize = 256;
 
+/// A fault the twin injects, as its record shows it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InjectedFault {
+    /// The fault as configured (its `[[faults]]` table), JSON.
+    pub spec: serde_json::Value,
+    /// When it starts, s of twin time.
+    pub from_s: f64,
+    /// When it ends (`None`: at the end of the run).
+    pub to_s: Option<f64>,
+}
+
+/// The front camera's frame id.
+pub const FRONT_CAMERA_FRAME: &str = "front_camera";
+
 /// The camera's true track keeps a point every this far, m.
 const TRACK_STEP_M: f64 = 0.1;
 /// The track is sent this often, s.
@@ -671,6 +689,8 @@ pub struct DiveRecord {
     /// The guide line (NED, m), sent every `CAVELINE_EVERY_S` with the truth.
     caveline_ned_m: Vec<[f64; 3]>,
     caveline_sent_s: Option<f64>,
+    /// The twin's injected faults and whether each acted at the last truth sample.
+    faults: Vec<(InjectedFault, bool)>,
     lossy: bool,
     dropped: u64,
     batch: Option<Vec<Job>>,
@@ -735,6 +755,7 @@ impl DiveRecord {
             track_sent_s: None,
             caveline_ned_m: Vec::new(),
             caveline_sent_s: None,
+            faults: Vec::new(),
             lossy: outputs.lossy,
             dropped: 0,
             batch: None,
@@ -835,6 +856,13 @@ impl DiveRecord {
         self.batch(|r| r.image_message(t_s, image).map(|_| ()))
     }
 
+    /// A front-camera frame received at `t_s` (JPEG).
+    pub fn front_frame(&mut self, t_s: f64, image: &RgbImage) -> Result<()> {
+        let (header, log_ns) = self.header(t_s, FRONT_CAMERA_FRAME);
+        let cam = self.channel::<CompressedImage>("/front_camera/image_raw/compressed")?;
+        self.send(Job::Image { channel: cam, log_ns, header, image: image.clone() })
+    }
+
     fn image_message(&mut self, t_s: f64, image: &RgbImage) -> Result<Header> {
         let (header, log_ns) = self.header(t_s, crate::observation::DOWN_CAMERA_FRAME);
         let cam = self.channel::<CompressedImage>("/down_camera/image_raw/compressed")?;
@@ -913,6 +941,11 @@ impl DiveRecord {
         self.put("/events", t_s, &StringMsg { data: serde_json::to_string(e)? })
     }
 
+    /// The faults the twin injects: `/truth/faults` says when each starts and ends.
+    pub fn set_faults(&mut self, faults: Vec<InjectedFault>) {
+        self.faults = faults.into_iter().map(|f| (f, false)).collect();
+    }
+
     /// The guide line as laid (NED, m): the twin's, sent with its truth (`/map/caveline`).
     pub fn set_caveline(&mut self, points_ned_m: &[[f64; 3]]) {
         self.caveline_ned_m = points_ned_m.to_vec();
@@ -932,6 +965,16 @@ impl DiveRecord {
         let (header, _) = self.header(t_s, "ned");
         let [x, y, z] = camera_ned_m;
         self.put("/truth/camera_ned_m", t_s, &PointStamped { header, point: Point { x, y, z } })?;
+        for k in 0..self.faults.len() {
+            let (f, was) = &self.faults[k];
+            let now = t_s + 1e-9 >= f.from_s && f.to_s.is_none_or(|to| t_s < to - 1e-9);
+            if now != *was {
+                let state = if now { "starts" } else { "ends" };
+                let data = serde_json::to_string(&serde_json::json!({ "t_s": t_s, "state": state, "fault": f.spec }))?;
+                self.faults[k].1 = now;
+                self.put("/truth/faults", t_s, &StringMsg { data })?;
+            }
+        }
         let far = |a: &[f64; 3]| (a[0] - x).hypot(a[1] - y).hypot(a[2] - z) >= TRACK_STEP_M;
         if self.truth_track.last().is_none_or(far) {
             self.truth_track.push(camera_ned_m);
@@ -1011,6 +1054,10 @@ impl StepObserver for Recorder {
 
     fn tick(&mut self, tick: &Tick) {
         self.with(|r| r.tick(tick));
+    }
+
+    fn front_frame(&mut self, t_s: f64, image: &RgbImage) {
+        self.with(|r| r.front_frame(t_s, image));
     }
 }
 

@@ -216,6 +216,9 @@ pub fn control_loop(
         if let Some(f) = inputs.front.take_newer(front_seen, std::time::Duration::ZERO) {
             front_seen = f.seq;
             log.put(t, "front_frame_in", json!({ "seq": f.seq, "src_t_us": f.src_t_us, "t_recv_s": f.t_recv_s }));
+            if let Some(o) = inputs.observer {
+                o.lock().unwrap_or_else(|p| p.into_inner()).front_frame(f.t_recv_s, &f.image);
+            }
         }
 
         // perception results, with the attitude and bottom range at their capture

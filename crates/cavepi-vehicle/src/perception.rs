@@ -41,6 +41,12 @@ impl StepObserver for Observers {
             o.lock().unwrap_or_else(|p| p.into_inner()).tick(tick);
         }
     }
+
+    fn front_frame(&mut self, t_s: f64, image: &cavepi_core::messages::RgbImage) {
+        for o in &self.0 {
+            o.lock().unwrap_or_else(|p| p.into_inner()).front_frame(t_s, image);
+        }
+    }
 }
 
 /// Spawns the thread `perception`: each new frame of `latest` (stamped on receipt) becomes a

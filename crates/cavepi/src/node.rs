@@ -246,7 +246,12 @@ fn perception(a: PerceptionArgs) -> Result<()> {
         frames: FrameFormat::Jpeg,
     };
     let slot = RefCell::new(None);
-    let make = node_recorder(&a.record, &a.out, meta, &[Source::Camera, Source::Frames], &slot);
+    let sources: &'static [Source] = if front.is_some() {
+        &[Source::Camera, Source::FrontCamera, Source::Frames]
+    } else {
+        &[Source::Camera, Source::Frames]
+    };
+    let make = node_recorder(&a.record, &a.out, meta, sources, &slot);
     let res =
         cavepi_ros2::run_perception_node(camera, front, perception, segmenter, &node_cfg, &mut log, &interrupted, make);
     crate::report::finish_record("perception node", slot.into_inner());

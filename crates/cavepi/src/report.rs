@@ -43,6 +43,18 @@ pub fn caveline_ned_m(world: &World) -> Vec<[f64; 3]> {
     points
 }
 
+/// The faults `cfg` injects, for the twin's record (`/truth/faults`).
+pub fn injected_faults(cfg: &RunConfig) -> Vec<cavepi_ros2::record::InjectedFault> {
+    cfg.faults
+        .iter()
+        .map(|f| cavepi_ros2::record::InjectedFault {
+            spec: serde_json::to_value(f).unwrap_or_default(),
+            from_s: f.at_s,
+            to_s: f.duration_s.map(|d| f.at_s + d),
+        })
+        .collect()
+}
+
 /// Where a host's record goes: a rosbag2 directory, a live Foxglove view, or both.
 #[derive(Debug, Clone, Default)]
 pub struct RecordArgs {
@@ -166,6 +178,7 @@ pub fn run_and_report(
             let mut r = Recorder::create_with(outputs, 0.0, &meta)?;
             r.with(|r| {
                 r.set_caveline(&caveline_ned_m(world));
+                r.set_faults(injected_faults(cfg));
                 Ok(())
             });
             Some(SimRecorder(r))

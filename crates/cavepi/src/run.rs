@@ -304,7 +304,11 @@ pub(crate) fn run(a: RunArgs) -> Result<()> {
         frames: a.mcap_frames,
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: 0.0,
-        sources: &[Source::Camera, Source::Frames, Source::Ticks],
+        sources: if a.front_camera.is_some() {
+            &[Source::Camera, Source::FrontCamera, Source::Frames, Source::Ticks]
+        } else {
+            &[Source::Camera, Source::Frames, Source::Ticks]
+        },
         // the control loop never waits for its record
         lossy: true,
     };

@@ -74,8 +74,9 @@ pub(crate) struct SitlArgs {
     #[arg(long, default_value = "runs/sitl")]
     out: PathBuf,
     /// Write the twin's dive record into <out>/dive/: a rosbag2 directory (metadata.yaml and an
-    /// MCAP file) of the down-camera frames as rendered (after camera faults) and the ground
-    /// truth, stamped with twin time (docs/record.md). The vehicle's side is `run --mcap`.
+    /// MCAP file) of the camera frames as rendered (the down camera's after camera faults; the
+    /// front camera's with --front-camera-bind) and the ground truth, stamped with twin time
+    /// (docs/record.md). The vehicle's side is `run --mcap`.
     #[arg(long)]
     mcap: bool,
     /// How the record stores camera frames: `jpeg` (small) or `png` (lossless).
@@ -183,7 +184,11 @@ fn camera_loop(
         }
         if let Some(r) = &record {
             // a slow writer drops whole frames (counted): the twin never waits for it
-            r.lock().unwrap_or_else(|p| p.into_inner()).with(|r| r.camera_frame(snap.t_s, &frame.image));
+            let mut r = r.lock().unwrap_or_else(|p| p.into_inner());
+            match camera {
+                CameraKind::Down => r.with(|r| r.camera_frame(snap.t_s, &frame.image)),
+                CameraKind::Front => r.with(|r| r.front_frame(snap.t_s, &frame.image)),
+            }
         }
         let t_us = (snap.t_s * 1e6).round() as u64;
         let mut delivered = server.broadcast(t_us, &frame.image) > 0;
@@ -272,7 +277,11 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         frames: a.mcap_frames,
         foxglove: a.foxglove.clone(),
         foxglove_wait_s: 0.0,
-        sources: &[Source::Camera, Source::Truth],
+        sources: if a.front_camera_bind.is_some() {
+            &[Source::Camera, Source::FrontCamera, Source::Truth]
+        } else {
+            &[Source::Camera, Source::Truth]
+        },
         // the twin runs in real time: it never waits for its record
         lossy: true,
     };
@@ -286,6 +295,7 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
         record_args.outputs()?.map(|o| Recorder::create_with(o, 0.0, &meta)).transpose()?.map(|mut r| {
             r.with(|r| {
                 r.set_caveline(&crate::report::caveline_ned_m(&world));
+                r.set_faults(crate::report::injected_faults(&cfg));
                 Ok(())
             });
             Arc::new(Mutex::new(r))
@@ -295,8 +305,7 @@ pub(crate) fn sitl(a: SitlArgs) -> Result<()> {
     let mut ros_txt = String::new();
     for (server, kind) in std::iter::once((cam, CameraKind::Down)).chain(front.map(|f| (f, CameraKind::Front))) {
         let (twin, stop, sent) = (twin.clone(), stop.clone(), frames_sent.clone());
-        // the record holds the down camera
-        let record = recorder.clone().filter(|_| kind == CameraKind::Down);
+        let record = recorder.clone();
         let topic = match ros_node.as_mut() {
             Some(node) => {
                 let t = if kind == CameraKind::Down { topics::SITL_DOWN_IMAGE } else { topics::SITL_FRONT_IMAGE };

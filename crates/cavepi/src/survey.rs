@@ -1,6 +1,7 @@
 //! The dive's cave survey as files: `survey.svx` (Survex), `survey.csv` (the stations), and in
-//! the twin its error against the ground truth. `cavepi sim` writes them into its run folder;
-//! `cavepi survey RECORD` makes them from any host's dive record (docs/survey.md).
+//! the twin its error against the ground truth. `cavepi sim` and `cavepi run` write them into
+//! their run folders; `cavepi survey RECORD` makes them from any host's dive record
+//! (docs/survey.md).
 
 use anyhow::{Context, Result};
 use cavepi_autonomy::survey::{DistanceSource, Station, Survey, VisualStats};

@@ -101,6 +101,30 @@ fn layout_topics() -> Vec<(String, &'static str)> {
     out
 }
 
+/// An injected fault is in the twin's record as it starts and ends, and the safety layer's
+/// reaction beside it.
+#[test]
+fn the_twins_record_says_when_a_fault_starts_and_ends() {
+    let dir = cavepi_testkit::temp_dir("dive-fault");
+    let o = Command::new(BIN)
+        .args(["sim", "--duration", "20", "--no-plots", "--quiet", "--mcap", "--fault", "imu-nan@12+3", "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = common::read_dive_record(&dir.join("dive"));
+    let faults = r["rosbags"]["faults"].as_array().unwrap();
+    assert_eq!(faults.len(), 2, "{faults:?}");
+    assert_eq!((&faults[0]["state"], &faults[1]["state"]), (&serde_json::json!("starts"), &serde_json::json!("ends")));
+    assert!((faults[0]["t_s"].as_f64().unwrap() - 12.0).abs() < 1e-6, "{faults:?}");
+    assert!((faults[1]["t_s"].as_f64().unwrap() - 15.0).abs() < 1e-6, "{faults:?}");
+    assert_eq!(faults[0]["fault"]["kind"], "imu-nan", "{faults:?}");
+    // the safety layer rejected the readings meanwhile
+    assert!(r["rosbags"]["topics"]["/events"].as_u64().unwrap_or(0) > 0, "{}", r["rosbags"]["topics"]);
+    assert_eq!(r["rosbags"]["types"]["/truth/faults"], "std_msgs/msg/String");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
     let dir = cavepi_testkit::temp_dir("dive-record");

@@ -203,6 +203,7 @@ fn a_foxglove_client_sees_the_twins_camera_live() {
             "/truth",
             "/truth/camera_ned_m",
             "/truth/camera_path",
+            "/truth/faults",
             "/truth/tracking_error_cm"
         ],
         "{r}"
@@ -210,6 +211,41 @@ fn a_foxglove_client_sees_the_twins_camera_live() {
     interrupt(&sitl.child);
     let st = wait_for(&mut sitl.child, Duration::from_secs(10), "cavepi sitl");
     assert!(st.success());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// With a front camera on both sides, both records hold its frames: the twin's every frame it
+/// rendered, the vehicle's every frame its log says it received.
+#[test]
+fn both_records_hold_the_front_camera() {
+    let dir = cavepi_testkit::temp_dir("sitl-front");
+    let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "40", "--mcap", "--front-camera-bind", "127.0.0.1:0"]);
+    let front = sitl.front_camera.clone().expect("sitl printed no front_camera");
+    let mut run = start_run(
+        &sitl,
+        &dir.join("run"),
+        &["--classical", "--duration", "12", "--mcap", "--front-camera", front.as_str()],
+    );
+    let st = wait_for(&mut run, Duration::from_secs(40), "cavepi run");
+    let run_err = stderr_of(&mut run);
+    assert!(st.success(), "run failed ({st}):\n{run_err}");
+    interrupt(&sitl.child);
+    let st = wait_for(&mut sitl.child, Duration::from_secs(10), "cavepi sitl");
+    assert!(st.success(), "{}", stderr_of(&mut sitl.child));
+
+    let log = std::fs::read_to_string(dir.join("run/run-log.jsonl")).unwrap();
+    let received = log.lines().filter(|l| l.contains("\"front_frame_in\"")).count() as u64;
+    assert!(received > 10, "{received} front frames received");
+    let vehicle = common::read_dive_record(&dir.join("run/dive"));
+    let topics = &vehicle["rosbags"]["topics"];
+    assert_eq!(topics["/front_camera/image_raw/compressed"], received, "{topics}");
+    assert_eq!(vehicle["rosbags"]["types"]["/front_camera/image_raw/compressed"], "sensor_msgs/msg/CompressedImage");
+    let twin = common::read_dive_record(&dir.join("sitl/dive"));
+    let rendered = twin["rosbags"]["topics"]["/front_camera/image_raw/compressed"].as_u64().unwrap();
+    assert!(rendered >= received, "the twin recorded {rendered} front frames, the vehicle received {received}");
+    // both cameras at the same rate
+    let down = twin["rosbags"]["topics"]["/down_camera/image_raw/compressed"].as_u64().unwrap();
+    assert!(down.abs_diff(rendered) <= 2, "{}", twin["rosbags"]["topics"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -16,6 +16,8 @@ pub struct Sitl {
     pub mavlink: String,
     pub sonar: String,
     pub camera: String,
+    /// The front camera's stream, with `--front-camera-bind`.
+    pub front_camera: Option<String>,
 }
 
 /// Starts `cavepi sitl --out out` plus `extra` on ephemeral ports and waits for its
@@ -41,12 +43,13 @@ pub fn start_sitl(out: &Path, extra: &[&str], stderr: Stdio) -> Sitl {
             .to_string()
     };
     let (mavlink, sonar, camera) = (field("mavlink="), field("sonar="), field("camera="));
+    let front_camera = line.split_whitespace().find_map(|w| w.strip_prefix("front_camera=")).map(String::from);
     // keep draining stdout so the child never blocks on a full pipe
     std::thread::spawn(move || {
         let mut rest = String::new();
         let _ = stdout.read_to_string(&mut rest);
     });
-    Sitl { child, mavlink, sonar, camera }
+    Sitl { child, mavlink, sonar, camera, front_camera }
 }
 
 impl Drop for Sitl {
