@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 pub(crate) struct ReportArgs {
     /// The run's folder (`sim --out`, `run --out`, a node's `--out`): summary.json,
     /// samples.csv, the plots, dive/ (the record, for frames, phases, heading error and
-    /// events) and survey.csv, whichever are there.
+    /// events), survey.csv and survey.json, whichever are there.
     run_dir: PathBuf,
     /// The page to write (default: RUN_DIR/report.html).
     #[arg(long)]
