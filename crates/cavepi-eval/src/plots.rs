@@ -57,7 +57,9 @@ pub struct Series<'a> {
     pub color: (u8, u8, u8),
 }
 
-fn range(points: impl Iterator<Item = f64>) -> (f64, f64) {
+/// The axis range of `points`: their finite span padded by 5 % each side (a unit span around
+/// a constant, (0, 1) for none).
+pub fn axis_range(points: impl Iterator<Item = f64>) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for p in points {
         if p.is_finite() {
@@ -87,8 +89,8 @@ pub fn time_series(
     register_font();
     let root = BitMapBackend::new(file, (1000, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(perr(file))?;
-    let (x0, x1) = range(series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
-    let (y0, y1) = range(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
+    let (x0, x1) = axis_range(series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
+    let (y0, y1) = axis_range(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
     let mut chart = ChartBuilder::on(&root)
         .caption(title, ("sans-serif", 22))
         .margin(12)
@@ -143,8 +145,8 @@ pub fn top_view(file: &Path, v: &TopView) -> Result<(), PlotError> {
     register_font();
     let all_e = v.line.iter().chain(v.path).map(|p| p.1).chain(v.walls.iter().flat_map(|w| [w.0 .1, w.1 .1]));
     let all_n = v.line.iter().chain(v.path).map(|p| p.0).chain(v.walls.iter().flat_map(|w| [w.0 .0, w.1 .0]));
-    let (e0, e1) = range(all_e);
-    let (n0, n1) = range(all_n);
+    let (e0, e1) = axis_range(all_e);
+    let (n0, n1) = axis_range(all_n);
     // equal scale: pad the shorter side
     let (w_m, h_m) = (e1 - e0, n1 - n0);
     let side = w_m.max(h_m);

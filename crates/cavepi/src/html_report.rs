@@ -9,6 +9,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use base64::Engine;
 use cavepi_autonomy::Decision;
 use cavepi_core::messages::{LineObservation, RgbImage, TrackingSignal};
+use cavepi_eval::plots::axis_range;
 use cavepi_ros2::msg::Header;
 use cavepi_ros2::record::{jpeg, overlay_markers, read_dive, Dive, ImageMarker};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -315,22 +316,6 @@ fn nice_step(span: f64, n: f64) -> f64 {
     [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * p).find(|s| *s >= raw).unwrap_or(10.0 * p)
 }
 
-fn bounds(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for v in values.filter(|v| v.is_finite()) {
-        lo = lo.min(v);
-        hi = hi.max(v);
-    }
-    if !lo.is_finite() {
-        return (0.0, 1.0);
-    }
-    if hi - lo < 1e-9 {
-        return (lo - 0.5, hi + 0.5);
-    }
-    let pad = 0.05 * (hi - lo);
-    (lo - pad, hi + pad)
-}
-
 /// (x, y) points.
 type Series = Vec<(f64, f64)>;
 
@@ -355,8 +340,8 @@ fn svg_chart(
     down: bool,
 ) -> String {
     let (w, h, ml, mr, mt, mb) = (900.0, 280.0, 64.0, 16.0, 30.0, 40.0);
-    let (x0, x1) = bounds(lines.iter().flat_map(|l| l.points.iter().map(|p| p.0)));
-    let (y0, y1) = bounds(lines.iter().flat_map(|l| l.points.iter().map(|p| p.1)));
+    let (x0, x1) = axis_range(lines.iter().flat_map(|l| l.points.iter().map(|p| p.0)));
+    let (y0, y1) = axis_range(lines.iter().flat_map(|l| l.points.iter().map(|p| p.1)));
     let sx = |x: f64| ml + (x - x0) / (x1 - x0) * (w - ml - mr);
     let sy = |y: f64| {
         let f = (y - y0) / (y1 - y0);
