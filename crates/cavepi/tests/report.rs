@@ -7,21 +7,10 @@
 
 mod common;
 
-use common::BIN;
+use common::{cavepi, BIN};
 use serde_json::Value;
 use std::path::Path;
 use std::process::Command;
-
-fn cavepi(args: &[&str]) -> std::process::Output {
-    let o = Command::new(BIN).args(args).output().expect("run cavepi");
-    assert!(
-        o.status.success(),
-        "{args:?}\n{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    o
-}
 
 /// Chromium's reading of `page` (a machine without Chromium fails: scripts/test.sh installs
 /// Debian's `chromium`).

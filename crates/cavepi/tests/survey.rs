@@ -6,22 +6,11 @@
 
 mod common;
 
-use common::BIN;
+use common::{cavepi, BIN};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
-
-fn cavepi(args: &[&str]) -> std::process::Output {
-    let o = Command::new(BIN).args(args).output().expect("run cavepi");
-    assert!(
-        o.status.success(),
-        "{args:?}\n{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    o
-}
 
 /// A Survex program; a machine without Survex fails the test (README: the test script
 /// installs the `survex` package).

@@ -59,6 +59,18 @@ impl Drop for Sitl {
     }
 }
 
+/// Runs `cavepi args` and fails, with its output, unless it succeeds.
+pub fn cavepi(args: &[&str]) -> std::process::Output {
+    let o = Command::new(BIN).args(args).output().expect("run cavepi");
+    assert!(
+        o.status.success(),
+        "{args:?}\n{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
 /// Waits for `child` to exit, killing it and failing after `limit`.
 pub fn wait_for(child: &mut Child, limit: Duration, what: &str) -> ExitStatus {
     let t0 = Instant::now();
