@@ -1,33 +1,26 @@
 //! Scene content (docs/worlds.md `[scene]`, docs/rendering.md class ids): class masks exact
 //! to the primary ray, sag, burial, markers, and worlds without `[scene]` unchanged.
 
-use cavepi_sim::render::render_on_line;
+use cavepi_core::messages::{GrayImage, RgbImage};
+use cavepi_eval::images::{load_gray, load_rgb, save_gray, save_rgb};
+use cavepi_sim::render::{render_on_line, Render};
 use cavepi_sim::sensors::CameraParams;
 use cavepi_sim::world::{World, WorldSpec};
-
-/// FNV-1a over bytes.
-fn fnv(bytes: &[u8], mut h: u64) -> u64 {
-    for b in bytes {
-        h ^= *b as u64;
-        h = h.wrapping_mul(0x100_0000_01b3);
-    }
-    h
-}
+use std::path::{Path, PathBuf};
 
 fn load(text: &str) -> World {
     World::new(WorldSpec::from_toml(text, "fixture").unwrap())
 }
 
-/// Hash of the image and rope mask of a few frames of `world` (simple and physical renderer).
-fn frames_hash(world: &World) -> u64 {
+/// A few frames of `world` along its line, 96 x 72 (simple or physical renderer, as the
+/// world says).
+fn frames(world: &World) -> Vec<Render> {
     let cam = CameraParams { width_px: 96, height_px: 72, ..CameraParams::default() };
-    let mut h = 0xcbf2_9ce4_8422_2325;
-    for (k, frac) in [0.02, 0.3, 0.61].iter().enumerate() {
-        let r = render_on_line(world, &cam, *frac, 0.07, 0.2, Some(k as u64 + 1));
-        h = fnv(&r.image.data, h);
-        h = fnv(&r.rope_mask.data, h);
-    }
-    h
+    [0.02, 0.3, 0.61]
+        .iter()
+        .enumerate()
+        .map(|(k, frac)| render_on_line(world, &cam, *frac, 0.07, 0.2, Some(k as u64 + 1)))
+        .collect()
 }
 
 const TANK_V1: &str = include_str!("fixtures/tank-rectangle-v1.toml");
@@ -37,24 +30,224 @@ cell_m = 1.0\ndepths_m = [[3.0, 2.8, 3.1], [2.9, 2.5, 3.0], [3.0, 3.0, 2.7]]\nti
 points_m = [[0.2, 0.2], [1.0, 1.0, 2.0], [1.8, 1.9]]\ndiameter_m = 0.01\n[vehicle]\nstart_m = [0.5, 0.5, 1.0]\n\
 [mission]\ntarget_depth_m = 1.0\nduration_s = 10.0\n";
 
-/// Worlds written before `[scene]` existed render bit for bit as they did (hashes taken
-/// from the renderer before scene content was added; the physical ones with the shadows that
-/// came later switched off). The height map's two were retaken when its normal became the
-/// bilinear patch's exact gradient: the finite difference it replaced differed only within
-/// 1 mm of a cell's edge, where it averaged the two cells.
+/// An image pixel matches its reference when no channel differs by more than this (8-bit).
+///
+/// The renderers shade in f64 and round to 8 bits at the end. Another CPU or compiler
+/// (FMA contraction, a different libm's `exp`, `powf`, `sin`) moves a shaded value by a few
+/// ulps, which changes a channel by one step where it lies next to a rounding boundary, two
+/// where the tone curve is steep; 2 absorbs that and nothing a person would see.
+const RGB_TOL: u8 = 2;
+
+/// The fraction of an image's pixels that may differ by more than [`RGB_TOL`].
+///
+/// A ray that grazes an edge (tile grout, a wall corner, the floor meeting a wall, a cell
+/// boundary of the height map) may land on the other surface under other rounding and
+/// differ by much more than [`RGB_TOL`]; 0.5 % of 96 x 72 is 34 pixels, room for a few such
+/// edge pixels, while a real change of colour, lighting, noise or geometry moves hundreds.
+const RGB_OVER_FRAC: f64 = 0.005;
+
+/// An image to write to the diff folder.
+enum Out<'a> {
+    Rgb(&'a RgbImage),
+    Gray(&'a GrayImage),
+}
+
+/// Reference renders, written under `tests/data/golden-scene/` and compared there.
+struct Golden {
+    dir: PathBuf,
+    out: PathBuf,
+    bless: bool,
+    written: usize,
+    failures: Vec<String>,
+}
+
+impl Golden {
+    fn new() -> Self {
+        let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("golden-scene-diff");
+        let _ = std::fs::remove_dir_all(&out);
+        Golden {
+            dir: Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/golden-scene"),
+            out,
+            bless: std::env::var("CAVEPI_BLESS").is_ok_and(|v| v == "1"),
+            written: 0,
+            failures: Vec::new(),
+        }
+    }
+
+    /// The reference `name`.png, or `None` (and a failure) where it is missing.
+    fn reference(&mut self, name: &str) -> Option<PathBuf> {
+        let path = self.dir.join(format!("{name}.png"));
+        if path.is_file() {
+            Some(path)
+        } else {
+            self.failures.push(format!(
+                "{}: the reference is missing (CAVEPI_BLESS=1 writes it from the current renderer)",
+                path.display()
+            ));
+            None
+        }
+    }
+
+    /// Writes `files` to the diff folder and returns their paths.
+    fn write_out(&self, files: &[(&str, Out)]) -> String {
+        std::fs::create_dir_all(&self.out).unwrap();
+        let paths: Vec<String> = files
+            .iter()
+            .map(|(name, img)| {
+                let p = self.out.join(format!("{name}.png"));
+                match img {
+                    Out::Rgb(img) => save_rgb(&p, img).unwrap(),
+                    Out::Gray(img) => save_gray(&p, img).unwrap(),
+                }
+                p.display().to_string()
+            })
+            .collect();
+        paths.join(", ")
+    }
+
+    fn check_rgb(&mut self, name: &str, got: &RgbImage) {
+        if self.bless {
+            std::fs::create_dir_all(&self.dir).unwrap();
+            save_rgb(&self.dir.join(format!("{name}.png")), got).unwrap();
+            self.written += 1;
+            return;
+        }
+        let Some(path) = self.reference(name) else { return };
+        let want = load_rgb(&path).unwrap_or_else(|e| panic!("{e}"));
+        let msg = if (want.width, want.height) != (got.width, got.height) {
+            format!("rendered {}x{}, the reference is {}x{}", got.width, got.height, want.width, want.height)
+        } else if let Some((msg, diff)) = rgb_diff(&want, got) {
+            let paths = self.write_out(&[(name, Out::Rgb(got)), (&format!("{name}-diff"), Out::Rgb(&diff))]);
+            format!("{msg}; rendered image and diff (|diff| x 16) in {paths}")
+        } else {
+            return;
+        };
+        self.failures.push(format!("{}: {msg}", path.display()));
+    }
+
+    fn check_mask(&mut self, name: &str, got: &GrayImage) {
+        if self.bless {
+            std::fs::create_dir_all(&self.dir).unwrap();
+            save_gray(&self.dir.join(format!("{name}.png")), got).unwrap();
+            self.written += 1;
+            return;
+        }
+        let Some(path) = self.reference(name) else { return };
+        let want = load_gray(&path).unwrap_or_else(|e| panic!("{e}"));
+        let msg = if (want.width, want.height) != (got.width, got.height) {
+            format!("rendered {}x{}, the reference is {}x{}", got.width, got.height, want.width, want.height)
+        } else if want.data != got.data {
+            let w = want.width as usize;
+            let differ: Vec<usize> = (0..want.data.len()).filter(|&i| want.data[i] != got.data[i]).collect();
+            let first: Vec<String> = differ
+                .iter()
+                .take(5)
+                .map(|&i| format!("({}, {}) rendered {} reference {}", i % w, i / w, got.data[i], want.data[i]))
+                .collect();
+            let mut diff = GrayImage::new(want.width, want.height);
+            for &i in &differ {
+                diff.data[i] = 255;
+            }
+            let paths = self.write_out(&[(name, Out::Gray(got)), (&format!("{name}-diff"), Out::Gray(&diff))]);
+            format!(
+                "the rope mask must match exactly: {} of {} px differ, first at (x, y) {}; rendered mask and diff \
+                 (255 where they differ) in {paths}",
+                differ.len(),
+                want.data.len(),
+                first.join(", ")
+            )
+        } else {
+            return;
+        };
+        self.failures.push(format!("{}: {msg}", path.display()));
+    }
+}
+
+/// How `got` differs from `want` (the same size): `None` within [`RGB_TOL`] and
+/// [`RGB_OVER_FRAC`], else a summary and an image of |diff| x 16 per channel.
+fn rgb_diff(want: &RgbImage, got: &RgbImage) -> Option<(String, RgbImage)> {
+    let w = want.width as usize;
+    let n_px = w * want.height as usize;
+    let mut diff = RgbImage::new(want.width, want.height);
+    let (mut max, mut sum, mut over) = (0u8, 0u64, 0usize);
+    let mut bbox: Option<[usize; 4]> = None;
+    for i in 0..n_px {
+        let mut px = 0u8;
+        for c in 3 * i..3 * i + 3 {
+            let d = want.data[c].abs_diff(got.data[c]);
+            diff.data[c] = d.saturating_mul(16);
+            sum += d as u64;
+            px = px.max(d);
+        }
+        max = max.max(px);
+        over += (px > RGB_TOL) as usize;
+        if px > 0 {
+            let (x, y) = (i % w, i / w);
+            bbox = Some(bbox.map_or([x, y, x, y], |b| [b[0].min(x), b[1].min(y), b[2].max(x), b[3].max(y)]));
+        }
+    }
+    let allowed = (RGB_OVER_FRAC * n_px as f64).floor() as usize;
+    if over <= allowed {
+        return None;
+    }
+    let b = bbox.unwrap();
+    let msg = format!(
+        "{over} of {n_px} px differ by more than {RGB_TOL} in a channel (at most {allowed} may); max |diff| {max}, \
+         mean |diff| {:.3}, differing pixels within x {}..={}, y {}..={}",
+        sum as f64 / (3 * n_px) as f64,
+        b[0],
+        b[2],
+        b[1],
+        b[3]
+    );
+    Some((msg, diff))
+}
+
+/// Worlds written before `[scene]` existed render as they did: three frames of each of five
+/// such worlds, their colour image and rope mask, against the reference PNGs in
+/// `tests/data/golden-scene/` (`<world>-<frame>.png`, `<world>-<frame>-mask.png`). The
+/// references are the renderer's output before scene content was added, the physical ones
+/// with the shadows that came later switched off. The height map's were retaken when its
+/// normal became the bilinear patch's exact gradient: the finite difference it replaced
+/// differed only within 1 mm of a cell's edge, where it averaged the two cells.
+///
+/// The rope mask must match exactly, the image within [`RGB_TOL`] and [`RGB_OVER_FRAC`]
+/// (float rounding differs between CPUs and compilers). A mismatch names the reference,
+/// says how far off it is and writes the rendered image and a diff image under the test
+/// target's tmp folder (`golden-scene-diff/`); a missing reference fails.
+///
+/// `CAVEPI_BLESS=1 cargo test --release -p cavepi-sim --test scene worlds_without_scene`
+/// writes the references from the current renderer instead of comparing; do that only for
+/// an intended change of how these worlds look, and look at the new images.
 #[test]
 fn worlds_without_scene_render_as_before() {
     let phys = |t: &str| format!("{t}\n[optics]\nwater = \"silty-cave\"\nsnow_per_m3 = 300.0\nshadows = false\n");
-    let got = [
-        frames_hash(&load(TANK_V1)),
-        frames_hash(&load(SLOPES_V1)),
-        frames_hash(&load(HEIGHTMAP)),
-        frames_hash(&load(&phys(TANK_V1))),
-        frames_hash(&load(&phys(HEIGHTMAP))),
+    let worlds = [
+        ("tank-v1-simple", load(TANK_V1)),
+        ("slopes-v1-simple", load(SLOPES_V1)),
+        ("heightmap-simple", load(HEIGHTMAP)),
+        ("tank-v1-physical", load(&phys(TANK_V1))),
+        ("heightmap-physical", load(&phys(HEIGHTMAP))),
     ];
-    let want: [u64; 5] =
-        [4193277966978752173, 11821581516486995045, 11195593520114545594, 1523288235251503953, 1593036293636334743];
-    assert_eq!(got, want);
+    let mut golden = Golden::new();
+    let mut n = 0;
+    for (world, w) in &worlds {
+        for (k, r) in frames(w).iter().enumerate() {
+            golden.check_rgb(&format!("{world}-{k}"), &r.image);
+            golden.check_mask(&format!("{world}-{k}-mask"), &r.rope_mask);
+            n += 2;
+        }
+    }
+    if golden.bless {
+        eprintln!("CAVEPI_BLESS=1: wrote {} reference images to {}", golden.written, golden.dir.display());
+        return;
+    }
+    assert!(
+        golden.failures.is_empty(),
+        "{} of {n} renders differ from their references:\n{}",
+        golden.failures.len(),
+        golden.failures.join("\n")
+    );
 }
 
 use cavepi_core::frames::{Euler, Pinhole, Vec3};
