@@ -1,6 +1,12 @@
 //! Our `Vehicle` link against our `SubEmulator` on 127.0.0.1 UDP (ephemeral ports): the whole
 //! command / telemetry / failsafe / shutdown path in Rust, plus the fault cases (heartbeat loss,
 //! connection strings that cannot be opened, mismatched signing).
+//!
+//! Everything runs in real time on a machine that may be busy: the waits here are limits for
+//! something that must happen, not measurements. Where a time is asserted it is a bound that
+//! follows from the link's behaviour (a timeout waited at least in full, a configured value
+//! honoured rather than a default); the exact timing of rates, retries and heartbeat loss is
+//! proved with an injected clock in `tests/injected_clock.rs`.
 
 use cavepi_core::messages::ManualControl;
 use cavepi_mavlink::{
@@ -81,11 +87,11 @@ fn vehicle_flies_the_emulator_and_shuts_down() {
         v.command(Command::SetServo { output: 1, pwm_us: 1900 }),
         Err(LinkError::Command { outcome: CommandOutcome::Rejected(_), .. })
     ));
-    assert!(wait_until(2.0, || v.telemetry().heartbeat.is_some_and(|h| h.armed && h.mode == Some(SubMode::AltHold))));
+    assert!(wait_until(5.0, || v.telemetry().heartbeat.is_some_and(|h| h.armed && h.mode == Some(SubMode::AltHold))));
 
     let d0 = v.telemetry().pressure.unwrap().depth_m;
     v.set_manual(ManualControl { x: 0, y: 0, z: 250, r: 500 }, 0); // down and yaw to starboard
-    assert!(wait_until(3.0, || {
+    assert!(wait_until(5.0, || {
         let t = v.telemetry();
         t.pressure.unwrap().depth_m > d0 + 0.1 && t.attitude.unwrap().yaw_rad > 0.2
     }));
@@ -110,7 +116,7 @@ fn vehicle_listens_with_udpin_for_an_emulator_that_sends_first() {
     let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let v = Vehicle::open(&format!("udpin:127.0.0.1:{port}"), cfg()).unwrap();
     let server = start(UdpSub::bind_sending_to("127.0.0.1:0", ("127.0.0.1", port), EmulatorConfig::default()).unwrap());
-    assert!(wait_until(3.0, || v.telemetry().heartbeat.is_some()));
+    assert!(wait_until(5.0, || v.telemetry().heartbeat.is_some()));
     v.arm().unwrap();
     v.shutdown().unwrap();
     let report = server.finish();
@@ -124,25 +130,34 @@ fn heartbeat_loss_and_regain_are_events_without_panic() {
     let addr = sub.local_addr();
     let server = start(sub);
     let link = LinkConfig { heartbeat_timeout_s: 1.0, ..LinkConfig::default() };
-    let v = Vehicle::connect(&format!("udpout:{addr}"), VehicleConfig { link, ..cfg() }).unwrap();
+    let v = Vehicle::connect(&format!("udpout:{addr}"), VehicleConfig { link: link.clone(), ..cfg() }).unwrap();
     let _ = server.finish();
     let stopped = v.now_s();
-    let lost = v.wait_event(Duration::from_secs(3), |e| matches!(e, LinkEvent::HeartbeatLost { .. }));
+    let lost = v.wait_event(Duration::from_secs(5), |e| matches!(e, LinkEvent::HeartbeatLost { .. }));
     let Some(LinkEvent::HeartbeatLost { t_s, last_heard_s }) = lost else { panic!("no HeartbeatLost: {lost:?}") };
-    assert!(
-        t_s - last_heard_s > 1.0 && t_s - stopped < 1.0 + 1.0 + 0.2,
-        "lost at {t_s}, stopped {stopped}, last {last_heard_s}"
-    );
+    // The last heartbeat was one the emulator sent before it stopped; the loss is not raised
+    // before the timeout (exact: both are the link's own times), and it is the configured 1 s,
+    // not the 3 s default: raised before a second timeout has passed.
+    let silence = t_s - last_heard_s;
+    assert!(last_heard_s <= stopped, "last heard at {last_heard_s}, stopped {stopped}");
+    assert!(silence > link.heartbeat_timeout_s, "lost after only {silence} s of silence");
+    assert!(silence < 2.0 * link.heartbeat_timeout_s, "lost only after {silence} s of silence");
     assert!(v.telemetry().heartbeat_lost);
-    // Commands time out with a bound meanwhile (tries are not waited for forever).
-    let t0 = Instant::now();
+    // Commands end with a bound meanwhile (tries are not waited for forever).
     let id = v.request(Command::Arm(true));
     // The vehicle comes back on the same port.
     let server = start(UdpSub::bind(addr, EmulatorConfig::default()).unwrap());
-    let back = v.wait_event(Duration::from_secs(3), |e| matches!(e, LinkEvent::HeartbeatRegained { .. }));
+    let back = v.wait_event(Duration::from_secs(5), |e| matches!(e, LinkEvent::HeartbeatRegained { .. }));
     assert!(back.is_some(), "no HeartbeatRegained");
-    assert!(wait_until(4.0, || v.outcome(id).is_some()));
-    assert!(t0.elapsed() < Duration::from_secs(4));
+    // Acknowledged by the vehicle that came back, or given up after its tries; the limit only
+    // keeps a command that never ends from hanging the test.
+    let all_tries_s = link.command_tries as f64 * link.command_timeout_s;
+    assert!(wait_until(2.0 * all_tries_s, || v.outcome(id).is_some()), "the command never ended");
+    let outcome = v.outcome(id).unwrap();
+    assert!(
+        matches!(outcome, CommandOutcome::Accepted) || outcome == CommandOutcome::NoAck { tries: link.command_tries },
+        "{outcome:?}"
+    );
     drop(v);
     server.finish();
 }
@@ -158,9 +173,13 @@ fn connection_strings_that_cannot_be_opened_are_clear_errors() {
     let t0 = Instant::now();
     let e = Vehicle::connect(&format!("udpout:{free}"), VehicleConfig { connect_timeout_s: Some(0.5), ..cfg() })
         .unwrap_err();
-    assert!(matches!(e, LinkError::NoHeartbeat { .. }), "{e}");
+    let took = t0.elapsed().as_secs_f64();
+    assert!(matches!(e, LinkError::NoHeartbeat { waited_s, .. } if waited_s == 0.5), "{e}");
     assert!(e.to_string().contains("no ArduSub heartbeat"), "{e}");
-    assert!(t0.elapsed() < Duration::from_secs(2));
+    // It waited the configured 0.5 s in full (exact: a lower bound), and gave up rather than
+    // waiting its 10 s default: well before half of that.
+    assert!(took >= 0.5, "gave up after {took} s");
+    assert!(took < 5.0, "gave up only after {took} s");
     let e = Vehicle::connect("tcpout:127.0.0.1:1", cfg()).unwrap_err().to_string();
     assert!(e.contains("cannot open tcpout:127.0.0.1:1"), "{e}");
 }
