@@ -42,7 +42,11 @@ impl ClassicalKind {
                 contrast.max_width_frac,
                 contrast.min_elongation,
                 contrast.min_axis_ratio,
-                if contrast.track_colour { "learned" } else { "not learned" }
+                match (contrast.track_colour, contrast.track_position) {
+                    (true, true) => "learned, the line it is on followed",
+                    (true, false) => "learned",
+                    (false, _) => "not learned",
+                }
             ),
             ClassicalKind::Red => format!(
                 "classical red-rope detector (r - max(g, b) >= {}, r >= {}, majority filter {})",

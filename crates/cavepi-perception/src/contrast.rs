@@ -88,6 +88,31 @@ pub struct LineContrastConfig {
     pub track_min_cos: f64,
     /// How far the model moves to the kept regions' colour each frame (0.1).
     pub track_rate: f64,
+    /// Follow the line the vehicle is on (default false): keep the region where the line last
+    /// came nearest to the image's centre (else the one of the line's colour nearest to there;
+    /// the centre itself before the first), and the pieces within `track_gap_frac` of it. A
+    /// second rope of the same colour, or a moss strand off the line, is then not the line;
+    /// with it the gold and white lines of `worlds/lines/` are followed to their ends, which
+    /// the learned colour alone does not do, but in `cave-grotto` it leaves the line at a
+    /// cookie (docs/perception.md), so it is off.
+    pub track_position: bool,
+    /// Largest gap between two pieces of the followed line, fraction of the width (0.08): a
+    /// thin line breaks into dashes, a marker splits it.
+    pub track_gap_frac: f64,
+    /// Frames without the line after which the remembered position is forgotten and the
+    /// centre is the reference again (10).
+    pub track_memory_frames: u32,
+    /// A region where the followed line was (within `track_gap_frac` of it), or a piece of the
+    /// followed line, needs only this cosine to the learned colour (0.7): a line's colour
+    /// against the floor changes along it (its shaded side and its lit core, the lamp's
+    /// fall-off), and where the line is matters more than its exact colour; tile grout or a
+    /// dark root beside a coloured line is further off (about 0.5 from a red line).
+    pub track_near_min_cos: f64,
+    /// A piece of the followed line (a region within `track_gap_frac` of it) needs this cosine
+    /// to the learned colour or to the line's region's (0.95): a moss strand or a root touching
+    /// the line differs from it mostly in chroma, which a dark line's colour difference holds
+    /// little of (about 0.93 from a red line in green water).
+    pub track_piece_min_cos: f64,
 }
 
 impl Default for LineContrastConfig {
@@ -108,6 +133,11 @@ impl Default for LineContrastConfig {
             learn_radius_frac: 0.2,
             track_min_cos: 0.9,
             track_rate: 0.1,
+            track_position: false,
+            track_gap_frac: 0.08,
+            track_memory_frames: 10,
+            track_near_min_cos: 0.7,
+            track_piece_min_cos: 0.95,
         }
     }
 }
@@ -125,13 +155,19 @@ impl LineContrastConfig {
             ("min_elongation", self.min_elongation),
             ("min_axis_ratio", self.min_axis_ratio),
             ("learn_radius_frac", self.learn_radius_frac),
+            ("track_gap_frac", self.track_gap_frac),
         ];
         for (k, v) in finite {
             if !v.is_finite() || v < 0.0 {
                 return Err(format!("perception.contrast.{k} = {v}: expected a finite number >= 0"));
             }
         }
-        for (k, v) in [("min_colour_cos", self.min_colour_cos), ("track_min_cos", self.track_min_cos)] {
+        for (k, v) in [
+            ("min_colour_cos", self.min_colour_cos),
+            ("track_min_cos", self.track_min_cos),
+            ("track_near_min_cos", self.track_near_min_cos),
+            ("track_piece_min_cos", self.track_piece_min_cos),
+        ] {
             if !(-1.0..=1.0).contains(&v) {
                 return Err(format!("perception.contrast.{k} = {v}: expected a cosine in [-1, 1]"));
             }
@@ -582,11 +618,20 @@ pub fn contrast_mask(img: &RgbImage, cfg: &LineContrastConfig) -> GrayImage {
 /// root's bend, a moss strand or a tile's grout grid beside it. From then on a frame keeps only the regions whose
 /// colour is within `track_min_cos` of the model's, and the model moves `track_rate` of the way
 /// to their area-weighted colour. With no region near the centre and no colour yet, every
-/// line-shaped region is kept.
+/// line-shaped region is kept. With `track_position` only the line the vehicle is on is kept:
+/// the region where the line last came nearest to the image's centre (within `track_gap_frac`
+/// of it, its colour within `track_near_min_cos` of the model's), or else the region of the
+/// line's colour nearest to there, and the pieces of it within `track_gap_frac`; a second rope
+/// of the same colour beside the line is not the line.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct LineColourModel {
     /// The learned colour difference, or `None` before the first.
     pub colour: Option<[f32; 3]>,
+    /// Where the followed line last came nearest to the image's centre, as fractions of the
+    /// width and height (with `track_position`), or `None`.
+    pub last_at: Option<[f32; 2]>,
+    /// Frames in a row without the line.
+    pub frames_lost: u32,
 }
 
 impl LineColourModel {
@@ -615,13 +660,19 @@ impl LineColourModel {
                 }
             }
         };
-        let kept: Vec<&LineRegion> =
-            frame.regions.iter().filter(|r| colour_cos(r.colour, colour, cw) >= cfg.track_min_cos as f32).collect();
-        let area: usize = kept.iter().map(|r| r.pts.len()).sum();
+        let (kept, learn): (Vec<&LineRegion>, Vec<&LineRegion>) = if cfg.track_position {
+            let line = self.follow(frame, colour, cfg).1;
+            (line.clone(), line)
+        } else {
+            let kept: Vec<&LineRegion> =
+                frame.regions.iter().filter(|r| colour_cos(r.colour, colour, cw) >= cfg.track_min_cos as f32).collect();
+            (kept.clone(), kept)
+        };
+        let area: usize = learn.iter().map(|r| r.pts.len()).sum();
         let mut next = colour;
         if area > 0 {
             let mut mean = [0f64; 3];
-            for r in &kept {
+            for r in &learn {
                 for (m, c) in mean.iter_mut().zip(r.colour) {
                     *m += c as f64 * r.pts.len() as f64 / area as f64;
                 }
@@ -633,6 +684,121 @@ impl LineColourModel {
         self.colour = Some(next);
         kept
     }
+
+    /// The line the vehicle is on (see [`LineContrastConfig::track_position`]) among
+    /// `frame`'s regions, for the learned `colour`, updating where it was: the region taken for
+    /// the line (the anchor) and it with its pieces.
+    fn follow<'a>(
+        &mut self,
+        frame: &'a LineRegions,
+        colour: [f32; 3],
+        cfg: &LineContrastConfig,
+    ) -> (Option<&'a LineRegion>, Vec<&'a LineRegion>) {
+        let (w, h) = (frame.work_width as usize, frame.work_height as usize);
+        let cos = |r: &LineRegion| colour_cos(r.colour, colour, cfg.chroma_weight) as f64;
+        let near = |r: &LineRegion, px: f64, py: f64| {
+            r.pts
+                .iter()
+                .map(|&(x, y)| ((x as f64 + 0.5 - px).hypot(y as f64 + 0.5 - py), x, y))
+                .min_by(|a, b| a.0.total_cmp(&b.0))
+                .unwrap_or((f64::INFINITY, 0, 0))
+        };
+        let gap = cfg.track_gap_frac * w as f64;
+        let (cx, cy) = (w as f64 / 2.0, h as f64 / 2.0);
+        // where the line was: of the regions there whose colour is near enough, the one nearest
+        // the line's colour is the line (tile grout crossing the line is there too); else the
+        // region of the line's colour nearest to it (or to the centre, with no position)
+        let at_last = self.last_at.and_then(|[fx, fy]| {
+            let (rx, ry) = (fx as f64 * w as f64, fy as f64 * h as f64);
+            frame
+                .regions
+                .iter()
+                .filter(|&r| near(r, rx, ry).0 <= gap && cos(r) >= cfg.track_near_min_cos)
+                .max_by(|a, b| cos(a).total_cmp(&cos(b)))
+        });
+        let anchor = at_last.or_else(|| {
+            let (rx, ry) = self.last_at.map_or((cx, cy), |[fx, fy]| (fx as f64 * w as f64, fy as f64 * h as f64));
+            frame
+                .regions
+                .iter()
+                .filter(|r| cos(r) >= cfg.track_min_cos)
+                .min_by(|a, b| near(a, rx, ry).0.total_cmp(&near(b, rx, ry).0))
+        });
+        let Some(anchor) = anchor else {
+            self.frames_lost = self.frames_lost.saturating_add(1);
+            if self.frames_lost > cfg.track_memory_frames {
+                self.last_at = None;
+            }
+            return (None, Vec::new());
+        };
+        self.frames_lost = 0;
+        // the anchor and its pieces: regions near it of the learned colour or of the anchor's, closely
+        let dist = chamfer_from(&anchor.pts, w, h);
+        let line: Vec<&LineRegion> = frame
+            .regions
+            .iter()
+            .filter(|&r| {
+                let like = cos(r) >= cfg.track_piece_min_cos
+                    || colour_cos(r.colour, anchor.colour, cfg.chroma_weight) as f64 >= cfg.track_piece_min_cos;
+                std::ptr::eq(r, anchor)
+                    || (like && r.pts.iter().any(|&(x, y)| dist[y as usize * w + x as usize] as f64 <= gap))
+            })
+            .collect();
+        self.last_at = line
+            .iter()
+            .map(|r| near(r, cx, cy))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, x, y)| [(x as f64 + 0.5) as f32 / w as f32, (y as f64 + 0.5) as f32 / h as f32]);
+        (Some(anchor), line)
+    }
+}
+
+/// Each pixel's distance, in pixels, to the nearest of `pts` in a `w x h` image: the two-pass
+/// chamfer transform with steps 1 and sqrt 2 (exact along rows, columns and diagonals, within
+/// 8 % elsewhere).
+fn chamfer_from(pts: &[(u32, u32)], w: usize, h: usize) -> Vec<f32> {
+    let mut d = vec![f32::INFINITY; w * h];
+    for &(x, y) in pts {
+        d[y as usize * w + x as usize] = 0.0;
+    }
+    let diag = std::f32::consts::SQRT_2;
+    for y in 0..h {
+        for x in 0..w {
+            let mut v = d[y * w + x];
+            if x > 0 {
+                v = v.min(d[y * w + x - 1] + 1.0);
+            }
+            if y > 0 {
+                v = v.min(d[(y - 1) * w + x] + 1.0);
+                if x > 0 {
+                    v = v.min(d[(y - 1) * w + x - 1] + diag);
+                }
+                if x + 1 < w {
+                    v = v.min(d[(y - 1) * w + x + 1] + diag);
+                }
+            }
+            d[y * w + x] = v;
+        }
+    }
+    for y in (0..h).rev() {
+        for x in (0..w).rev() {
+            let mut v = d[y * w + x];
+            if x + 1 < w {
+                v = v.min(d[y * w + x + 1] + 1.0);
+            }
+            if y + 1 < h {
+                v = v.min(d[(y + 1) * w + x] + 1.0);
+                if x + 1 < w {
+                    v = v.min(d[(y + 1) * w + x + 1] + diag);
+                }
+                if x > 0 {
+                    v = v.min(d[(y + 1) * w + x - 1] + diag);
+                }
+            }
+            d[y * w + x] = v;
+        }
+    }
+    d
 }
 
 #[cfg(test)]
@@ -731,6 +897,137 @@ mod tests {
         }
     }
 
+    /// A sand floor (sensor noise of sd 2.5) with two gold bars 6 px wide, a slight slant,
+    /// their centres crossing the middle row at `xs` (px), 320 x 240; the first bar's pixels.
+    fn two_ropes(xs: [f64; 2], seed: u64) -> (RgbImage, Vec<bool>) {
+        let (w, h) = (320u32, 240u32);
+        let mut img = RgbImage::new(w, h);
+        let mut first = vec![false; (w * h) as usize];
+        let mut rng = Rng::new(seed, 11);
+        for y in 0..h {
+            for x in 0..w {
+                let at = |x0: f64| ((x as f64) - (x0 + 0.1 * (y as f64 - 120.0))).abs() <= 3.0;
+                first[(y * w + x) as usize] = at(xs[0]);
+                let c = if at(xs[0]) || at(xs[1]) { [235.0, 190.0, 45.0] } else { [150.0, 140.0, 110.0] };
+                for (k, ck) in c.iter().enumerate() {
+                    let v = (ck + rng.gauss(2.5)).round().clamp(0.0, 255.0);
+                    img.data[((y * w + x) * 3) as usize + k] = v as u8;
+                }
+            }
+        }
+        (img, first)
+    }
+
+    #[test]
+    fn the_followed_line_is_kept_and_a_second_rope_of_its_colour_is_not() {
+        // the vehicle starts over the first rope (30 px left of the centre); a second rope of
+        // the same colour lies 110 px to its right. Both drift left 15 px a frame, so after
+        // four frames the second rope is nearer the centre than the first.
+        let follow = LineContrastConfig { track_position: true, ..LineContrastConfig::default() };
+        let colour_only = LineContrastConfig { track_position: false, ..follow };
+        let (mut a, mut b) = (LineColourModel::default(), LineColourModel::default());
+        for k in 0..6 {
+            let x0 = 130.0 - 15.0 * k as f64;
+            let (img, first) = two_ropes([x0, x0 + 110.0], 40 + k);
+            let on_first = |m: &GrayImage| (0..first.len()).filter(|&i| m.data[i] != 0 && first[i]).count();
+            let off_first = |m: &GrayImage| (0..first.len()).filter(|&i| m.data[i] != 0 && !first[i]).count();
+            let frame = line_regions(&img, &follow);
+            assert_eq!(frame.regions.len(), 2, "frame {k}: both ropes are line-shaped");
+            let m = frame.paint(&a.select(&frame, &follow));
+            let truth = first.iter().filter(|&&t| t).count();
+            assert!(on_first(&m) > truth / 2, "frame {k}: the followed rope is kept ({} of {truth} px)", on_first(&m));
+            assert!(
+                off_first(&m) < truth / 10,
+                "frame {k}: the second rope is not ({} px off the first)",
+                off_first(&m)
+            );
+            // by colour alone both ropes are the line
+            let frame = line_regions(&img, &colour_only);
+            let m = frame.paint(&b.select(&frame, &colour_only));
+            assert!(off_first(&m) > truth / 2, "frame {k}: by colour alone the second rope is kept too");
+        }
+        assert!(
+            a.last_at.is_some_and(|[x, _]| x < 0.5),
+            "the remembered position is the first rope's: {:?}",
+            a.last_at
+        );
+        // frames without the line: the position is forgotten after track_memory_frames
+        let empty = LineRegions { regions: vec![], ..line_regions(&two_ropes([130.0, 240.0], 1).0, &follow) };
+        for _ in 0..=follow.track_memory_frames {
+            assert!(a.select(&empty, &follow).is_empty());
+        }
+        assert_eq!(a.last_at, None);
+    }
+
+    #[test]
+    fn where_the_line_was_the_region_of_its_colour_wins_over_the_grout_crossing_it() {
+        // the model's red line and a grey grout line, both within the gap of where the line
+        // was; the grout (cosine 0.8 to the line's colour: it passes the near test) is nearer
+        let cfg = LineContrastConfig { track_position: true, ..LineContrastConfig::default() };
+        let region = |pts: Vec<(u32, u32)>, colour: [f32; 3]| LineRegion { shape: RegionShape::of(&pts), pts, colour };
+        let red = [-87.0f32, 57.0, 29.0];
+        let grout = [-87.0f32, 0.0, 0.0];
+        assert!((0.7..0.9).contains(&colour_cos(grout, red, 1.0)));
+        let frame = LineRegions {
+            regions: vec![
+                region((60..180).map(|y| (160, y)).collect(), grout),
+                region((0..100).map(|x| (110 + x, 124)).collect(), red),
+            ],
+            factor: 1,
+            work_width: 320,
+            work_height: 240,
+            width: 320,
+            height: 240,
+        };
+        let mut model = LineColourModel { colour: Some(red), last_at: Some([0.5, 0.5]), ..Default::default() };
+        let kept = model.select(&frame, &cfg);
+        assert_eq!(kept.len(), 1);
+        assert_eq!(kept[0].colour, red, "the line, not the grout");
+    }
+
+    #[test]
+    fn a_moss_strand_touching_the_line_is_not_a_piece_of_it_and_a_dash_of_the_line_is() {
+        // a red line along a row, a dash of it further on past a gap, and a dark green strand
+        // starting next to its end (cosine about 0.93 to the red: within track_min_cos, not
+        // within track_piece_min_cos)
+        let cfg = LineContrastConfig { track_position: true, ..LineContrastConfig::default() };
+        let region = |pts: Vec<(u32, u32)>, colour: [f32; 3]| LineRegion { shape: RegionShape::of(&pts), pts, colour };
+        let red = [-80.0f32, 70.0, 31.0];
+        let moss = [-66.0f32, 23.0, 18.0];
+        let cos = colour_cos(moss, red, cfg.chroma_weight) as f64;
+        assert!(cos >= cfg.track_min_cos && cos < cfg.track_piece_min_cos, "{cos}");
+        let frame = LineRegions {
+            regions: vec![
+                region((100..200).map(|x| (x, 120)).collect(), red),
+                region((215..300).map(|x| (x, 121)).collect(), [-78.0, 68.0, 30.0]),
+                region((0..90).map(|k| (205 + k / 3, 128 + k)).collect(), moss),
+            ],
+            factor: 1,
+            work_width: 320,
+            work_height: 240,
+            width: 320,
+            height: 240,
+        };
+        let mut model = LineColourModel { colour: Some(red), last_at: Some([0.5, 0.5]), ..Default::default() };
+        let kept: Vec<[f32; 3]> = model.select(&frame, &cfg).iter().map(|r| r.colour).collect();
+        assert_eq!(kept, vec![red, [-78.0, 68.0, 30.0]], "the line and its dash, not the strand");
+        // by colour alone the strand is the line too
+        let colour_only = LineContrastConfig { track_position: false, ..cfg };
+        let mut model = LineColourModel { colour: Some(red), ..Default::default() };
+        assert_eq!(model.select(&frame, &colour_only).len(), 3);
+    }
+
+    #[test]
+    fn the_chamfer_distance() {
+        let d = chamfer_from(&[(2, 1)], 5, 4);
+        let at = |x: usize, y: usize| d[y * 5 + x];
+        assert_eq!(at(2, 1), 0.0);
+        assert_eq!(at(4, 1), 2.0);
+        assert_eq!(at(2, 3), 2.0);
+        assert!((at(4, 3) - 2.0 * std::f32::consts::SQRT_2).abs() < 1e-6);
+        assert!(chamfer_from(&[], 3, 3).iter().all(|v| v.is_infinite()));
+    }
+
     #[test]
     fn round_blobs_and_steps_are_not_lines() {
         // a bright disc of radius 20 and a step from dark to bright at x = 200
@@ -804,6 +1101,18 @@ mod tests {
                 assert!(p > 0.9 && r > 0.9, "{name} line on tiles, frame {k}: precision {p:.3}, recall {r:.3}");
             }
             assert!(model.colour.is_some());
+            // following the line it is on: the grout crossing it there is not the line either
+            let follow = LineContrastConfig { track_position: true, ..cfg };
+            let mut model = LineColourModel::default();
+            for k in 0..3 {
+                let kept = model.select(&frame, &follow);
+                let (tp, fp, fn_) = score(&frame.paint(&kept), &truth);
+                let (p, r) = (tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fn_).max(1) as f64);
+                assert!(
+                    p > 0.9 && r > 0.9,
+                    "{name} line on tiles, followed, frame {k}: precision {p:.3}, recall {r:.3}"
+                );
+            }
             // joined with the grout the line is no region of its own
             let joined = LineContrastConfig { min_colour_cos: -1.0, ..cfg };
             let (tp, _, _) = score(&contrast_mask(&img, &joined), &truth);

@@ -144,6 +144,28 @@ fn a_gold_line_is_followed_by_the_contrast_detector_only() {
     assert_eq!(o.summary.collisions, 0, "{}", report(&o));
 }
 
+/// The gold zig-zag beside a yellow rope and moss strands, with our preset and the contrast
+/// detector: by its learned colour alone the detector takes a dark moss strand for the line
+/// (in daylight the gold line is darker than the sand, as the moss is) and gets a few metres;
+/// following the line it is on (`perception.contrast.track_position`), it reaches the end.
+#[test]
+#[ignore = "long: two missions of up to 400 s; the test script runs it with --release -- --include-ignored"]
+fn the_gold_line_is_followed_to_its_end_when_the_detector_follows_the_line_it_is_on() {
+    use cavepi_autonomy::Preset;
+    let world = concat!(env!("CARGO_MANIFEST_DIR"), "/../../worlds/lines/spring-gold.toml");
+    let base = RunConfig::preset(Preset::Cavepi).with_overrides(&["perception.classical=contrast".into()]).unwrap();
+    let colour = fly(world, &base, 1);
+    eprintln!("learned colour only: {}", report(&colour));
+    assert!(colour.summary.progress_m < 0.5 * colour.summary.line_length_m, "{}", report(&colour));
+    let cfg = base.with_overrides(&["perception.contrast.track_position=true".into()]).unwrap();
+    let o = fly(world, &cfg, 1);
+    let s = &o.summary;
+    eprintln!("following the line it is on: {}", report(&o));
+    assert!(s.completed && s.progress_m >= 0.9 * s.line_length_m, "{}", report(&o));
+    assert!(s.tracking_error_cm.mean < 10.0, "{}", report(&o));
+    assert_eq!((s.collisions, s.stall_events), (0, 0), "{}", report(&o));
+}
+
 /// An open line that ends: the camera reaches its end, the line runs out of view and the
 /// autopilot declares it lost. That last loss is the mission's end, not a line loss: it is
 /// reported apart (`lost_after_line_end_s`) and `line_lost_events` stays 0.
