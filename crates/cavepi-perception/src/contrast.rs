@@ -102,11 +102,12 @@ pub struct LineContrastConfig {
     /// Frames without the line after which the remembered position is forgotten and the
     /// centre is the reference again (10).
     pub track_memory_frames: u32,
-    /// A region where the followed line was (within `track_gap_frac` of it), or a piece of the
-    /// followed line, needs only this cosine to the learned colour (0.7): a line's colour
+    /// A region where the followed line was (within `track_gap_frac` of it) needs only this
+    /// cosine to the learned colour to be taken for the line (0.7): a line's colour
     /// against the floor changes along it (its shaded side and its lit core, the lamp's
-    /// fall-off), and where the line is matters more than its exact colour; tile grout or a
-    /// dark root beside a coloured line is further off (about 0.5 from a red line).
+    /// fall-off), and where the line is matters more than its exact colour. Tile grout or a
+    /// crack crossing a red line passes it too (0.7 to 0.8), so of the regions there the one
+    /// nearest the learned colour is taken.
     pub track_near_min_cos: f64,
     /// A piece of the followed line (a region within `track_gap_frac` of it) needs this cosine
     /// to the learned colour or to the line's region's (0.95): a moss strand or a root touching
@@ -660,19 +661,16 @@ impl LineColourModel {
                 }
             }
         };
-        let (kept, learn): (Vec<&LineRegion>, Vec<&LineRegion>) = if cfg.track_position {
-            let line = self.follow(frame, colour, cfg).1;
-            (line.clone(), line)
+        let kept: Vec<&LineRegion> = if cfg.track_position {
+            self.follow(frame, colour, cfg)
         } else {
-            let kept: Vec<&LineRegion> =
-                frame.regions.iter().filter(|r| colour_cos(r.colour, colour, cw) >= cfg.track_min_cos as f32).collect();
-            (kept.clone(), kept)
+            frame.regions.iter().filter(|r| colour_cos(r.colour, colour, cw) >= cfg.track_min_cos as f32).collect()
         };
-        let area: usize = learn.iter().map(|r| r.pts.len()).sum();
+        let area: usize = kept.iter().map(|r| r.pts.len()).sum();
         let mut next = colour;
         if area > 0 {
             let mut mean = [0f64; 3];
-            for r in &learn {
+            for r in &kept {
                 for (m, c) in mean.iter_mut().zip(r.colour) {
                     *m += c as f64 * r.pts.len() as f64 / area as f64;
                 }
@@ -686,14 +684,13 @@ impl LineColourModel {
     }
 
     /// The line the vehicle is on (see [`LineContrastConfig::track_position`]) among
-    /// `frame`'s regions, for the learned `colour`, updating where it was: the region taken for
-    /// the line (the anchor) and it with its pieces.
+    /// `frame`'s regions, for the learned `colour`, updating where it was.
     fn follow<'a>(
         &mut self,
         frame: &'a LineRegions,
         colour: [f32; 3],
         cfg: &LineContrastConfig,
-    ) -> (Option<&'a LineRegion>, Vec<&'a LineRegion>) {
+    ) -> Vec<&'a LineRegion> {
         let (w, h) = (frame.work_width as usize, frame.work_height as usize);
         let cos = |r: &LineRegion| colour_cos(r.colour, colour, cfg.chroma_weight) as f64;
         let near = |r: &LineRegion, px: f64, py: f64| {
@@ -729,10 +726,10 @@ impl LineColourModel {
             if self.frames_lost > cfg.track_memory_frames {
                 self.last_at = None;
             }
-            return (None, Vec::new());
+            return Vec::new();
         };
         self.frames_lost = 0;
-        // the anchor and its pieces: regions near it of the learned colour or of the anchor's, closely
+        // the anchor and its pieces: regions near it close to the learned colour or the anchor's
         let dist = chamfer_from(&anchor.pts, w, h);
         let line: Vec<&LineRegion> = frame
             .regions
@@ -749,7 +746,7 @@ impl LineColourModel {
             .map(|r| near(r, cx, cy))
             .min_by(|a, b| a.0.total_cmp(&b.0))
             .map(|(_, x, y)| [(x as f64 + 0.5) as f32 / w as f32, (y as f64 + 0.5) as f32 / h as f32]);
-        (Some(anchor), line)
+        line
     }
 }
 
