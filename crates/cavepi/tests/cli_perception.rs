@@ -263,29 +263,61 @@ fn a_network_flies_the_closed_loop() {
     let dir = cavepi_testkit::temp_dir("cli-sim-onnx");
     let model = redness_model(&dir);
     let perception = format!("--perception=onnx:{}", model.display());
-    let run = |out: &Path, extra: &[&str]| {
-        let mut args = vec!["sim", perception.as_str(), "--duration", "45", "--no-plots", "-q", "--out", s(out)];
+    let run = |out: &Path, duration: &str, extra: &[&str]| {
+        let mut args = vec!["sim", perception.as_str(), "--duration", duration, "--no-plots", "-q", "--out", s(out)];
         args.extend_from_slice(extra);
-        ok(&cavepi(None, &args));
+        let o = cavepi(None, &args);
+        ok(&o);
         let j: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-        j
+        (j, String::from_utf8_lossy(&o.stderr).to_string())
     };
-    let a = run(&dir.join("a"), &[]);
-    assert!(a["perception"].as_str().unwrap().contains("redness.onnx"), "{}", a["perception"]);
-    let latency = a["config"]["perception_latency_s"].as_f64().unwrap();
-    assert!(latency > 0.0 && latency < 0.275, "measured latency {latency}");
-    assert!(a["progress_m"].as_f64().unwrap() > 1.0, "it follows the line: {a}");
-    assert_eq!(a["collisions"], 0);
-    // with a fixed latency the network in the loop is deterministic, bit for bit
-    let b = run(&dir.join("b"), &["--latency-model", "config"]);
-    let c = run(&dir.join("c"), &["--latency-model", "config", "--threads", "1"]);
     let strip = |mut v: serde_json::Value| {
         v.as_object_mut().unwrap().remove("wall_time_s");
         v.as_object_mut().unwrap().remove("perception");
         v
     };
+
+    // `--latency-model measured` (the default) times the chain on this machine and flies with
+    // that latency, at no more frames per second than it allows (25 s: through the arm, the
+    // acquisition and the depth hold into the follow phase, each fed by the network)
+    let (a, err) = run(&dir.join("a"), "25", &[]);
+    assert!(a["perception"].as_str().unwrap().contains("redness.onnx"), "{}", a["perception"]);
+    let latency = a["config"]["perception_latency_s"].as_f64().unwrap();
+    let rate = a["config"]["perception_rate_hz"].as_f64().unwrap();
+    eprintln!("measured perception chain: {:.1} ms, {rate} Hz", latency * 1e3);
+    // The redness chain takes a few ms on a 2-core machine (about 2 ms idle, up to about 20 ms
+    // at a load average of 10), so 0.25 s leaves a margin of more than ten for a slower or
+    // busier machine. It is still under one frame period at 3.6 Hz (0.278 s): a measurement that
+    // timed the wait for a frame, a frame of backlog or the render with the chain, or took
+    // milliseconds for seconds, exceeds it.
+    assert!(latency.is_finite() && latency > 0.0 && latency < 0.25, "measured latency {latency} s");
+    assert_eq!(rate, 3.6f64.min(1.0 / latency), "the rate is capped at the measured latency's inverse");
+    let echo = format!("latency {latency:.3} s, rate {rate:.2} Hz");
+    assert!(err.contains("perception chain: median") && err.contains(&echo), "no {echo:?} in: {err}");
+    // ... and that is all it changes: the configured run with the measured numbers is the same
+    // run, bit for bit, whatever the numbers were
+    let (a2, _) = run(
+        &dir.join("a2"),
+        "25",
+        &[
+            "--latency-model",
+            "config",
+            "--set",
+            &format!("perception_latency_s={latency:?}"),
+            "--set",
+            &format!("perception_rate_hz={rate:?}"),
+        ],
+    );
+    assert_eq!(strip(a), strip(a2), "the measured run against the configured run with its numbers");
+
+    // with the configured latency (the paper's 0.275 s) the network follows the line, and the
+    // loop is deterministic, bit for bit, on any number of inference threads
+    let (b, _) = run(&dir.join("b"), "45", &["--latency-model", "config"]);
+    let (c, _) = run(&dir.join("c"), "45", &["--latency-model", "config", "--threads", "1"]);
     assert_eq!(b["config"]["perception_latency_s"], 0.275);
+    assert!(b["progress_m"].as_f64().unwrap() > 1.0, "it follows the line: {b}");
+    assert_eq!(b["collisions"], 0);
     assert_eq!(strip(b), strip(c));
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -340,7 +372,8 @@ fn bad_models_and_inputs_fail_cleanly() {
 
 /// The shipped model (models/lite-default.onnx) works from a clone by name: `detect --model
 /// default` finds the line, `eval-seg` scores it well above chance on fresh twin frames, and
-/// `sim --perception onnx:default` follows the line; a folder without it is a clear error.
+/// `sim --perception onnx:default` follows the line (at the configured latency); a folder
+/// without it is a clear error.
 #[test]
 fn the_shipped_model_works_by_name() {
     let dir = cavepi_testkit::temp_dir("cli-default-model");
@@ -360,12 +393,27 @@ fn the_shipped_model_works_by_name() {
     let sim = dir.join("sim");
     ok(&cavepi(
         None,
-        &["sim", "--perception", "onnx:default", "--duration", "45", "--no-plots", "-q", "--out", s(&sim)],
+        &[
+            "sim",
+            "--perception",
+            "onnx:default",
+            "--latency-model",
+            "config",
+            "--duration",
+            "45",
+            "--no-plots",
+            "-q",
+            "--out",
+            s(&sim),
+        ],
     ));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(sim.join("summary.json")).unwrap()).unwrap();
     assert!(summary["perception"].as_str().unwrap().contains("lite-default.onnx"), "{}", summary["perception"]);
+    // with the paper's latency, not this machine's: the outcome is the model's alone
+    assert_eq!(summary["config"]["perception_latency_s"], 0.275);
     assert!(summary["progress_m"].as_f64().unwrap() > 1.0, "it follows the line: {summary}");
+    assert_eq!(summary["collisions"], 0, "{summary}");
     // CAVEPI_MODELS pointing elsewhere: the error names the file it looked for
     let mut c = Command::new(env!("CARGO_BIN_EXE_cavepi"));
     c.env("CAVEPI_MODELS", &dir).args(["detect", "--model", "default", s(&data.join("images"))]);

@@ -1,6 +1,8 @@
 //! `cavepi sitl` and `cavepi run` in two processes on ephemeral ports: the twin as a vehicle on
 //! the wire and the autonomy against it (docs/sitl.md). Real time, about 45 s of wall time for
-//! the mission test and 20 s for the fault test (they run in parallel).
+//! the mission test and 20 s for the fault test (they run in parallel). The mission is judged
+//! against `cavepi sim` flying it in the same test and by counts and orderings, not by how fast
+//! this machine is.
 
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -31,9 +33,53 @@ fn interrupt(child: &Child) {
     assert!(st.success());
 }
 
+/// The mean and the 95th percentile (nearest rank) of |x|.
+fn mean_p95(x: impl Iterator<Item = f64>) -> (f64, f64) {
+    let mut a: Vec<f64> = x.map(f64::abs).collect();
+    assert!(!a.is_empty(), "no samples");
+    a.sort_by(f64::total_cmp);
+    let mean = a.iter().sum::<f64>() / a.len() as f64;
+    (mean, a[((0.95 * a.len() as f64).ceil() as usize).clamp(1, a.len()) - 1])
+}
+
+/// One 10 Hz sample of a twin's log: time, camera position, signed tracking error.
+struct Sample {
+    t_s: f64,
+    n_m: f64,
+    e_m: f64,
+    err_cm: f64,
+}
+
+/// The samples of a CSV log (`sitl-truth.csv` or `sim`'s `samples.csv`, by column name) that
+/// `keep` selects.
+fn follow_samples(csv: &str, keep: impl Fn(&std::collections::HashMap<&str, &str>) -> bool) -> Vec<Sample> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    lines
+        .map(|l| header.iter().copied().zip(l.split(',')).collect::<std::collections::HashMap<_, _>>())
+        .filter(|r| keep(r))
+        .map(|r| {
+            let x = |k: &str| r[k].parse::<f64>().unwrap_or_else(|e| panic!("{k} = {:?}: {e}", r.get(k)));
+            Sample { t_s: x("t_s"), n_m: x("cam_n_m"), e_m: x("cam_e_m"), err_cm: x("tracking_error_cm") }
+        })
+        .collect()
+}
+
 #[test]
 fn two_processes_fly_the_default_mission() {
     let dir = cavepi_testkit::temp_dir("sitl-mission");
+    // The yardstick: the in-process twin flying the same world, seed and configuration,
+    // a little longer than the SITL mission's follow phase lasts. It is deterministic and needs
+    // no wall clock, so it runs beside the real-time pair (a few seconds of one core).
+    let sim_out = dir.join("sim");
+    let mut sim = Command::new(BIN)
+        .args(["sim", "--world", "tank-rectangle", "--seed", "1", "--duration", "46"])
+        .args(["--no-plots", "-q", "--out"])
+        .arg(&sim_out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start cavepi sim");
     let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "80", "--mcap"]);
     let mut run = start_run(&sitl, &dir.join("run"), &["--classical", "--duration", "42", "--mcap"]);
     let st = wait_for(&mut run, Duration::from_secs(70), "cavepi run");
@@ -58,17 +104,68 @@ fn two_processes_fly_the_default_mission() {
     // dived to the target depth and held it while following
     assert!((f("max_depth_m") - f("depth_target_m")).abs() < 0.08, "{text}");
     let score = &s["score"];
-    assert!(score["samples"].as_u64().unwrap() > 100, "{text}");
     assert!(score["depth_error_cm"]["mean"].as_f64().unwrap() < 5.0, "{text}");
-    // followed the line
-    assert!(score["progress_m"].as_f64().unwrap() > 0.6, "{text}");
-    assert!(score["tracking_error_cm"]["mean"].as_f64().unwrap() < 8.0, "{text}");
-    assert!(score["tracking_error_cm"]["p95"].as_f64().unwrap() < 20.0, "{text}");
     assert_eq!(s["collisions"], 0, "{text}");
+
+    // followed the line
+    assert!(score["samples"].as_u64().unwrap() > 100, "{text}");
+    assert!(score["progress_m"].as_f64().unwrap() > 0.6, "{text}");
     // the truth log is there
     let csv = std::fs::read_to_string(dir.join("sitl/sitl-truth.csv")).unwrap();
     assert!(csv.starts_with("t_s,cam_n_m"), "{}", &csv[..80.min(csv.len())]);
     assert!(csv.lines().count() > 400);
+
+    // followed it as the in-process twin does, sample for sample from the start of the follow
+    // phase (10 Hz in both logs). Over the wire the perception latency is the render, the
+    // transfer, the processing and the wait for the next tick (tens of ms), which a loaded
+    // machine stretches; the twin delays every observation by the configured 0.275 s. Over
+    // this window the twin itself barely depends on that latency: from 0.05 s to 0.8 s its
+    // path stays within 3.5 cm of the one at 0.275 s, its mean error over the first 250
+    // samples within 1.4-1.9 cm and its p95 within 10-13.6 cm (the first corner, reached near
+    // the end, dominates both). So the margins below hold however busy the machine is, and a
+    // SITL run outside them has a defect on the path over the wire.
+    let st = wait_for(&mut sim, Duration::from_secs(240), "cavepi sim");
+    assert!(st.success(), "sim failed ({st}):\n{}", stderr_of(&mut sim));
+    let twin_csv = std::fs::read_to_string(sim_out.join("samples.csv")).unwrap();
+    let scored = follow_samples(&csv, |r| r["scored"] == "1");
+    let twin = follow_samples(&twin_csv, |r| r["phase"] == "Follow");
+    // the summary scores exactly the truth log's scored rows (written to 0.01 cm)
+    let n = scored.len();
+    assert_eq!(score["samples"].as_u64().unwrap() as usize, n, "{text}");
+    let (mean, p95) = mean_p95(scored.iter().map(|r| r.err_cm));
+    assert!((score["tracking_error_cm"]["mean"].as_f64().unwrap() - mean).abs() < 0.006, "{mean} cm: {text}");
+    assert!(twin.len() >= n, "the twin followed for {} samples, the SITL run for {n}", twin.len());
+    let (twin_mean, twin_p95) = mean_p95(twin[..n].iter().map(|r| r.err_cm));
+    let gap_cm: Vec<f64> =
+        scored.iter().zip(&twin).map(|(a, b)| (a.n_m - b.n_m).hypot(a.e_m - b.e_m) * 100.0).collect();
+    let (max_gap, k) = gap_cm.iter().zip(0..).fold((0.0, 0), |m, (&g, k)| if g > m.0 { (g, k) } else { m });
+    eprintln!(
+        "sitl against sim over {n} samples of following: tracking error mean {mean:.2} / {twin_mean:.2} cm, \
+         p95 {p95:.2} / {twin_p95:.2} cm; following from {:.1} / {:.1} s; camera {max_gap:.1} cm from the \
+         twin's at most",
+        scored[0].t_s, twin[0].t_s
+    );
+    // the follow phase began when the twin's did: the autopilot's timers (1 s to the diver's
+    // arm, 5 s with the line in view, 10 s of depth hold) ran on `run`'s clock, which starts
+    // within a second or two of the twin's
+    assert!(
+        (scored[0].t_s - twin[0].t_s).abs() < 5.0,
+        "following from {} s, the twin from {} s",
+        scored[0].t_s,
+        twin[0].t_s
+    );
+    // the vehicle was where the twin was: within 10 cm at every sample (it stays within 2 cm;
+    // a heading gain of the wrong sign, or a third of the right one, leaves it 42 or 23 cm
+    // behind by the first corner while its tracking error looks better than the twin's)
+    assert!(
+        max_gap < 10.0,
+        "{max_gap:.1} cm from the twin's camera {:.1} s into following",
+        scored[k].t_s - scored[0].t_s
+    );
+    // and as close to the line: a mean error half as large again as the twin's (plus 1 cm) is
+    // a vehicle that oscillates or drifts off; a p95 30 % above it (plus 2 cm), large swings
+    assert!(mean < 1.5 * twin_mean + 1.0, "mean tracking error {mean} cm, the twin {twin_mean} cm");
+    assert!(p95 < 1.3 * twin_p95 + 2.0, "p95 tracking error {p95} cm, the twin {twin_p95} cm");
 
     // the twin's record, read by rosbags and the mcap package: every frame it sent (and
     // those it rendered while no client was connected), the truth of sitl-truth.csv
@@ -136,6 +233,26 @@ fn two_processes_fly_the_default_mission() {
         assert!(hops.get(hop).is_some_and(|&n| n > 0), "no {hop} in the run log: {hops:?}");
     }
     assert!(hops["frame_in"] > 100, "{hops:?}");
+    // every frame the twin sent was perceived: TCP loses none and the chain takes a few ms of
+    // the 0.28 s between frames, so only the frames in flight when `run` stopped may be missing
+    assert!(
+        hops["frame_in"] as u64 <= sent && hops["frame_in"] as u64 * 10 >= sent * 9,
+        "{} frames perceived, {sent} sent",
+        hops["frame_in"]
+    );
+    // the autopilot went through its phases in order and reached Follow
+    let phases = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["hop"] == "command")
+        .map(|v| v["data"]["status"]["phase"].as_str().unwrap().to_string())
+        .fold(Vec::<String>::new(), |mut p, x| {
+            if p.last() != Some(&x) {
+                p.push(x);
+            }
+            p
+        });
+    assert_eq!(phases, ["disarmed", "arming", "acquire", "depth_hold", "follow"], "the autopilot's phases");
     let last = log.lines().last().unwrap();
     assert!(last.contains("shutdown_done") && last.contains("\"ok\":true"), "{last}");
 
@@ -215,16 +332,22 @@ fn a_foxglove_client_sees_the_twins_camera_live() {
 }
 
 /// With a front camera on both sides, both records hold its frames: the twin's every frame it
-/// rendered, the vehicle's every frame its log says it received.
+/// rendered, the vehicle's every frame its log says it received. At one frame per second:
+/// the twin skips a frame it cannot render in time, and at 3.6 Hz a busy machine makes the two
+/// cameras fall behind by different amounts (at a load average of 13 the front one managed
+/// 1.8 frames a second, the down one 2.8); a period of 1 s is about twice that slowest render.
 #[test]
 fn both_records_hold_the_front_camera() {
     let dir = cavepi_testkit::temp_dir("sitl-front");
-    let mut sitl = start_sitl(&dir.join("sitl"), &["--duration", "40", "--mcap", "--front-camera-bind", "127.0.0.1:0"]);
+    let mut sitl = start_sitl(
+        &dir.join("sitl"),
+        &["--duration", "40", "--mcap", "--front-camera-bind", "127.0.0.1:0", "--camera-fps", "1"],
+    );
     let front = sitl.front_camera.clone().expect("sitl printed no front_camera");
     let mut run = start_run(
         &sitl,
         &dir.join("run"),
-        &["--classical", "--duration", "12", "--mcap", "--front-camera", front.as_str()],
+        &["--classical", "--duration", "16", "--mcap", "--front-camera", front.as_str()],
     );
     let st = wait_for(&mut run, Duration::from_secs(40), "cavepi run");
     let run_err = stderr_of(&mut run);
@@ -243,9 +366,13 @@ fn both_records_hold_the_front_camera() {
     let twin = common::read_dive_record(&dir.join("sitl/dive"));
     let rendered = twin["rosbags"]["topics"]["/front_camera/image_raw/compressed"].as_u64().unwrap();
     assert!(rendered >= received, "the twin recorded {rendered} front frames, the vehicle received {received}");
-    // both cameras at the same rate
+    // both cameras at the same rate, the configured one: no more frames than one per second of
+    // the twin's time (its truth, 10 messages a second, counted down to whole seconds) and the
+    // one at t = 0
     let down = twin["rosbags"]["topics"]["/down_camera/image_raw/compressed"].as_u64().unwrap();
     assert!(down.abs_diff(rendered) <= 2, "{}", twin["rosbags"]["topics"]);
+    let twin_s = twin["rosbags"]["topics"]["/truth"].as_u64().unwrap() / 10;
+    assert!(down.max(rendered) <= twin_s + 2, "{} in {twin_s} s", twin["rosbags"]["topics"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
