@@ -894,6 +894,14 @@ mod tests {
         }
     }
 
+    /// Pixel `(x, y)` of `img` set to `c` plus sensor noise of sd 2.5 per channel.
+    fn put_noisy(img: &mut RgbImage, x: u32, y: u32, c: [f64; 3], rng: &mut Rng) {
+        let i = ((y * img.width + x) * 3) as usize;
+        for (k, ck) in c.iter().enumerate() {
+            img.data[i + k] = (ck + rng.gauss(2.5)).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+
     /// A sand floor (sensor noise of sd 2.5) with two gold bars 6 px wide, a slight slant,
     /// their centres crossing the middle row at `xs` (px), 320 x 240; the first bar's pixels.
     fn two_ropes(xs: [f64; 2], seed: u64) -> (RgbImage, Vec<bool>) {
@@ -906,10 +914,7 @@ mod tests {
                 let at = |x0: f64| ((x as f64) - (x0 + 0.1 * (y as f64 - 120.0))).abs() <= 3.0;
                 first[(y * w + x) as usize] = at(xs[0]);
                 let c = if at(xs[0]) || at(xs[1]) { [235.0, 190.0, 45.0] } else { [150.0, 140.0, 110.0] };
-                for (k, ck) in c.iter().enumerate() {
-                    let v = (ck + rng.gauss(2.5)).round().clamp(0.0, 255.0);
-                    img.data[((y * w + x) * 3) as usize + k] = v as u8;
-                }
+                put_noisy(&mut img, x, y, c, &mut rng);
             }
         }
         (img, first)
@@ -1071,10 +1076,7 @@ mod tests {
                 } else {
                     [160.0, 165.0, 160.0]
                 };
-                for (k, ck) in c.iter().enumerate() {
-                    let v = (ck + rng.gauss(2.5)).round().clamp(0.0, 255.0);
-                    img.data[((y * w + x) * 3) as usize + k] = v as u8;
-                }
+                put_noisy(&mut img, x, y, c, &mut rng);
             }
         }
         (img, truth)
