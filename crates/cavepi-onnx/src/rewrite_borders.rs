@@ -30,13 +30,15 @@
 //!   [`MAX_KEPT_FRACTION`] of the original's (otherwise the extra nodes cost more than the
 //!   padding products they skip).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::path::Path;
 
-use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+use tract_onnx::pb;
 
 use crate::error::{Error, Result};
-use crate::rewrite::{conv_input_shapes, f32_values, int, ints, tract_name};
+use crate::rewrite::pass::{
+    conv_facts, imports_default_opset, int_attr, plain_conv_attrs, sub_kernel, ConvFacts, NodeShapes, Pass,
+};
 
 /// The split is applied only where the blocks keep at most this fraction of the original
 /// convolution's multiply-adds.
@@ -99,28 +101,6 @@ pub(crate) fn bands(n: usize, k: usize, d: usize) -> Vec<Band> {
     out
 }
 
-pub(crate) fn ints_attr(name: &str, v: Vec<i64>) -> pb::AttributeProto {
-    pb::AttributeProto { name: name.to_string(), r#type: AttributeType::Ints as i32, ints: v, ..Default::default() }
-}
-
-pub(crate) fn int_attr(name: &str, v: i64) -> pb::AttributeProto {
-    pb::AttributeProto { name: name.to_string(), r#type: AttributeType::Int as i32, i: v, ..Default::default() }
-}
-
-pub(crate) fn i64_tensor(name: String, v: &[i64]) -> pb::TensorProto {
-    pb::TensorProto {
-        name,
-        dims: vec![v.len() as i64],
-        data_type: DataType::Int64 as i32,
-        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        ..Default::default()
-    }
-}
-
-pub(crate) fn default_opset(proto: &pb::ModelProto) -> Option<i64> {
-    proto.opset_import.iter().find(|o| o.domain.is_empty() || o.domain == "ai.onnx").map(|o| o.version)
-}
-
 /// What the border split (and the per-tap split) of one `Conv` needs to know: the node passed
 /// every precondition of the module docs.
 pub(crate) struct BorderPlan {
@@ -135,41 +115,21 @@ pub(crate) struct BorderPlan {
     pub fraction: f64,
 }
 
-/// The plan for `node` if it passes the module docs' preconditions.
+/// The plan for `node` of `graph` if it passes the module docs' preconditions, with
+/// `max_kept_fraction` for [`MAX_KEPT_FRACTION`].
 pub(crate) fn border_plan(
     node: &pb::NodeProto,
     graph: &pb::GraphProto,
-    shapes: &HashMap<String, Vec<usize>>,
-    graph_inputs: &HashSet<String>,
+    shapes: &HashMap<String, NodeShapes>,
     max_kept_fraction: f64,
 ) -> Option<BorderPlan> {
-    if node.op_type != "Conv" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
-        return None;
-    }
     if node.output.len() != 1 || node.input.len() < 2 || node.input.len() > 3 {
         return None;
     }
-    let name = tract_name(node)?;
-    let wname = node.input[1].clone();
-    let shape = shapes.get(&name).filter(|s| s.len() == 4)?.clone();
-    if graph_inputs.contains(&wname) {
-        return None;
-    }
-    let w = graph.initializer.iter().find(|t| t.name == wname)?;
-    let wv = f32_values(w)?;
-    if w.dims.len() != 4 || w.dims.iter().any(|&d| d <= 0) {
-        return None;
-    }
-    let dims: Vec<usize> = w.dims.iter().map(|&d| d as usize).collect();
-    let (m, c, kh, kw) = (dims[0], dims[1], dims[2], dims[3]);
-    let auto_pad = node.attribute.iter().find(|a| a.name == "auto_pad").map(|a| a.s.clone());
-    let ok_pad_mode = auto_pad.is_none_or(|s| s.is_empty() || s == b"NOTSET");
-    let group_ok = int(node, "group").unwrap_or(1) == 1 && shape[1] == c;
-    let strides = ints(node, "strides").unwrap_or_else(|| vec![1, 1]);
-    let dil = ints(node, "dilations").unwrap_or_else(|| vec![1, 1]);
-    let pads = ints(node, "pads").unwrap_or_else(|| vec![0; 4]);
-    let kshape_ok = ints(node, "kernel_shape").is_none_or(|k| k == [kh as i64, kw as i64]);
-    if !ok_pad_mode || !group_ok || !kshape_ok || strides != [1, 1] || dil.len() != 2 || pads.len() != 4 {
+    let ConvFacts { name, weight, weights, weight_dims, input_nchw: shape, group, strides, dilations: dil, pads } =
+        conv_facts(node, graph, shapes)?;
+    let [_, c, kh, kw] = weight_dims;
+    if group != 1 || shape[1] != c || strides != [1, 1] || dil.len() != 2 || pads.len() != 4 {
         return None;
     }
     if dil.iter().any(|&d| d < 1) {
@@ -193,45 +153,25 @@ pub(crate) fn border_plan(
     if bh.len() * bw.len() < 2 || fraction > max_kept_fraction {
         return None;
     }
-    Some(BorderPlan { name, wname, wv, dims: [m, c, kh, kw], hw, d, bh, bw, fraction })
+    Some(BorderPlan { name, wname: weight, wv: weights, dims: weight_dims, hw, d, bh, bw, fraction })
 }
 
 /// Split, in place, every convolution of `proto`'s main graph that fits the module docs'
 /// conditions. `input_shape` is the model input's `N x C x H x W`; `path` only names the file
 /// in errors. Returns what it replaced.
 pub fn split_dilated_borders(proto: &mut pb::ModelProto, input_shape: &[usize], path: &Path) -> Result<Vec<SplitConv>> {
-    if default_opset(proto).is_none_or(|v| v < 10) {
+    if !imports_default_opset(proto, 10..) {
         return Ok(vec![]);
     }
-    let shapes = conv_input_shapes(proto, input_shape, path)?;
-    let Some(graph) = proto.graph.as_mut() else {
-        return Err(Error::contract(path, "the model has no graph"));
-    };
-    let graph_inputs: HashSet<String> = graph.input.iter().map(|i| i.name.clone()).collect();
-    let mut taken: HashSet<String> = graph.node.iter().flat_map(|n| n.output.iter().cloned()).collect();
-    taken.extend(graph.initializer.iter().map(|t| t.name.clone()));
-    taken.extend(graph.node.iter().map(|n| n.name.clone()));
-    let mut fresh = |want: String| -> String {
-        let mut name = want.clone();
-        let mut i = 0;
-        while taken.contains(&name) {
-            i += 1;
-            name = format!("{want}_{i}");
-        }
-        taken.insert(name.clone());
-        name
-    };
+    let (mut pass, old_nodes) = Pass::begin(proto, input_shape, path, "Conv")?;
     let mut done = vec![];
-    let mut new_inits = vec![];
-    let mut replaced_weights = HashSet::new();
-    let mut new_nodes: Vec<pb::NodeProto> = Vec::with_capacity(graph.node.len());
-    let old_nodes = std::mem::take(&mut graph.node);
     for node in old_nodes {
-        let plan = border_plan(&node, graph, &shapes, &graph_inputs, MAX_KEPT_FRACTION);
-        let Some(BorderPlan { name, wname, wv, dims: [m, c, kh, kw], hw, d, bh, bw, fraction }) = plan else {
-            new_nodes.push(node);
+        let plan = border_plan(&node, pass.graph, &pass.shapes, MAX_KEPT_FRACTION);
+        let Some(BorderPlan { name, wname, wv, dims, hw, d, bh, bw, fraction }) = plan else {
+            pass.keep(node);
             continue;
         };
+        let [_, _, kh, kw] = dims;
         let x = node.input[0].clone();
         let bias = node.input.get(2).filter(|b| !b.is_empty()).cloned();
         let mut sub_weights: HashMap<TapKey, String> = HashMap::new();
@@ -250,104 +190,55 @@ pub fn split_dilated_borders(proto: &mut pb::ModelProto, input_shape: &[usize], 
                 };
                 let (h0, h1) = span(r, kh, d[0], hw[0]);
                 let (w0, w1) = span(cb, kw, d[1], hw[1]);
+                let tag = format!("{name}__border_r{ri}c{ci}");
                 let input = if (h0, h1, w0, w1) == (0, hw[0], 0, hw[1]) {
                     x.clone()
                 } else {
-                    let tag = format!("{name}__border_r{ri}c{ci}");
-                    let starts = fresh(format!("{tag}_starts"));
-                    let ends = fresh(format!("{tag}_ends"));
-                    let axes = fresh(format!("{tag}_axes"));
-                    new_inits.push(i64_tensor(starts.clone(), &[h0 as i64, w0 as i64]));
-                    new_inits.push(i64_tensor(ends.clone(), &[h1 as i64, w1 as i64]));
-                    new_inits.push(i64_tensor(axes.clone(), &[2, 3]));
-                    let out = fresh(format!("{tag}_in"));
-                    new_nodes.push(pb::NodeProto {
-                        name: fresh(format!("{tag}_slice")),
-                        op_type: "Slice".into(),
-                        input: vec![x.clone(), starts, ends, axes],
-                        output: vec![out.clone()],
-                        ..Default::default()
-                    });
-                    out
+                    pass.add_slice_hw(&x, &tag, [h0, w0], [h1, w1])
                 };
-                let wkey = (r.taps, cb.taps);
-                let wsub = sub_weights
-                    .entry(wkey)
-                    .or_insert_with(|| {
-                        let mut raw = Vec::with_capacity(m * c * th * tw * 4);
-                        for o in 0..m {
-                            for i in 0..c {
-                                for y in r.taps.0..=r.taps.1 {
-                                    for xk in cb.taps.0..=cb.taps.1 {
-                                        let v = wv[((o * c + i) * kh + y) * kw + xk];
-                                        raw.extend_from_slice(&v.to_le_bytes());
-                                    }
-                                }
-                            }
-                        }
-                        let n = fresh(format!("{wname}__taps_{}_{}x{}_{}", r.taps.0, r.taps.1, cb.taps.0, cb.taps.1));
-                        new_inits.push(pb::TensorProto {
-                            name: n.clone(),
-                            dims: vec![m as i64, c as i64, th as i64, tw as i64],
-                            data_type: DataType::Float as i32,
-                            raw_data: raw,
-                            ..Default::default()
-                        });
-                        n
-                    })
-                    .clone();
-                let tag = format!("{name}__border_r{ri}c{ci}");
-                let out = fresh(format!("{tag}_out"));
+                let wsub = match sub_weights.get(&(r.taps, cb.taps)) {
+                    Some(w) => w.clone(),
+                    None => {
+                        let values = sub_kernel(&wv, dims, r.taps, cb.taps);
+                        let n = format!("{wname}__taps_{}_{}x{}_{}", r.taps.0, r.taps.1, cb.taps.0, cb.taps.1);
+                        let w = pass.add_f32(&n, &[dims[0], dims[1], th, tw], &values);
+                        sub_weights.insert((r.taps, cb.taps), w.clone());
+                        w
+                    }
+                };
+                let out = pass.fresh(&format!("{tag}_out"));
                 let mut inputs = vec![input, wsub];
                 inputs.extend(bias.clone());
                 let dh = if th > 1 { d[0] } else { 1 };
                 let dw = if tw > 1 { d[1] } else { 1 };
-                new_nodes.push(pb::NodeProto {
-                    name: fresh(format!("{tag}_conv")),
-                    op_type: "Conv".into(),
-                    input: inputs,
-                    output: vec![out.clone()],
-                    attribute: vec![
-                        ints_attr("kernel_shape", vec![th as i64, tw as i64]),
-                        ints_attr("dilations", vec![dh as i64, dw as i64]),
-                        ints_attr("pads", vec![0; 4]),
-                        ints_attr("strides", vec![1, 1]),
-                        int_attr("group", 1),
-                    ],
-                    ..Default::default()
-                });
+                pass.add_node(
+                    "Conv",
+                    &format!("{tag}_conv"),
+                    inputs,
+                    out.clone(),
+                    plain_conv_attrs([th, tw], [dh, dw]),
+                );
                 cols.push(out);
             }
             let row = if cols.len() == 1 {
                 cols.pop().unwrap_or_default()
             } else {
-                let out = if bh.len() == 1 { node.output[0].clone() } else { fresh(format!("{name}__border_r{ri}")) };
-                new_nodes.push(pb::NodeProto {
-                    name: fresh(format!("{name}__border_r{ri}_concat")),
-                    op_type: "Concat".into(),
-                    input: cols,
-                    output: vec![out.clone()],
-                    attribute: vec![int_attr("axis", 3)],
-                    ..Default::default()
-                });
+                let out =
+                    if bh.len() == 1 { node.output[0].clone() } else { pass.fresh(&format!("{name}__border_r{ri}")) };
+                let concat = format!("{name}__border_r{ri}_concat");
+                pass.add_node("Concat", &concat, cols, out.clone(), vec![int_attr("axis", 3)]);
                 out
             };
             rows.push(row);
         }
         if bh.len() > 1 {
-            new_nodes.push(pb::NodeProto {
-                name: fresh(format!("{name}__border_concat")),
-                op_type: "Concat".into(),
-                input: rows,
-                output: vec![node.output[0].clone()],
-                attribute: vec![int_attr("axis", 2)],
-                ..Default::default()
-            });
+            let concat = format!("{name}__border_concat");
+            pass.add_node("Concat", &concat, rows, node.output[0].clone(), vec![int_attr("axis", 2)]);
         } else if rows[0] != node.output[0] {
             // A single band of rows with a single column block cannot happen (>= 2 blocks).
             return Err(Error::contract(path, format!("border split of {name} left its output unwired")));
         }
-        replaced_weights.insert(wname);
+        pass.replaced(wname);
         done.push(SplitConv {
             node: name,
             feature_hw: hw,
@@ -357,8 +248,7 @@ pub fn split_dilated_borders(proto: &mut pb::ModelProto, input_shape: &[usize], 
             kept_fraction: fraction,
         });
     }
-    graph.node = new_nodes;
-    crate::rewrite::swap_initializers(graph, &replaced_weights, new_inits);
+    pass.finish();
     Ok(done)
 }
 

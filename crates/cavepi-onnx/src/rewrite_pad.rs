@@ -29,14 +29,13 @@
 //! - at most [`MAX_INTERIOR_FRACTION`] of its outputs read no padding (otherwise the copy costs
 //!   more than the border zones it removes).
 
-use std::collections::HashSet;
+use std::collections::HashMap;
 use std::path::Path;
 
-use tract_onnx::pb::{self, tensor_proto::DataType};
+use tract_onnx::pb;
 
-use crate::error::{Error, Result};
-use crate::rewrite::{conv_input_shapes, f32_values, int, ints, tract_name};
-use crate::rewrite_borders::{default_opset, int_attr, ints_attr};
+use crate::error::Result;
+use crate::rewrite::pass::{conv_facts, imports_default_opset, int_attr, set_ints, ConvFacts, NodeShapes, Pass};
 
 /// Depthwise convolutions with more than this fraction of interior outputs (outputs whose
 /// taps all read real input) are left alone.
@@ -71,6 +70,77 @@ fn interior(n: usize, k: usize, d: usize, s: usize, p0: usize, p1: usize) -> Opt
     Some((outs, inner))
 }
 
+/// What the rewrite of `node` of `graph` makes explicit, if it passes the module docs'
+/// conditions.
+fn pad_plan(node: &pb::NodeProto, graph: &pb::GraphProto, shapes: &HashMap<String, NodeShapes>) -> Option<PaddedConv> {
+    if node.output.len() != 1 || node.input.len() < 2 || node.input.len() > 3 {
+        return None;
+    }
+    let ConvFacts {
+        name, weight_dims: [m, cin, kh, kw], input_nchw: shape, group, strides, dilations: dil, pads, ..
+    } = conv_facts(node, graph, shapes)?;
+    let c = shape[1];
+    let depthwise = group == c as i64 && c > 1 && m == c && cin == 1;
+    if !depthwise || strides.len() != 2 || dil.len() != 2 || pads.len() != 4 {
+        return None;
+    }
+    if strides.iter().chain(&dil).any(|&v| v < 1) || pads.iter().any(|&p| p < 0) || pads.iter().all(|&p| p == 0) {
+        return None;
+    }
+    let p: Vec<usize> = pads.iter().map(|&v| v as usize).collect();
+    let (oh, ih) = interior(shape[2], kh, dil[0] as usize, strides[0] as usize, p[0], p[2])?;
+    let (ow, iw) = interior(shape[3], kw, dil[1] as usize, strides[1] as usize, p[1], p[3])?;
+    let fraction = (ih * iw) as f64 / (oh * ow) as f64;
+    if fraction > MAX_INTERIOR_FRACTION {
+        return None;
+    }
+    Some(PaddedConv {
+        node: name,
+        input_chw: [c, shape[2], shape[3]],
+        kernel: [kh, kw],
+        dilations: [dil[0] as usize, dil[1] as usize],
+        pads: [p[0], p[1], p[2], p[3]],
+        interior_fraction: fraction,
+    })
+}
+
+/// `x` (`1 x C x H x W`) with `before` and `after` zero rows (`axis` 2) or columns (`axis`
+/// 3) concatenated to it, where `hw` is its `[H, W]`; names from `node`.
+fn zero_pad(
+    pass: &mut Pass,
+    node: &str,
+    x: String,
+    [before, after]: [usize; 2],
+    axis: usize,
+    c: usize,
+    hw: [usize; 2],
+) -> String {
+    if before == 0 && after == 0 {
+        return x;
+    }
+    let mut zeros = |n: usize, side: &str| -> String {
+        let dims = if axis == 3 { [1, c, hw[0], n] } else { [1, c, n, hw[1]] };
+        pass.add_f32(&format!("{node}__pad_zeros_{side}"), &dims, &vec![0.0; dims.iter().product()])
+    };
+    let mut parts = vec![];
+    if before > 0 {
+        parts.push(zeros(before, if axis == 3 { "left" } else { "top" }));
+    }
+    parts.push(x);
+    if after > 0 {
+        parts.push(zeros(after, if axis == 3 { "right" } else { "bottom" }));
+    }
+    let out = pass.fresh(&format!("{node}__pad_axis{axis}"));
+    pass.add_node(
+        "Concat",
+        &format!("{node}__pad_concat{axis}"),
+        parts,
+        out.clone(),
+        vec![int_attr("axis", axis as i64)],
+    );
+    out
+}
+
 /// Make, in place, the padding of every depthwise convolution of `proto`'s main graph that fits
 /// the module docs' conditions an explicit `Pad`. `input_shape` is the model input's
 /// `N x C x H x W`; `path` only names the file in errors. Returns what it rewrote.
@@ -79,137 +149,27 @@ pub fn pad_depthwise_borders(
     input_shape: &[usize],
     path: &Path,
 ) -> Result<Vec<PaddedConv>> {
-    if default_opset(proto).is_none_or(|v| v < 4) {
+    if !imports_default_opset(proto, 4..) {
         return Ok(vec![]);
     }
-    let shapes = conv_input_shapes(proto, input_shape, path)?;
-    let Some(graph) = proto.graph.as_mut() else {
-        return Err(Error::contract(path, "the model has no graph"));
-    };
-    let graph_inputs: HashSet<String> = graph.input.iter().map(|i| i.name.clone()).collect();
-    let mut taken: HashSet<String> = graph.node.iter().flat_map(|n| n.output.iter().cloned()).collect();
-    taken.extend(graph.initializer.iter().map(|t| t.name.clone()));
-    taken.extend(graph.node.iter().map(|n| n.name.clone()));
-    taken.extend(graph_inputs.iter().cloned());
-    let mut fresh = |want: String| -> String {
-        let mut name = want.clone();
-        let mut i = 0;
-        while taken.contains(&name) {
-            i += 1;
-            name = format!("{want}_{i}");
-        }
-        taken.insert(name.clone());
-        name
-    };
+    let (mut pass, old_nodes) = Pass::begin(proto, input_shape, path, "Conv")?;
     let mut done = vec![];
-    let mut new_inits = vec![];
-    let mut new_nodes: Vec<pb::NodeProto> = Vec::with_capacity(graph.node.len());
-    let old_nodes = std::mem::take(&mut graph.node);
     for mut node in old_nodes {
-        let plan = (|| {
-            if node.op_type != "Conv" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
-                return None;
-            }
-            if node.output.len() != 1 || node.input.len() < 2 || node.input.len() > 3 {
-                return None;
-            }
-            let name = tract_name(&node)?;
-            let wname = &node.input[1];
-            let shape = shapes.get(&name).filter(|s| s.len() == 4)?;
-            if graph_inputs.contains(wname) {
-                return None;
-            }
-            let w = graph.initializer.iter().find(|t| &t.name == wname)?;
-            f32_values(w)?;
-            if w.dims.len() != 4 || w.dims.iter().any(|&d| d <= 0) {
-                return None;
-            }
-            let dims: Vec<usize> = w.dims.iter().map(|&d| d as usize).collect();
-            let (m, cin, kh, kw) = (dims[0], dims[1], dims[2], dims[3]);
-            let c = shape[1];
-            let auto_pad = node.attribute.iter().find(|a| a.name == "auto_pad").map(|a| a.s.clone());
-            let ok_pad_mode = auto_pad.is_none_or(|s| s.is_empty() || s == b"NOTSET");
-            let depthwise = int(&node, "group").unwrap_or(1) == c as i64 && c > 1 && m == c && cin == 1;
-            let strides = ints(&node, "strides").unwrap_or_else(|| vec![1, 1]);
-            let dil = ints(&node, "dilations").unwrap_or_else(|| vec![1, 1]);
-            let pads = ints(&node, "pads").unwrap_or_else(|| vec![0; 4]);
-            let kshape_ok = ints(&node, "kernel_shape").is_none_or(|k| k == [kh as i64, kw as i64]);
-            if !ok_pad_mode || !depthwise || !kshape_ok || strides.len() != 2 || dil.len() != 2 || pads.len() != 4 {
-                return None;
-            }
-            if strides.iter().chain(&dil).any(|&v| v < 1) || pads.iter().any(|&p| p < 0) || pads.iter().all(|&p| p == 0)
-            {
-                return None;
-            }
-            let p: Vec<usize> = pads.iter().map(|&v| v as usize).collect();
-            let (oh, ih) = interior(shape[2], kh, dil[0] as usize, strides[0] as usize, p[0], p[2])?;
-            let (ow, iw) = interior(shape[3], kw, dil[1] as usize, strides[1] as usize, p[1], p[3])?;
-            let fraction = (ih * iw) as f64 / (oh * ow) as f64;
-            if fraction > MAX_INTERIOR_FRACTION {
-                return None;
-            }
-            Some(PaddedConv {
-                node: name,
-                input_chw: [c, shape[2], shape[3]],
-                kernel: [kh, kw],
-                dilations: [dil[0] as usize, dil[1] as usize],
-                pads: [p[0], p[1], p[2], p[3]],
-                interior_fraction: fraction,
-            })
-        })();
-        let Some(padded) = plan else {
-            new_nodes.push(node);
+        let Some(padded) = pad_plan(&node, pass.graph, &pass.shapes) else {
+            pass.keep(node);
             continue;
         };
         // The zeros are concatenated, not `Pad`ded: tract folds a zero `Pad` straight back
         // into the convolution's padding.
         let [c, h, w] = padded.input_chw;
         let [t, l, b, r] = padded.pads;
-        let mut concat = |x: String, before: usize, after: usize, axis: usize, rest: [usize; 2]| -> String {
-            if before == 0 && after == 0 {
-                return x;
-            }
-            let mut parts = vec![];
-            let mut zeros = |n: usize, side: &str| -> String {
-                let dims = if axis == 3 { [1, c, rest[0], n] } else { [1, c, n, rest[1]] };
-                let z = fresh(format!("{}__pad_zeros_{side}", padded.node));
-                new_inits.push(pb::TensorProto {
-                    name: z.clone(),
-                    dims: dims.iter().map(|&d| d as i64).collect(),
-                    data_type: DataType::Float as i32,
-                    raw_data: vec![0; dims.iter().product::<usize>() * 4],
-                    ..Default::default()
-                });
-                z
-            };
-            if before > 0 {
-                parts.push(zeros(before, if axis == 3 { "left" } else { "top" }));
-            }
-            parts.push(x);
-            if after > 0 {
-                parts.push(zeros(after, if axis == 3 { "right" } else { "bottom" }));
-            }
-            let out = fresh(format!("{}__pad_axis{axis}", padded.node));
-            new_nodes.push(pb::NodeProto {
-                name: fresh(format!("{}__pad_concat{axis}", padded.node)),
-                op_type: "Concat".into(),
-                input: parts,
-                output: vec![out.clone()],
-                attribute: vec![int_attr("axis", axis as i64)],
-                ..Default::default()
-            });
-            out
-        };
-        let x = concat(node.input[0].clone(), l, r, 3, [h, w]);
-        let out = concat(x, t, b, 2, [h, w + l + r]);
-        node.input[0] = out;
-        node.attribute.retain(|a| a.name != "pads");
-        node.attribute.push(ints_attr("pads", vec![0; 4]));
-        new_nodes.push(node);
+        let x = zero_pad(&mut pass, &padded.node, node.input[0].clone(), [l, r], 3, c, [h, w]);
+        node.input[0] = zero_pad(&mut pass, &padded.node, x, [t, b], 2, c, [h, w + l + r]);
+        set_ints(&mut node, "pads", vec![0; 4]);
+        pass.keep(node);
         done.push(padded);
     }
-    graph.node = new_nodes;
-    graph.initializer.extend(new_inits);
+    pass.finish();
     Ok(done)
 }
 

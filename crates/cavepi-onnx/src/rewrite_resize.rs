@@ -28,14 +28,13 @@
 //! - every output size is > 1, and the input H x W is at most [`MAX_INPUT_HW`] (the products'
 //!   cost grows with the input size, the resize's does not).
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::path::Path;
 
-use tract_onnx::pb::{self, tensor_proto::DataType};
-use tract_onnx::prelude::*;
+use tract_onnx::pb;
 
-use crate::error::{Error, Result};
-use crate::rewrite::{int, tract_name};
+use crate::error::Result;
+use crate::rewrite::pass::{imports_default_opset, int, is_op, string, tract_name, NodeShapes, Pass};
 
 /// Resizes from inputs larger than this many pixels (H x W) are left to tract.
 pub const MAX_INPUT_HW: usize = 64 * 64;
@@ -49,10 +48,6 @@ pub struct ResizeAsMatMul {
     pub from_hw: [usize; 2],
     /// Output `[H, W]`.
     pub to_hw: [usize; 2],
-}
-
-fn string_attr(node: &pb::NodeProto, name: &str) -> Option<Vec<u8>> {
-    node.attribute.iter().find(|a| a.name == name).map(|a| a.s.clone())
 }
 
 /// The `out x in` half-pixel linear interpolation matrix, row-major, weights computed as
@@ -75,40 +70,29 @@ pub(crate) fn interpolation_matrix(len_in: usize, len_out: usize) -> Vec<f32> {
     m
 }
 
-fn f32_tensor(name: String, dims: &[usize], v: &[f32]) -> pb::TensorProto {
-    pb::TensorProto {
-        name,
-        dims: dims.iter().map(|&d| d as i64).collect(),
-        data_type: DataType::Float as i32,
-        raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        ..Default::default()
+/// The name and the input and output `[H, W]` of the resize `node` if it passes the module
+/// docs' conditions.
+fn resize_plan(node: &pb::NodeProto, shapes: &HashMap<String, NodeShapes>) -> Option<(String, [usize; 2], [usize; 2])> {
+    if !is_op(node, "Resize") || node.output.len() != 1 || node.input.is_empty() || node.input[0].is_empty() {
+        return None;
     }
-}
-
-/// A node's input and output shapes.
-type IoShapes = (Vec<usize>, Vec<usize>);
-
-/// Input and output shapes of every `Resize` node, from tract's analysis of the model with its
-/// input fixed to `input_shape`; missing entries mean unknown.
-fn resize_shapes(proto: &pb::ModelProto, input_shape: &[usize], path: &Path) -> Result<HashMap<String, IoShapes>> {
-    let mut model = tract_onnx::onnx().model_for_proto_model(proto).map_err(|e| Error::tract(path, "parse", e))?;
-    model = model
-        .with_input_fact(0, f32::fact(input_shape).into())
-        .map_err(|e| Error::tract(path, "set the input shape of", e))?;
-    let _ = model.analyse(false);
-    let mut shapes = HashMap::new();
-    let graph = proto.graph.as_ref().map(|g| g.node.as_slice()).unwrap_or(&[]);
-    for name in graph.iter().filter(|n| n.op_type == "Resize").filter_map(tract_name) {
-        let Ok(node) = model.node_by_name(&name) else { continue };
-        let Some(&input) = node.inputs.first() else { continue };
-        let concrete = |o: OutletId| {
-            model.outlet_fact(o).ok().and_then(|f| f.shape.as_concrete_finite().ok().flatten().map(|s| s.to_vec()))
-        };
-        if let (Some(i), Some(o)) = (concrete(input), concrete(OutletId::new(node.id, 0))) {
-            shapes.insert(name, (i, o));
-        }
+    let name = tract_name(node)?;
+    let mode = string(node, "mode").unwrap_or_else(|| b"nearest".to_vec());
+    let coord = string(node, "coordinate_transformation_mode").unwrap_or_else(|| b"half_pixel".to_vec());
+    if mode != b"linear" || !(coord == b"half_pixel" || coord == b"pytorch_half_pixel") {
+        return None;
     }
-    Ok(shapes)
+    if int(node, "exclude_outside").unwrap_or(0) != 0 {
+        return None;
+    }
+    let NodeShapes { input: i, output: Some(o) } = shapes.get(&name)? else { return None };
+    if i.len() != 4 || o.len() != 4 || i[..2] != o[..2] || i.iter().chain(o).any(|&d| d == 0) {
+        return None;
+    }
+    if o[2] < 2 || o[3] < 2 || i[2] * i[3] > MAX_INPUT_HW {
+        return None;
+    }
+    Some((name, [i[2], i[3]], [o[2], o[3]]))
 }
 
 /// Rewrite, in place, every resize of `proto`'s main graph that fits the module docs'
@@ -119,60 +103,14 @@ pub fn resize_as_matmuls(
     input_shape: &[usize],
     path: &Path,
 ) -> Result<Vec<ResizeAsMatMul>> {
-    let opset = proto.opset_import.iter().find(|o| o.domain.is_empty() || o.domain == "ai.onnx").map(|o| o.version);
-    if !opset.is_some_and(|v| (11..=17).contains(&v)) {
+    if !imports_default_opset(proto, 11..=17) {
         return Ok(vec![]);
     }
-    let shapes = resize_shapes(proto, input_shape, path)?;
-    let Some(graph) = proto.graph.as_mut() else {
-        return Err(Error::contract(path, "the model has no graph"));
-    };
-    let mut taken: HashSet<String> = graph.node.iter().flat_map(|n| n.output.iter().cloned()).collect();
-    taken.extend(graph.initializer.iter().map(|t| t.name.clone()));
-    taken.extend(graph.node.iter().map(|n| n.name.clone()));
-    taken.extend(graph.input.iter().map(|n| n.name.clone()));
-    let mut fresh = |want: String| -> String {
-        let mut name = want.clone();
-        let mut i = 0;
-        while taken.contains(&name) {
-            i += 1;
-            name = format!("{want}_{i}");
-        }
-        taken.insert(name.clone());
-        name
-    };
+    let (mut pass, old_nodes) = Pass::begin(proto, input_shape, path, "Resize")?;
     let mut done = vec![];
-    let mut new_inits = vec![];
-    let old_nodes = std::mem::take(&mut graph.node);
-    let mut new_nodes = Vec::with_capacity(old_nodes.len());
     for node in old_nodes {
-        let plan = (|| {
-            if node.op_type != "Resize" || !(node.domain.is_empty() || node.domain == "ai.onnx") {
-                return None;
-            }
-            if node.output.len() != 1 || node.input.is_empty() || node.input[0].is_empty() {
-                return None;
-            }
-            let name = tract_name(&node)?;
-            let mode = string_attr(&node, "mode").unwrap_or_else(|| b"nearest".to_vec());
-            let coord = string_attr(&node, "coordinate_transformation_mode").unwrap_or_else(|| b"half_pixel".to_vec());
-            if mode != b"linear" || !(coord == b"half_pixel" || coord == b"pytorch_half_pixel") {
-                return None;
-            }
-            if int(&node, "exclude_outside").unwrap_or(0) != 0 {
-                return None;
-            }
-            let (i, o) = shapes.get(&name)?;
-            if i.len() != 4 || o.len() != 4 || i[..2] != o[..2] || i.iter().chain(o).any(|&d| d == 0) {
-                return None;
-            }
-            if o[2] < 2 || o[3] < 2 || i[2] * i[3] > MAX_INPUT_HW {
-                return None;
-            }
-            Some((name, [i[2], i[3]], [o[2], o[3]]))
-        })();
-        let Some((name, [h, w], [oh, ow])) = plan else {
-            new_nodes.push(node);
+        let Some((name, [h, w], [oh, ow])) = resize_plan(&node, &pass.shapes) else {
+            pass.keep(node);
             continue;
         };
         let rh = interpolation_matrix(h, oh);
@@ -184,29 +122,16 @@ pub fn resize_as_matmuls(
                 rwt[l * ow + j] = rw[j * w + l];
             }
         }
-        let rh_name = fresh(format!("{name}__rows"));
-        let rwt_name = fresh(format!("{name}__cols"));
-        new_inits.push(f32_tensor(rh_name.clone(), &[oh, h], &rh));
-        new_inits.push(f32_tensor(rwt_name.clone(), &[w, ow], &rwt));
-        let mid = fresh(format!("{name}__by_cols"));
-        new_nodes.push(pb::NodeProto {
-            name: fresh(format!("{name}__matmul_cols")),
-            op_type: "MatMul".into(),
-            input: vec![node.input[0].clone(), rwt_name],
-            output: vec![mid.clone()],
-            ..Default::default()
-        });
-        new_nodes.push(pb::NodeProto {
-            name: fresh(format!("{name}__matmul_rows")),
-            op_type: "MatMul".into(),
-            input: vec![rh_name, mid],
-            output: vec![node.output[0].clone()],
-            ..Default::default()
-        });
+        let rh_name = pass.add_f32(&format!("{name}__rows"), &[oh, h], &rh);
+        let rwt_name = pass.add_f32(&format!("{name}__cols"), &[w, ow], &rwt);
+        let mid = pass.fresh(&format!("{name}__by_cols"));
+        let x = node.input[0].clone();
+        pass.add_node("MatMul", &format!("{name}__matmul_cols"), vec![x, rwt_name], mid.clone(), vec![]);
+        let out = node.output[0].clone();
+        pass.add_node("MatMul", &format!("{name}__matmul_rows"), vec![rh_name, mid], out, vec![]);
         done.push(ResizeAsMatMul { node: name, from_hw: [h, w], to_hw: [oh, ow] });
     }
-    graph.node = new_nodes;
-    graph.initializer.extend(new_inits);
+    pass.finish();
     Ok(done)
 }
 

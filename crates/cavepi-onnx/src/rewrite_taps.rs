@@ -26,14 +26,13 @@
 //! sums cost a pass over the output each, which only small maps pay back); and the model
 //! imports the default ONNX domain at opset >= 11 (`Pad` with `pads` as an input).
 
-use std::collections::HashSet;
 use std::path::Path;
 
-use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+use tract_onnx::pb;
 
 use crate::error::{Error, Result};
-use crate::rewrite::conv_input_shapes;
-use crate::rewrite_borders::{border_plan, default_opset, i64_tensor, int_attr, ints_attr, BorderPlan};
+use crate::rewrite::pass::{imports_default_opset, plain_conv_attrs, string_attr, sub_kernel, Pass};
+use crate::rewrite_borders::{border_plan, BorderPlan};
 
 /// Convolutions with outputs of more than this many pixels (H x W) are left alone.
 pub const MAX_PIXELS: usize = 1024;
@@ -67,40 +66,18 @@ fn tap_range(n: usize, k: usize, d: usize, t: usize) -> Option<(usize, usize, i6
 /// conditions into one 1x1 convolution per tap. `input_shape` is the model input's
 /// `N x C x H x W`; `path` only names the file in errors. Returns what it replaced.
 pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], path: &Path) -> Result<Vec<TapSplitConv>> {
-    if default_opset(proto).is_none_or(|v| v < 11) {
+    if !imports_default_opset(proto, 11..) {
         return Ok(vec![]);
     }
-    let shapes = conv_input_shapes(proto, input_shape, path)?;
-    let Some(graph) = proto.graph.as_mut() else {
-        return Err(Error::contract(path, "the model has no graph"));
-    };
-    let graph_inputs: HashSet<String> = graph.input.iter().map(|i| i.name.clone()).collect();
-    let mut taken: HashSet<String> = graph.node.iter().flat_map(|n| n.output.iter().cloned()).collect();
-    taken.extend(graph.initializer.iter().map(|t| t.name.clone()));
-    taken.extend(graph.node.iter().map(|n| n.name.clone()));
-    taken.extend(graph_inputs.iter().cloned());
-    let mut fresh = |want: String| -> String {
-        let mut name = want.clone();
-        let mut i = 0;
-        while taken.contains(&name) {
-            i += 1;
-            name = format!("{want}_{i}");
-        }
-        taken.insert(name.clone());
-        name
-    };
+    let (mut pass, old_nodes) = Pass::begin(proto, input_shape, path, "Conv")?;
     let mut done = vec![];
-    let mut new_inits = vec![];
-    let mut replaced_weights = HashSet::new();
-    let mut new_nodes: Vec<pb::NodeProto> = Vec::with_capacity(graph.node.len());
-    let old_nodes = std::mem::take(&mut graph.node);
     for node in old_nodes {
-        let Some(BorderPlan { name, wname, wv, dims: [m, c, kh, kw], hw, d, fraction, .. }) =
-            border_plan(&node, graph, &shapes, &graph_inputs, 1.0).filter(|p| p.hw[0] * p.hw[1] <= MAX_PIXELS)
-        else {
-            new_nodes.push(node);
+        let plan = border_plan(&node, pass.graph, &pass.shapes, 1.0).filter(|p| p.hw[0] * p.hw[1] <= MAX_PIXELS);
+        let Some(BorderPlan { name, wname, wv, dims, hw, d, fraction, .. }) = plan else {
+            pass.keep(node);
             continue;
         };
+        let [m, c, kh, kw] = dims;
         let x = node.input[0].clone();
         let bias = node.input.get(2).filter(|b| !b.is_empty()).cloned();
         // The centre tap reads the whole input: it goes first, with the bias, and the others
@@ -123,99 +100,42 @@ pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], pat
             let input = if (ih0, ih1, iw0, iw1) == (0, hw[0], 0, hw[1]) {
                 x.clone()
             } else {
-                let starts = fresh(format!("{tag}_starts"));
-                let ends = fresh(format!("{tag}_ends"));
-                let axes = fresh(format!("{tag}_axes"));
-                new_inits.push(i64_tensor(starts.clone(), &[ih0 as i64, iw0 as i64]));
-                new_inits.push(i64_tensor(ends.clone(), &[ih1 as i64, iw1 as i64]));
-                new_inits.push(i64_tensor(axes.clone(), &[2, 3]));
-                let out = fresh(format!("{tag}_in"));
-                new_nodes.push(pb::NodeProto {
-                    name: fresh(format!("{tag}_slice")),
-                    op_type: "Slice".into(),
-                    input: vec![x.clone(), starts, ends, axes],
-                    output: vec![out.clone()],
-                    ..Default::default()
-                });
-                out
+                pass.add_slice_hw(&x, &tag, [ih0, iw0], [ih1, iw1])
             };
-            let mut raw = Vec::with_capacity(m * c * 4);
-            for o in 0..m {
-                for i in 0..c {
-                    raw.extend_from_slice(&wv[((o * c + i) * kh + a) * kw + b].to_le_bytes());
-                }
-            }
-            let wt = fresh(format!("{wname}__tap{a}x{b}"));
-            new_inits.push(pb::TensorProto {
-                name: wt.clone(),
-                dims: vec![m as i64, c as i64, 1, 1],
-                data_type: DataType::Float as i32,
-                raw_data: raw,
-                ..Default::default()
-            });
+            let wt =
+                pass.add_f32(&format!("{wname}__tap{a}x{b}"), &[m, c, 1, 1], &sub_kernel(&wv, dims, (a, a), (b, b)));
             let mut inputs = vec![input, wt];
             if acc.is_none() {
                 inputs.extend(bias.clone());
             }
-            let conv_out = fresh(format!("{tag}_out"));
-            new_nodes.push(pb::NodeProto {
-                name: fresh(format!("{tag}_conv")),
-                op_type: "Conv".into(),
-                input: inputs,
-                output: vec![conv_out.clone()],
-                attribute: vec![
-                    ints_attr("kernel_shape", vec![1, 1]),
-                    ints_attr("dilations", vec![1, 1]),
-                    ints_attr("pads", vec![0; 4]),
-                    ints_attr("strides", vec![1, 1]),
-                    int_attr("group", 1),
-                ],
-                ..Default::default()
-            });
+            let conv_out = pass.fresh(&format!("{tag}_out"));
+            pass.add_node("Conv", &format!("{tag}_conv"), inputs, conv_out.clone(), plain_conv_attrs([1, 1], [1, 1]));
             let full = if (h0, h1, w0, w1) == (0, hw[0], 0, hw[1]) {
                 conv_out
             } else {
-                let pads = fresh(format!("{tag}_pads"));
                 let (t, l, bo, r) = (h0 as i64, w0 as i64, (hw[0] - h1) as i64, (hw[1] - w1) as i64);
-                new_inits.push(i64_tensor(pads.clone(), &[0, 0, t, l, 0, 0, bo, r]));
-                let out = fresh(format!("{tag}_padded"));
-                new_nodes.push(pb::NodeProto {
-                    name: fresh(format!("{tag}_pad")),
-                    op_type: "Pad".into(),
-                    input: vec![conv_out, pads],
-                    output: vec![out.clone()],
-                    attribute: vec![pb::AttributeProto {
-                        name: "mode".into(),
-                        r#type: AttributeType::String as i32,
-                        s: b"constant".to_vec(),
-                        ..Default::default()
-                    }],
-                    ..Default::default()
-                });
+                let pads = pass.add_i64(&format!("{tag}_pads"), &[0, 0, t, l, 0, 0, bo, r]);
+                let out = pass.fresh(&format!("{tag}_padded"));
+                let mode = vec![string_attr("mode", "constant")];
+                pass.add_node("Pad", &format!("{tag}_pad"), vec![conv_out, pads], out.clone(), mode);
                 out
             };
             acc = Some(match acc {
                 None => full,
                 Some(prev) => {
-                    let out = fresh(format!("{tag}_sum"));
-                    new_nodes.push(pb::NodeProto {
-                        name: fresh(format!("{tag}_add")),
-                        op_type: "Add".into(),
-                        input: vec![prev, full],
-                        output: vec![out.clone()],
-                        ..Default::default()
-                    });
+                    let out = pass.fresh(&format!("{tag}_sum"));
+                    pass.add_node("Add", &format!("{tag}_add"), vec![prev, full], out.clone(), vec![]);
                     out
                 }
             });
         }
         // Rename the last sum to the original output (taps >= 2: the split has >= 2 blocks,
         // so some tap besides the centre reads real input).
-        let Some(last) = new_nodes.last_mut().filter(|n| n.op_type == "Add" && taps >= 2) else {
+        let Some(last) = pass.last_node().filter(|n| n.op_type == "Add" && taps >= 2) else {
             return Err(Error::contract(path, format!("per-tap split of {name} left its output unwired")));
         };
         last.output[0] = node.output[0].clone();
-        replaced_weights.insert(wname);
+        pass.replaced(wname);
         done.push(TapSplitConv {
             node: name,
             feature_hw: hw,
@@ -225,8 +145,7 @@ pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], pat
             kept_fraction: fraction,
         });
     }
-    graph.node = new_nodes;
-    crate::rewrite::swap_initializers(graph, &replaced_weights, new_inits);
+    pass.finish();
     Ok(done)
 }
 

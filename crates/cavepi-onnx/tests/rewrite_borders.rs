@@ -4,11 +4,9 @@
 //! argmax; on synthetic one-convolution models it fires where its preconditions hold (and is
 //! exact there, also multi-threaded), and leaves every other convolution untouched.
 
-use std::path::Path;
-
 use cavepi_onnx::rewrite::read_model_proto;
 use cavepi_onnx::rewrite_borders::{split_dilated_borders, MAX_KEPT_FRACTION};
-use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use cavepi_onnx::SegmenterConfig;
 
 mod rewrite_common;
 use rewrite_common::*;
@@ -29,15 +27,10 @@ fn cfg(saturated: bool, split: bool, threads: usize) -> SegmenterConfig {
 }
 
 fn check_fixture(stem: &str) {
-    let model = fixture(&format!("{stem}.onnx"));
-    assert!(
-        model.exists(),
-        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
-        model.display()
-    );
+    let fx = Fixture::load(stem);
     // What fires: exactly the ASPP's rate-12 3x3 at 16x16, in 9 blocks keeping 1/4.
-    let mut proto = read_model_proto(&model).expect("read");
-    let split = split_dilated_borders(&mut proto, &[1, 3, 256, 256], &model).expect("split");
+    let mut proto = read_model_proto(&fx.model).expect("read");
+    let split = split_dilated_borders(&mut proto, &[1, 3, 256, 256], &fx.model).expect("split");
     println!("{stem}: split {split:?}");
     assert_eq!(split.len(), 1, "{split:?}");
     assert_eq!(split[0].dilations, [12, 12]);
@@ -46,20 +39,12 @@ fn check_fixture(stem: &str) {
     assert_eq!(split[0].blocks, 9);
     assert!((split[0].kept_fraction - 0.25).abs() < 1e-12);
 
-    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
-    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
-    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
-    let plain = run(cfg(false, false, 1));
+    let plain = fx.logits(cfg(false, false, 1));
     for (saturated, threads) in [(false, 1), (true, 1), (true, 2)] {
-        let fast = run(cfg(saturated, true, threads));
-        let reference = if saturated { run(cfg(true, false, 1)) } else { plain.clone() };
-        let (d, dt, l2) = (max_abs(&fast, &reference), max_abs(&fast, &torch), rel_l2(&fast, &torch));
-        println!(
-            "{stem}: split (saturated {saturated}, {threads} thr) vs unsplit: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}"
-        );
-        assert!(d <= SPLIT_MAX_ABS, "{stem}: the split changed the logits by {d}");
-        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
-        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
+        let fast = fx.logits(cfg(saturated, true, threads));
+        let reference = if saturated { fx.logits(cfg(true, false, 1)) } else { plain.clone() };
+        let what = format!("split (saturated {saturated}, {threads} thr)");
+        fx.assert_close(&what, &fast, "unsplit", &reference, SPLIT_MAX_ABS);
         assert_eq!(argmax(&fast), argmax(&plain), "{stem}: argmax differs from the unsplit model");
     }
 }
@@ -79,9 +64,7 @@ fn full_model_split_is_exact() {
 /// Split fires on `spec` and gives the unsplit logits, on 1 and 2 threads.
 fn assert_split_exact(spec: &ConvSpec, blocks: usize) {
     let proto = model(spec);
-    let mut split = proto.clone();
-    let done =
-        split_dilated_borders(&mut split, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("split");
+    let (split, done) = rewritten(&proto, spec.hw, split_dilated_borders);
     assert_eq!(done.len(), 1, "{done:?}");
     assert_eq!(done[0].node, "dilated");
     assert_eq!(done[0].blocks, blocks, "{done:?}");
@@ -89,29 +72,13 @@ fn assert_split_exact(spec: &ConvSpec, blocks: usize) {
     let graph = split.graph.as_ref().unwrap();
     assert!(graph.node.iter().all(|n| n.op_type != "Conv" || n.name != "dilated"));
     assert!(graph.initializer.iter().all(|t| t.name != "w1"), "the replaced kernel is dropped");
-    let x = input(spec.hw);
-    let path = Path::new("synthetic.onnx");
-    let reference = OnnxSegmenter::from_proto(proto, path, cfg(false, false, 1)).unwrap().infer_logits(&x).unwrap();
-    for threads in [1, 2] {
-        // through the segmenter's own path (the config flag) as well as on the split proto
-        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(false, true, threads)).unwrap();
-        let via_proto = OnnxSegmenter::from_proto(split.clone(), path, cfg(false, false, threads)).unwrap();
-        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
-            let d = max_abs(&got, &reference);
-            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(d <= 1e-5 * scale.max(1.0), "split changed the logits by {d} (scale {scale})");
-        }
-    }
+    assert_inputs_not_shadowed(&proto, &split);
+    assert_same_logits(&proto, &split, spec.hw, |on, threads| cfg(false, on, threads), 1e-5);
 }
 
 /// Split must not fire on `spec`, and must leave the model byte for byte as it was.
 fn assert_not_split(spec: &ConvSpec) {
-    let proto = model(spec);
-    let mut split = proto.clone();
-    let done =
-        split_dilated_borders(&mut split, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("split");
-    assert!(done.is_empty(), "fired: {done:?}");
-    assert_eq!(split, proto, "a convolution that was not split was changed");
+    assert_untouched(&model(spec), spec.hw, split_dilated_borders);
 }
 
 #[test]
@@ -174,4 +141,23 @@ fn does_not_fire_outside_its_preconditions() {
 #[test]
 fn rate_10_on_16_fires() {
     assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [10, 10]), 9);
+}
+
+#[test]
+fn new_names_do_not_shadow_the_graph_input() {
+    // The model input named like what the split of the first block would write: its slice's
+    // bounds and output, its convolution's output, the first band's concatenation.
+    let spec = ConvSpec::same([16, 16], [3, 3], [12, 12]);
+    for taken in
+        ["dilated__border_r0c0_starts", "dilated__border_r0c0_in", "dilated__border_r0c0_out", "dilated__border_r0"]
+    {
+        let mut proto = model(&spec);
+        let graph = proto.graph.as_mut().unwrap();
+        graph.input[0].name = taken.into();
+        graph.node[0].input[0] = taken.into();
+        let (split, done) = rewritten(&proto, spec.hw, split_dilated_borders);
+        assert_eq!(done.len(), 1, "{taken}: {done:?}");
+        assert_inputs_not_shadowed(&proto, &split);
+        assert_same_logits(&proto, &split, spec.hw, |on, threads| cfg(false, on, threads), 1e-5);
+    }
 }

@@ -21,24 +21,12 @@ fn cfg(eager: bool, threads: usize) -> SegmenterConfig {
 }
 
 fn check_fixture(stem: &str) {
-    let model = fixture(&format!("{stem}.onnx"));
-    assert!(
-        model.exists(),
-        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
-        model.display()
-    );
-    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
-    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
-    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
-    let lazy = run(cfg(false, 1));
+    let fx = Fixture::load(stem);
+    let model = &fx.model;
+    let lazy = fx.logits(cfg(false, 1));
     for threads in [1, 2] {
-        let fast = run(cfg(true, threads));
-        let (d, dt, l2) = (max_abs(&fast, &lazy), max_abs(&fast, &torch), rel_l2(&fast, &torch));
-        println!("{stem}: eager ({threads} thr) vs lazy: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}");
-        assert!(d <= EAGER_MAX_ABS, "{stem}: eager im2col changed the logits by {d}");
-        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
-        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
-        assert_eq!(argmax(&fast), argmax(&lazy), "{stem}: argmax differs from the lazy plan");
+        let fast = fx.logits(cfg(true, threads));
+        fx.assert_close(&format!("eager ({threads} thr)"), &fast, "lazy", &lazy, EAGER_MAX_ABS);
     }
     // The knobs do change the plan (tract's own optimisation in the scope has fewer lazy
     // im2col nodes), and the scope ended with the load: tract's optimisation on this thread
@@ -47,7 +35,7 @@ fn check_fixture(stem: &str) {
     // matrix kernel (tract-core's `should_use_lazy`: with one panel both gather the same
     // elements). On AVX2 that leaves none in these models; on AVX-512, whose kernels have
     // more rows, three in the tiny one.
-    let lazy_ops = || lazy_im2col_ops(&model, None);
+    let lazy_ops = || lazy_im2col_ops(model, None);
     let before = lazy_ops();
     assert!(before > 0, "{stem}: tract's default plan has no lazy im2col to replace");
     let scope = KnobScope::new([
@@ -55,10 +43,10 @@ fn check_fixture(stem: &str) {
         ("TRACT_LAZY_IM2COL_MAX_EAGER_BYTES", "100000000000"),
     ])
     .unwrap();
-    let after = lazy_im2col_ops(&model, Some(&scope));
+    let after = lazy_im2col_ops(model, Some(&scope));
     println!("{stem}: lazy im2col nodes {before} by default, {after} with the knobs");
     assert!(after < before, "{stem}: the knobs left all {before} lazy im2col nodes");
-    OnnxSegmenter::load_with(&model, cfg(true, 1)).expect("load");
+    OnnxSegmenter::load_with(model, cfg(true, 1)).expect("load");
     assert_eq!(lazy_ops(), before, "{stem}: the eager scope leaked out of the load");
 }
 

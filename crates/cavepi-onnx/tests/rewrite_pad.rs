@@ -5,11 +5,9 @@
 //! preconditions hold (and is exact there, also multi-threaded) and leaves every other
 //! convolution, and then the whole model, byte for byte as it was.
 
-use std::path::Path;
-
 use cavepi_onnx::rewrite::read_model_proto;
 use cavepi_onnx::rewrite_pad::{pad_depthwise_borders, MAX_INTERIOR_FRACTION};
-use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use cavepi_onnx::SegmenterConfig;
 
 mod rewrite_common;
 use rewrite_common::*;
@@ -23,16 +21,11 @@ fn cfg(pad: bool, threads: usize) -> SegmenterConfig {
 }
 
 fn check_fixture(stem: &str) {
-    let model = fixture(&format!("{stem}.onnx"));
-    assert!(
-        model.exists(),
-        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
-        model.display()
-    );
+    let fx = Fixture::load(stem);
     // What fires: the backbone's three 5x5 dilation-2 depthwise convolutions at 16x16
     // (blocks 13, 14, 15), a quarter of whose outputs read no padding.
-    let mut proto = read_model_proto(&model).expect("read");
-    let padded = pad_depthwise_borders(&mut proto, &[1, 3, 256, 256], &model).expect("pad");
+    let mut proto = read_model_proto(&fx.model).expect("read");
+    let padded = pad_depthwise_borders(&mut proto, &[1, 3, 256, 256], &fx.model).expect("pad");
     println!("{stem}: padded {padded:?}");
     assert_eq!(padded.len(), 3, "{padded:?}");
     for (p, block) in padded.iter().zip([13, 14, 15]) {
@@ -42,20 +35,10 @@ fn check_fixture(stem: &str) {
         assert!((p.interior_fraction - 0.25).abs() < 1e-12);
     }
 
-    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
-    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
-    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
-    let plain = run(cfg(false, 1));
+    let plain = fx.logits(cfg(false, 1));
     for threads in [1, 2] {
-        let fast = run(cfg(true, threads));
-        let (d, dt, l2) = (max_abs(&fast, &plain), max_abs(&fast, &torch), rel_l2(&fast, &torch));
-        println!(
-            "{stem}: padded ({threads} thr) vs unpadded: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}"
-        );
-        assert!(d <= PAD_MAX_ABS, "{stem}: the padding changed the logits by {d}");
-        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
-        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
-        assert_eq!(argmax(&fast), argmax(&plain), "{stem}: argmax differs from the unpadded model");
+        let fast = fx.logits(cfg(true, threads));
+        fx.assert_close(&format!("padded ({threads} thr)"), &fast, "unpadded", &plain, PAD_MAX_ABS);
     }
 }
 
@@ -74,9 +57,7 @@ fn full_model_padding_is_exact() {
 /// The padding fires on `spec` and gives the unpadded logits, on 1 and 2 threads.
 fn assert_padded_exact(spec: &ConvSpec) {
     let proto = model(spec);
-    let mut padded = proto.clone();
-    let path = Path::new("synthetic.onnx");
-    let done = pad_depthwise_borders(&mut padded, &[1, 3, spec.hw[0], spec.hw[1]], path).expect("pad");
+    let (padded, done) = rewritten(&proto, spec.hw, pad_depthwise_borders);
     assert_eq!(done.len(), 1, "{done:?}");
     assert_eq!(done[0].node, "dilated");
     assert!(done[0].interior_fraction <= MAX_INTERIOR_FRACTION);
@@ -84,31 +65,13 @@ fn assert_padded_exact(spec: &ConvSpec) {
     let conv = graph.node.iter().find(|n| n.name == "dilated").unwrap();
     assert!(conv.attribute.iter().any(|a| a.name == "pads" && a.ints == [0; 4]));
     assert_eq!(graph.node.iter().filter(|n| n.op_type == "Concat").count(), 2);
-    let x = input(spec.hw);
-    let off = SegmenterConfig { pad_depthwise_borders: false, threads: Some(1), ..Default::default() };
-    let reference = OnnxSegmenter::from_proto(proto, path, off.clone()).unwrap().infer_logits(&x).unwrap();
-    for threads in [1, 2] {
-        // through the segmenter's own path (the config flag) as well as on the padded proto
-        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(true, threads)).unwrap();
-        let off = SegmenterConfig { threads: Some(threads), ..off.clone() };
-        let via_proto = OnnxSegmenter::from_proto(padded.clone(), path, off).unwrap();
-        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
-            let d = max_abs(&got, &reference);
-            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(d <= 1e-5 * scale.max(1.0), "padding changed the logits by {d} (scale {scale})");
-        }
-    }
+    assert_inputs_not_shadowed(&proto, &padded);
+    assert_same_logits(&proto, &padded, spec.hw, cfg, 1e-5);
 }
 
 /// The padding must not fire on `spec`, and must leave the model byte for byte as it was.
 fn assert_not_padded(spec: &ConvSpec) {
-    use prost::Message as _;
-    let proto = model(spec);
-    let mut padded = proto.clone();
-    let done =
-        pad_depthwise_borders(&mut padded, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("pad");
-    assert!(done.is_empty(), "fired: {done:?}");
-    assert_eq!(padded.encode_to_vec(), proto.encode_to_vec(), "a convolution that was not padded was changed");
+    assert_untouched(&model(spec), spec.hw, pad_depthwise_borders);
 }
 
 #[test]

@@ -4,12 +4,10 @@
 //! synthetic models it fires where its preconditions hold (and matches tract's own resize
 //! there, also multi-threaded), and leaves every other resize untouched.
 
-use std::path::Path;
-
 use cavepi_onnx::rewrite::read_model_proto;
 use cavepi_onnx::rewrite_resize::resize_as_matmuls;
-use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
-use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
+use cavepi_onnx::SegmenterConfig;
+use tract_onnx::pb::{self, tensor_proto::DataType};
 
 mod rewrite_common;
 use rewrite_common::*;
@@ -32,31 +30,19 @@ fn cfg(resize: bool, threads: usize) -> SegmenterConfig {
 }
 
 fn check_fixture(stem: &str) {
-    let model = fixture(&format!("{stem}.onnx"));
-    assert!(
-        model.exists(),
-        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
-        model.display()
-    );
-    let mut proto = read_model_proto(&model).expect("read");
-    let done = resize_as_matmuls(&mut proto, &[1, 3, 256, 256], &model).expect("rewrite");
+    let fx = Fixture::load(stem);
+    let mut proto = read_model_proto(&fx.model).expect("read");
+    let done = resize_as_matmuls(&mut proto, &[1, 3, 256, 256], &fx.model).expect("rewrite");
     println!("{stem}: {done:?}");
     let mut got: Vec<([usize; 2], [usize; 2])> = done.iter().map(|r| (r.from_hw, r.to_hw)).collect();
     got.sort();
     assert_eq!(got, vec![([1, 1], [16, 16]), ([16, 16], [256, 256])]);
 
-    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
-    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
-    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
-    let reference = run(cfg(false, 1));
+    let reference = fx.logits(cfg(false, 1));
     for threads in [1, 2] {
-        let fast = run(cfg(true, threads));
-        let (d, dt, l2) = (max_abs(&fast, &reference), max_abs(&fast, &torch), rel_l2(&fast, &torch));
-        println!("{stem}: resize as matmuls ({threads} thr) vs tract's resize: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}");
-        assert!(d <= RESIZE_MAX_ABS, "{stem}: the rewrite changed the logits by {d}");
-        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
-        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
-        assert_eq!(argmax(&fast), argmax(&reference), "{stem}: argmax differs from the original");
+        let fast = fx.logits(cfg(true, threads));
+        let what = format!("resize as matmuls ({threads} thr)");
+        fx.assert_close(&what, &fast, "tract's resize", &reference, RESIZE_MAX_ABS);
     }
 }
 
@@ -108,15 +94,6 @@ fn tensor(name: &str, dt: DataType, raw: Vec<u8>, len: usize) -> pb::TensorProto
     }
 }
 
-fn attr_str(name: &str, v: &str) -> pb::AttributeProto {
-    pb::AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::String as i32,
-        s: v.as_bytes().to_vec(),
-        ..Default::default()
-    }
-}
-
 fn model(spec: &Spec) -> pb::ModelProto {
     let [h, w] = spec.hw;
     let mut init = vec![];
@@ -160,12 +137,7 @@ fn model(spec: &Spec) -> pb::ModelProto {
         attribute.push(attr_str("coordinate_transformation_mode", c));
     }
     if let Some(e) = spec.exclude_outside {
-        attribute.push(pb::AttributeProto {
-            name: "exclude_outside".into(),
-            r#type: AttributeType::Int as i32,
-            i: e,
-            ..Default::default()
-        });
+        attribute.push(attr_int("exclude_outside", e));
     }
     let inputs = if spec.use_scales {
         let scales = [1.0f32, 1.0, h as f32 / sh as f32, w as f32 / sw as f32];
@@ -189,50 +161,22 @@ fn model(spec: &Spec) -> pb::ModelProto {
         attribute,
         ..Default::default()
     });
-    pb::ModelProto {
-        ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
-        graph: Some(pb::GraphProto {
-            name: "g".into(),
-            node: nodes,
-            initializer: init,
-            input: vec![value_info("input", &[1, 3, h, w])],
-            output: vec![value_info("output", &[1, 2, h, w])],
-            ..Default::default()
-        }),
-        ..Default::default()
-    }
+    graph_model(spec.opset, nodes, init, vec![value_info("input", &[1, 3, h, w])], [h, w])
 }
 
 fn assert_rewrite_exact(spec: &Spec) {
     let proto = model(spec);
-    let mut rewritten = proto.clone();
-    let path = Path::new("synthetic.onnx");
-    let done = resize_as_matmuls(&mut rewritten, &[1, 3, spec.hw[0], spec.hw[1]], path).expect("rewrite");
+    let (rewritten, done) = rewritten(&proto, spec.hw, resize_as_matmuls);
     assert_eq!(done.len(), 1, "{done:?}");
     assert_eq!(done[0].to_hw, spec.hw);
     let graph = rewritten.graph.as_ref().unwrap();
     assert!(graph.node.iter().all(|n| n.op_type != "Resize"));
-    let x = input(spec.hw);
-    let reference = OnnxSegmenter::from_proto(proto, path, cfg(false, 1)).unwrap().infer_logits(&x).unwrap();
-    for threads in [1, 2] {
-        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(true, threads)).unwrap();
-        let via_proto = OnnxSegmenter::from_proto(rewritten.clone(), path, cfg(false, threads)).unwrap();
-        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
-            let d = max_abs(&got, &reference);
-            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(d <= 2e-6 * scale.max(1.0), "{:?}: the rewrite changed the output by {d} (scale {scale})", spec.hw);
-        }
-    }
+    assert_inputs_not_shadowed(&proto, &rewritten);
+    assert_same_logits(&proto, &rewritten, spec.hw, cfg, 2e-6);
 }
 
 fn assert_not_rewritten(spec: &Spec) {
-    let proto = model(spec);
-    let mut rewritten = proto.clone();
-    let done = resize_as_matmuls(&mut rewritten, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx"))
-        .expect("rewrite");
-    assert!(done.is_empty(), "fired: {done:?}");
-    assert_eq!(rewritten, proto, "a resize that was not rewritten was changed");
+    assert_untouched(&model(spec), spec.hw, resize_as_matmuls);
 }
 
 #[test]

@@ -5,12 +5,9 @@
 //! fires where its preconditions hold (and is exact to rounding there, also multi-threaded),
 //! and leaves every other convolution, and then the whole model, byte for byte as it was.
 
-use std::path::Path;
-
 use cavepi_onnx::rewrite::read_model_proto;
-
 use cavepi_onnx::rewrite_taps::{split_dilated_taps, MAX_PIXELS};
-use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use cavepi_onnx::SegmenterConfig;
 
 mod rewrite_common;
 use rewrite_common::*;
@@ -30,22 +27,18 @@ fn cfg(taps: bool, threads: usize) -> SegmenterConfig {
 }
 
 fn check_fixture(stem: &str) {
-    let model = fixture(&format!("{stem}.onnx"));
-    assert!(
-        model.exists(),
-        "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
-        model.display()
-    );
+    let fx = Fixture::load(stem);
+    let model = &fx.model;
     // What fires: exactly the ASPP's rate-12 3x3 at 16x16 (after the saturated rewrite, which
     // the segmenter applies first; without it rates 24/36 are one centre block and do not
     // qualify either), keeping 1/4 of the products, and the head's 3x3 at 16x16 (dilation 1,
     // keeping (46/48)^2), 9 taps each.
     for saturated_first in [false, true] {
-        let mut proto = read_model_proto(&model).expect("read");
+        let mut proto = read_model_proto(model).expect("read");
         if saturated_first {
-            cavepi_onnx::rewrite::rewrite_saturated_dilations(&mut proto, &[1, 3, 256, 256], &model).expect("rw");
+            cavepi_onnx::rewrite::rewrite_saturated_dilations(&mut proto, &[1, 3, 256, 256], model).expect("rw");
         }
-        let split = split_dilated_taps(&mut proto, &[1, 3, 256, 256], &model).expect("split");
+        let split = split_dilated_taps(&mut proto, &[1, 3, 256, 256], model).expect("split");
         println!("{stem}: split {split:?}");
         assert_eq!(split.len(), 2, "{split:?}");
         assert!(split[0].node.ends_with("convs.1/convs.1.0/Conv"), "{split:?}");
@@ -59,20 +52,10 @@ fn check_fixture(stem: &str) {
         }
     }
 
-    let input = read_f32(&fixture(&format!("{stem}_input.f32")));
-    let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
-    let run = |c: SegmenterConfig| OnnxSegmenter::load_with(&model, c).expect("load").infer_logits(&input).unwrap();
-    let plain = run(cfg(false, 1));
+    let plain = fx.logits(cfg(false, 1));
     for threads in [1, 2] {
-        let fast = run(cfg(true, threads));
-        let (d, dt, l2) = (max_abs(&fast, &plain), max_abs(&fast, &torch), rel_l2(&fast, &torch));
-        println!(
-            "{stem}: per-tap ({threads} thr) vs unsplit: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}"
-        );
-        assert!(d <= SPLIT_MAX_ABS, "{stem}: the split changed the logits by {d}");
-        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
-        assert_eq!(argmax(&fast), argmax(&torch), "{stem}: argmax differs from torch");
-        assert_eq!(argmax(&fast), argmax(&plain), "{stem}: argmax differs from the unsplit model");
+        let fast = fx.logits(cfg(true, threads));
+        fx.assert_close(&format!("per-tap ({threads} thr)"), &fast, "unsplit", &plain, SPLIT_MAX_ABS);
     }
 }
 
@@ -92,9 +75,7 @@ fn full_model_tap_split_is_exact() {
 /// rounding), on 1 and 2 threads.
 fn assert_split_exact(spec: &ConvSpec, taps: usize) {
     let proto = model(spec);
-    let mut split = proto.clone();
-    let done =
-        split_dilated_taps(&mut split, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("split");
+    let (split, done) = rewritten(&proto, spec.hw, split_dilated_taps);
     assert_eq!(done.len(), 1, "{done:?}");
     assert_eq!(done[0].node, "dilated");
     assert_eq!(done[0].taps, taps, "{done:?}");
@@ -103,30 +84,13 @@ fn assert_split_exact(spec: &ConvSpec, taps: usize) {
     assert!(graph.node.iter().all(|n| n.op_type != "Conv" || n.name != "dilated"));
     assert_eq!(graph.node.iter().filter(|n| n.op_type == "Conv").count(), 1 + taps);
     assert!(graph.initializer.iter().all(|t| t.name != "w1"), "the replaced kernel is dropped");
-    let x = input(spec.hw);
-    let path = Path::new("synthetic.onnx");
-    let reference = OnnxSegmenter::from_proto(proto, path, cfg(false, 1)).unwrap().infer_logits(&x).unwrap();
-    for threads in [1, 2] {
-        // through the segmenter's own path (the config flag) as well as on the split proto
-        let via_cfg = OnnxSegmenter::from_proto(model(spec), path, cfg(true, threads)).unwrap();
-        let via_proto = OnnxSegmenter::from_proto(split.clone(), path, cfg(false, threads)).unwrap();
-        for got in [via_cfg.infer_logits(&x).unwrap(), via_proto.infer_logits(&x).unwrap()] {
-            let d = max_abs(&got, &reference);
-            let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
-            assert!(d <= 1e-5 * scale.max(1.0), "split changed the logits by {d} (scale {scale})");
-        }
-    }
+    assert_inputs_not_shadowed(&proto, &split);
+    assert_same_logits(&proto, &split, spec.hw, cfg, 1e-5);
 }
 
 /// The per-tap split must not fire on `spec`, and must leave the model byte for byte as it was.
 fn assert_not_split(spec: &ConvSpec) {
-    use prost::Message as _;
-    let proto = model(spec);
-    let mut split = proto.clone();
-    let done =
-        split_dilated_taps(&mut split, &[1, 3, spec.hw[0], spec.hw[1]], Path::new("synthetic.onnx")).expect("split");
-    assert!(done.is_empty(), "fired: {done:?}");
-    assert_eq!(split.encode_to_vec(), proto.encode_to_vec(), "a convolution that was not split was changed");
+    assert_untouched(&model(spec), spec.hw, split_dilated_taps);
 }
 
 #[test]

@@ -1,10 +1,15 @@
-//! What the rewrite tests share: the fixtures and their comparison against PyTorch, and the
-//! builders of the small synthetic ONNX models (seeded weights, fixed shapes).
+//! What the rewrite tests share: the fixtures and their comparison against PyTorch; running a
+//! rewrite on a synthetic model and checking it left the model alone, or that the segmenter
+//! gives the same logits with it; and the builders of the small synthetic ONNX models (seeded
+//! weights, fixed shapes).
 // Each test binary uses a part of this.
 #![allow(dead_code)]
 
+use std::fmt::Debug;
 use std::path::{Path, PathBuf};
 
+use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
+use prost::Message as _;
 use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
 
 /// The fixture bounds vs PyTorch.
@@ -38,6 +43,110 @@ pub fn argmax(l: &[f32]) -> Vec<bool> {
     (0..plane).map(|i| l[plane + i] > l[i]).collect()
 }
 
+/// One of the fixture models, with its input and PyTorch's logits for it.
+pub struct Fixture {
+    /// The file name without `.onnx`.
+    pub stem: String,
+    /// The model file.
+    pub model: PathBuf,
+    /// The NCHW input.
+    pub input: Vec<f32>,
+    /// PyTorch's logits for `input`.
+    pub torch: Vec<f32>,
+}
+
+impl Fixture {
+    /// The fixture `stem`; panics, saying where it belongs, if its model is absent.
+    pub fn load(stem: &str) -> Self {
+        let model = fixture(&format!("{stem}.onnx"));
+        assert!(
+            model.exists(),
+            "{stem}: {} is absent: the full model is one of the shared fixtures beside the repository (../shared/fixtures)",
+            model.display()
+        );
+        let input = read_f32(&fixture(&format!("{stem}_input.f32")));
+        let torch = read_f32(&fixture(&format!("{stem}_output_torch.f32")));
+        Fixture { stem: stem.into(), model, input, torch }
+    }
+
+    /// The logits of the model loaded with `config`.
+    pub fn logits(&self, config: SegmenterConfig) -> Vec<f32> {
+        OnnxSegmenter::load_with(&self.model, config).expect("load").infer_logits(&self.input).unwrap()
+    }
+
+    /// `got` (the logits with `what`) is within `max_abs_bound` of `reference` (the logits
+    /// `without`), within the fixture bounds of PyTorch's, and has the argmax of both.
+    pub fn assert_close(&self, what: &str, got: &[f32], without: &str, reference: &[f32], max_abs_bound: f32) {
+        let stem = &self.stem;
+        let (d, dt, l2) = (max_abs(got, reference), max_abs(got, &self.torch), rel_l2(got, &self.torch));
+        println!("{stem}: {what} vs {without}: max abs {d:.3e}; vs torch: max abs {dt:.3e}, rel L2 {l2:.3e}");
+        assert!(d <= max_abs_bound, "{stem}: {what} changed the logits by {d}");
+        assert!(dt <= TORCH_MAX_ABS && l2 <= TORCH_REL_L2, "{stem}: {dt} / {l2} from torch");
+        assert_eq!(argmax(got), argmax(&self.torch), "{stem}: argmax differs from torch");
+        assert_eq!(argmax(got), argmax(reference), "{stem}: argmax differs from {without}");
+    }
+}
+
+// ---- a rewrite on a synthetic model ----
+
+/// A rewrite pass's signature.
+pub type Rewrite<T> = fn(&mut pb::ModelProto, &[usize], &Path) -> cavepi_onnx::Result<Vec<T>>;
+
+/// Where the synthetic models "are" (only named in errors).
+pub const SYNTHETIC: &str = "synthetic.onnx";
+
+/// `proto` rewritten by `rewrite` for a `1 x 3 x hw` input, and what it reported.
+pub fn rewritten<T>(proto: &pb::ModelProto, hw: [usize; 2], rewrite: Rewrite<T>) -> (pb::ModelProto, Vec<T>) {
+    let mut out = proto.clone();
+    let done = rewrite(&mut out, &[1, 3, hw[0], hw[1]], Path::new(SYNTHETIC)).expect("rewrite");
+    (out, done)
+}
+
+/// `rewrite` reports nothing on `proto` and leaves it byte for byte as it was.
+pub fn assert_untouched<T: Debug>(proto: &pb::ModelProto, hw: [usize; 2], rewrite: Rewrite<T>) {
+    let (out, done) = rewritten(proto, hw, rewrite);
+    assert!(done.is_empty(), "fired: {done:?}");
+    assert_eq!(out.encode_to_vec(), proto.encode_to_vec(), "a model the rewrite did not fire on was changed");
+}
+
+/// On `original` with the rewrite switched on (`config(true, threads)`) and on `rewritten`
+/// with it off (`config(false, threads)`), on 1 and 2 threads, the segmenter gives the logits
+/// of `original` with it off on 1 thread, within `rel` of their largest magnitude (at least 1).
+pub fn assert_same_logits(
+    original: &pb::ModelProto,
+    rewritten: &pb::ModelProto,
+    hw: [usize; 2],
+    config: impl Fn(bool, usize) -> SegmenterConfig,
+    rel: f32,
+) {
+    let path = Path::new(SYNTHETIC);
+    let logits = |proto: &pb::ModelProto, config| {
+        OnnxSegmenter::from_proto(proto.clone(), path, config).unwrap().infer_logits(&input(hw)).unwrap()
+    };
+    let reference = logits(original, config(false, 1));
+    let scale = reference.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for threads in [1, 2] {
+        // through the segmenter's own path (the config flag) as well as on the rewritten proto
+        for got in [logits(original, config(true, threads)), logits(rewritten, config(false, threads))] {
+            let d = max_abs(&got, &reference);
+            assert!(d <= rel * scale.max(1.0), "{hw:?}: the rewrite changed the logits by {d} (scale {scale})");
+        }
+    }
+}
+
+/// No value the rewrite added to `after` is named like one of `before`'s graph inputs: no
+/// node output, no initializer.
+pub fn assert_inputs_not_shadowed(before: &pb::ModelProto, after: &pb::ModelProto) {
+    let graph = after.graph.as_ref().unwrap();
+    for input in &before.graph.as_ref().unwrap().input {
+        let writers = graph.node.iter().filter(|n| n.output.contains(&input.name)).count();
+        let initializers = graph.initializer.iter().filter(|t| t.name == input.name).count();
+        assert_eq!((writers, initializers), (0, 0), "the graph input {} is written over", input.name);
+    }
+}
+
+// ---- builders ----
+
 pub fn f32_tensor(name: &str, dims: &[usize], seed: u32) -> pb::TensorProto {
     let n: usize = dims.iter().product();
     let mut s = seed.wrapping_mul(2654435761).wrapping_add(12345);
@@ -62,6 +171,19 @@ pub fn value_info(name: &str, dims: &[usize]) -> pb::ValueInfoProto {
 
 pub fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
     pb::AttributeProto { name: name.into(), r#type: AttributeType::Ints as i32, ints: v.to_vec(), ..Default::default() }
+}
+
+pub fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
+    pb::AttributeProto { name: name.into(), r#type: AttributeType::Int as i32, i: v, ..Default::default() }
+}
+
+pub fn attr_str(name: &str, v: &str) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: AttributeType::String as i32,
+        s: v.as_bytes().to_vec(),
+        ..Default::default()
+    }
 }
 
 pub fn input(hw: [usize; 2]) -> Vec<f32> {
@@ -133,20 +255,10 @@ pub fn model(spec: &ConvSpec) -> pb::ModelProto {
         attr_ints("dilations", &spec.dilations),
         attr_ints("pads", &spec.pads),
         attr_ints("strides", &spec.strides),
-        pb::AttributeProto {
-            name: "group".into(),
-            r#type: AttributeType::Int as i32,
-            i: spec.group,
-            ..Default::default()
-        },
+        attr_int("group", spec.group),
     ];
     if let Some(p) = spec.auto_pad {
-        attribute.push(pb::AttributeProto {
-            name: "auto_pad".into(),
-            r#type: AttributeType::String as i32,
-            s: p.as_bytes().to_vec(),
-            ..Default::default()
-        });
+        attribute.push(attr_str("auto_pad", p));
     }
     let nodes = vec![
         pb::NodeProto {
@@ -166,15 +278,27 @@ pub fn model(spec: &ConvSpec) -> pb::ModelProto {
             ..Default::default()
         },
     ];
+    graph_model(spec.opset, nodes, init, inputs, [h, w])
+}
+
+/// A model importing the default domain at `opset`, of one graph of `node`s and `initializer`s
+/// from `input`s to one `output` of `1 x 2 x hw`.
+pub fn graph_model(
+    opset: i64,
+    node: Vec<pb::NodeProto>,
+    initializer: Vec<pb::TensorProto>,
+    input: Vec<pb::ValueInfoProto>,
+    hw: [usize; 2],
+) -> pb::ModelProto {
     pb::ModelProto {
         ir_version: 8,
-        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: spec.opset }],
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: opset }],
         graph: Some(pb::GraphProto {
             name: "g".into(),
-            node: nodes,
-            initializer: init,
-            input: inputs,
-            output: vec![value_info("output", &[1, 2, h, w])],
+            node,
+            initializer,
+            input,
+            output: vec![value_info("output", &[1, 2, hw[0], hw[1]])],
             ..Default::default()
         }),
         ..Default::default()
