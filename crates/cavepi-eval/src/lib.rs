@@ -7,6 +7,7 @@
 //! * [`overlay`]: the detector's annotated frame (mask, fitted lines, centre, waypoint arrow).
 //! * [`images`]: PNG/JPEG in and PNG out for frames and masks.
 //! * [`confusion`]: pixel counts of a mask against the truth, and IoU, precision, recall.
+//! * [`video`]: frames from image files, folders of them and videos (through ffmpeg).
 #![deny(missing_docs)]
 
 pub mod confusion;
@@ -15,3 +16,4 @@ pub mod images;
 pub mod overlay;
 pub mod plots;
 pub mod stats;
+pub mod video;

@@ -11,6 +11,8 @@
 //! - [`OrtSegmenter`] ([`ort_backend`]): the onnxruntime backend, the same contract; the
 //!   shared library is loaded at run time (`$ORT_DYLIB_PATH`, else the `onnxruntime` Python
 //!   package), never downloaded at build time; execution providers in [`OrtOptions`].
+//! - [`detector`]: the mask maker the command line picks (a network on a backend, or a
+//!   classical detector), the shipped model behind `default`, and per-stage timing.
 //! - [`image`]: the pixel stages reproduced from OpenCV/numpy (bilinear resize, BGR,
 //!   normalisation, argmax).
 //! - [`metadata`]: what a model declares (`cavepi.input_size`, `cavepi.normalize`,
@@ -34,6 +36,7 @@
 #![deny(missing_docs)]
 
 pub mod backend;
+pub mod detector;
 pub mod error;
 pub mod image;
 pub mod metadata;

@@ -10,6 +10,7 @@
 
 pub mod campaign;
 pub mod contact;
+pub mod dataset;
 pub mod dynamics;
 pub mod faults;
 pub mod flight_controller;

@@ -1,8 +1,11 @@
 //! `cavepi`: the command-line program. Thin glue over the library crates.
 
+mod bench;
 mod campaign;
 mod compare;
 mod dataset;
+mod detect;
+mod eval_seg;
 mod gamepad;
 mod html_report;
 mod node;
@@ -81,13 +84,13 @@ enum Cmd {
     Compare(compare::CompareArgs),
     /// Detect the line in images, folders of images or videos with a network or the
     /// classical detector; writes masks/, overlays/ and detections.jsonl (one line per frame).
-    Detect(perception::DetectArgs),
+    Detect(detect::DetectArgs),
     /// Score a segmenter on image/mask pairs: per-class IoU, mIoU, precision and recall of
     /// the caveline class (summed over the set), and a per-image CSV.
-    EvalSeg(perception::EvalSegArgs),
+    EvalSeg(eval_seg::EvalSegArgs),
     /// Time the perception chain per stage for each model, backend and thread count
     /// (medians), optionally side by side with the authors' Python pipeline.
-    Bench(perception::BenchArgs),
+    Bench(bench::BenchArgs),
     /// The twin as a vehicle on the wire, in real time (or --speed K x): an ArduSub-like
     /// MAVLink endpoint, a Ping2 on UDP and the down camera as a TCP frame stream
     /// (docs/sitl.md). Writes sitl-truth.csv and sitl-summary.json into --out.
@@ -360,9 +363,9 @@ fn real_main() -> Result<()> {
         }
         Cmd::Snapshot(a) => snapshot(a),
         Cmd::Compare(a) => compare::compare(a),
-        Cmd::Detect(a) => perception::detect(a),
-        Cmd::EvalSeg(a) => perception::eval_seg(a),
-        Cmd::Bench(a) => perception::bench(a),
+        Cmd::Detect(a) => detect::detect(a),
+        Cmd::EvalSeg(a) => eval_seg::eval_seg(a),
+        Cmd::Bench(a) => bench::bench(a),
         Cmd::Sitl(a) => sitl::sitl(a),
         Cmd::Run(a) => run::run(a),
         Cmd::Replay(a) => replay::replay(a),
@@ -417,7 +420,12 @@ fn sim(a: SimArgs) -> Result<()> {
             if a.threads == Some(0) {
                 bail!("--threads must be at least 1");
             }
-            let det = perception::load_network(&path, a.backend.parse()?, a.threads, &Default::default())?;
+            let det = cavepi_onnx::detector::Detector::load_network(
+                &path,
+                a.backend.parse()?,
+                a.threads,
+                &Default::default(),
+            )?;
             match a.latency_model.as_str() {
                 "measured" => {
                     let measured = perception::measure_chain_s(&det, &world, &cfg)?;
@@ -454,12 +462,11 @@ fn sim(a: SimArgs) -> Result<()> {
         ],
         lossy: false,
     };
-    match &net {
+    match net {
         None => report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, None, &record),
-        Some(det) => {
-            let mut seg = perception::SimSegmentation(det);
+        Some(mut det) => {
             let desc = det.describe();
-            let net = Some((&mut seg as &mut dyn cavepi_sim::runner::Segmentation, desc));
+            let net = Some((&mut det as &mut dyn cavepi_sim::runner::Segmentation, desc));
             report::run_and_report(&world, &cfg, a.seed, &out, !a.no_plots, !a.quiet, net, &record)
         }
     }

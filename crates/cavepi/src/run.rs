@@ -19,12 +19,13 @@
 //! `sonar_silent` after 2 s, and the autopilot goes on with the last accepted bottom distance
 //! (depth from pressure).
 
-use crate::perception::{expand_inputs, Input, ModelArgs, VideoFrames};
+use crate::perception::ModelArgs;
 use crate::survey::{finish_vehicle_survey, BackgroundSurvey};
 use crate::ConfigArgs;
 use anyhow::{bail, Context, Result};
 use cavepi_autonomy::{Autonomy, Perception};
 use cavepi_core::messages::RgbImage;
+use cavepi_eval::video::{expand_inputs, InputFrames};
 use cavepi_mavlink::{Vehicle, VehicleConfig};
 use cavepi_ros2::record::{FrameFormat, RecordMeta, Recorder, Source};
 use cavepi_sim::runner::RunConfig;
@@ -99,26 +100,11 @@ pub(crate) struct RunArgs {
 }
 
 /// Image files and videos, in order, as a camera.
-struct Files {
-    inputs: std::vec::IntoIter<Input>,
-    video: Option<VideoFrames>,
-}
+struct Files(InputFrames);
 
 impl FramePlayer for Files {
     fn next_frame(&mut self) -> Result<Option<RgbImage>> {
-        loop {
-            if let Some(v) = self.video.as_mut() {
-                match v.next_frame()? {
-                    Some(img) => return Ok(Some(img)),
-                    None => self.video = None,
-                }
-            }
-            match self.inputs.next() {
-                None => return Ok(None),
-                Some(Input::Image(p)) => return Ok(Some(cavepi_eval::images::load_rgb(&p)?)),
-                Some(Input::Video(p)) => self.video = Some(VideoFrames::open(&p)?),
-            }
-        }
+        Ok(self.0.next_frame()?)
     }
 }
 
@@ -128,7 +114,7 @@ pub(crate) fn parse_camera(src: &str, flag: &str) -> Result<CameraSource> {
         return streamed;
     }
     let inputs = expand_inputs(&[PathBuf::from(src)]).with_context(|| format!("{flag} {src}"))?;
-    Ok(CameraSource::Player(Box::new(Files { inputs: inputs.into_iter(), video: None })))
+    Ok(CameraSource::Player(Box::new(Files(InputFrames::new(inputs)))))
 }
 
 /// The down camera's perception as the flags and the configuration ask: a description of the
@@ -141,7 +127,7 @@ pub(crate) fn perception_from(
     classical.kind = model.classical.unwrap_or(classical.kind);
     let (detector, segmenter) = if model.model.is_some() {
         let det = model.load()?;
-        (det.describe(), Some(Box::new(crate::perception::OwnedSegmentation(det)) as _))
+        (det.describe(), Some(Box::new(det) as _))
     } else {
         (classical.describe(), None)
     };

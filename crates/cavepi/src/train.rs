@@ -4,6 +4,8 @@
 //! the glue: flags, data, the progress bar and the summary.
 
 use anyhow::{bail, Context, Result};
+use cavepi_onnx::detector::{shipped_file, DEFAULT_MODEL, DEFAULT_MODEL_CHECKPOINT};
+use cavepi_sim::dataset::{DatasetSpec, Split};
 use cavepi_train::data::{load_folders, ChannelOrder, Normalize};
 use cavepi_train::loss::{class_weights, LossKind};
 use cavepi_train::{fit, Event, RunFiles, SegData, TrainConfig, Trainer};
@@ -205,38 +207,26 @@ fn check_resume_flags(ck: &TrainConfig, a: &TrainArgs) -> Result<()> {
 }
 
 /// Render a split of twin data into `dir` (reused when its stamp matches).
-fn synthetic(dir: &Path, count: usize, seed: u64, split: &str, worlds: &[String], hw: [usize; 2]) -> Result<()> {
-    use clap::{Args, FromArgMatches};
+fn synthetic(dir: &Path, count: usize, seed: u64, split: Split, worlds: &[String], hw: [usize; 2]) -> Result<()> {
     let stamp = dir.join("synthetic.json");
-    let want =
-        serde_json::json!({ "count": count, "seed": seed, "split": split, "worlds": worlds, "size": [hw[1], hw[0]] });
+    let want = serde_json::json!({ "count": count, "seed": seed, "split": split.name(), "worlds": worlds, "size": [hw[1], hw[0]] });
     if std::fs::read_to_string(&stamp).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         == Some(want.clone())
     {
-        eprintln!("reusing {split} data in {}", dir.display());
+        eprintln!("reusing {} data in {}", split.name(), dir.display());
         return Ok(());
     }
-    let mut argv = vec![
-        "dataset".to_string(),
-        "--out".into(),
-        dir.display().to_string(),
-        "--count".into(),
-        count.to_string(),
-        "--seed".into(),
-        seed.to_string(),
-        "--split".into(),
-        split.into(),
-        "--size".into(),
-        format!("{}x{}", hw[1], hw[0]),
-    ];
-    if !worlds.is_empty() {
-        argv.push("--worlds".into());
-        argv.push(worlds.join(","));
-    }
-    let m = crate::dataset::DatasetArgs::augment_args(clap::Command::new("dataset"))
-        .try_get_matches_from(argv)
-        .context("building the dataset arguments")?;
-    crate::dataset::dataset(crate::dataset::DatasetArgs::from_arg_matches(&m)?)?;
+    let spec = DatasetSpec {
+        count,
+        seed,
+        split,
+        worlds: worlds.to_vec(),
+        width_px: hw[1] as u32,
+        height_px: hw[0] as u32,
+        decoy_frac: 0.0,
+        line_colour_frac: 0.0,
+    };
+    crate::dataset::generate(&spec, dir, false)?;
     std::fs::write(&stamp, want.to_string()).with_context(|| format!("cannot write {}", stamp.display()))?;
     Ok(())
 }
@@ -344,8 +334,8 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         }
         None => match &a.init {
             Some(init) => {
-                let path = if init == Path::new(crate::perception::DEFAULT_MODEL) {
-                    crate::perception::shipped_file(crate::perception::DEFAULT_MODEL_CHECKPOINT)?
+                let path = if init == Path::new(DEFAULT_MODEL) {
+                    shipped_file(DEFAULT_MODEL_CHECKPOINT)?
                 } else {
                     init.clone()
                 };
@@ -364,13 +354,13 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         Some(n) => {
             let (td, vd) = (run_dir.join("data/train"), run_dir.join("data/val"));
             let nv = (n / 10).max(8);
-            synthetic(&td, n, a.data_seed, "train", &a.worlds, cfg.hw)?;
-            synthetic(&vd, nv, a.data_seed, "val", &a.worlds, cfg.hw)?;
+            synthetic(&td, n, a.data_seed, Split::Train, &a.worlds, cfg.hw)?;
+            synthetic(&vd, nv, a.data_seed, Split::Val, &a.worlds, cfg.hw)?;
             let mut train_dirs = vec![td];
             let mut desc = format!("synthetic {n}");
             if let Some(m) = a.synthetic_challenge.filter(|&m| m > 0) {
                 let cd = run_dir.join("data/challenge");
-                synthetic(&cd, m, a.data_seed, "challenge", &a.worlds, cfg.hw)?;
+                synthetic(&cd, m, a.data_seed, Split::Challenge, &a.worlds, cfg.hw)?;
                 train_dirs.push(cd);
                 desc = format!("{desc} + challenge {m}");
             }
