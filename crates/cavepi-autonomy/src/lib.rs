@@ -201,9 +201,11 @@ impl AutonomyConfig {
     /// Checks the values the parts cannot check themselves: `Err((dotted key, why))`.
     pub fn validate(&self) -> Result<(), (String, String)> {
         let bad = |key: &str, why: &str| Err((key.to_string(), why.to_string()));
-        if !(0.0..=1.0).contains(&self.perception.contours.min_region_frac) {
-            return bad("perception.contours.min_region_frac", "must be in [0, 1]");
-        }
+        let within = |part: &str, r: Result<(), (String, String)>| r.map_err(|(f, why)| (format!("{part}.{f}"), why));
+        within("perception.contours", self.perception.contours.check())?;
+        within("planner", self.planner.check())?;
+        within("autopilot", self.autopilot.check())?;
+        within("follower", self.follower.check())?;
         if !(self.perception.forward_roi_frac > 0.0 && self.perception.forward_roi_frac <= 1.0) {
             return bad("perception.forward_roi_frac", "must be in (0, 1]");
         }
@@ -267,6 +269,18 @@ mod tests {
         let mut c = AutonomyConfig::default();
         c.perception.forward_roi_frac = 0.0;
         assert_eq!(c.validate().unwrap_err().0, "perception.forward_roi_frac");
+        let mut c = AutonomyConfig::default();
+        c.follower.corner_speed_frac = 2.0;
+        assert_eq!(c.validate().unwrap_err().0, "follower.corner_speed_frac");
+        let mut c = AutonomyConfig::default();
+        c.autopilot.throttle_min_z = 900;
+        assert_eq!(c.validate().unwrap_err().0, "autopilot.throttle_min_z");
+        let mut c = AutonomyConfig::default();
+        c.planner.turn_min_deg = 170.0;
+        assert_eq!(c.validate().unwrap_err().0, "planner.turn_min_deg");
+        let mut c = AutonomyConfig::default();
+        c.perception.contours.canny_high = 10.0;
+        assert_eq!(c.validate().unwrap_err().0, "perception.contours.canny_high");
         let e = toml::from_str::<AutonomyConfig>("[planner]\nkind = \"paper\"\nselekt = \"tracked\"").unwrap_err();
         assert!(e.to_string().contains("selekt"), "{e}");
     }

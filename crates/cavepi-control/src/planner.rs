@@ -138,6 +138,21 @@ impl Default for PlannerConfig {
 }
 
 impl PlannerConfig {
+    /// Checks the turn band: `Err((field, why))` unless `0 <= turn_min_deg <= turn_max_deg <= 180`.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        let bad = |field: &str, why: &str| Err((field.to_string(), why.to_string()));
+        if !(0.0..=180.0).contains(&self.turn_min_deg) {
+            return bad("turn_min_deg", "must be in [0, 180] deg");
+        }
+        if !(0.0..=180.0).contains(&self.turn_max_deg) {
+            return bad("turn_max_deg", "must be in [0, 180] deg");
+        }
+        if self.turn_min_deg > self.turn_max_deg {
+            return bad("turn_min_deg", "must not be above turn_max_deg");
+        }
+        Ok(())
+    }
+
     /// The defaults with the given variant.
     pub fn with_kind(kind: PlannerKind) -> Self {
         Self { kind, ..Self::default() }
@@ -467,6 +482,11 @@ mod tests {
         let c: PlannerConfig = serde_json::from_str("{}").unwrap();
         assert_eq!(c, PlannerConfig::default());
         assert_eq!((c.kind, c.turn_min_deg, c.turn_max_deg), (PlannerKind::Paper, 25.0, 155.0));
+        assert_eq!(c.check(), Ok(()));
+        let field = |c: PlannerConfig| c.check().unwrap_err().0;
+        assert_eq!(field(PlannerConfig { turn_min_deg: -1.0, ..c }), "turn_min_deg");
+        assert_eq!(field(PlannerConfig { turn_max_deg: f64::NAN, ..c }), "turn_max_deg");
+        assert_eq!(field(PlannerConfig { turn_min_deg: 170.0, ..c }), "turn_min_deg");
         let c: PlannerConfig = serde_json::from_str(r#"{"kind": "deployed"}"#).unwrap();
         assert_eq!(c.kind, PlannerKind::Deployed);
         assert!(serde_json::from_str::<PlannerConfig>(r#"{"turn_min": 3}"#).is_err());

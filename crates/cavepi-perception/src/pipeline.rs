@@ -48,6 +48,23 @@ impl Default for ContourConfig {
     }
 }
 
+impl ContourConfig {
+    /// Checks the values a user can set: `Err((field, why))` for the first one out of range.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        let bad = |field: &str, why: &str| Err((field.to_string(), why.to_string()));
+        if !(self.canny_low.is_finite() && self.canny_low >= 0.0) {
+            return bad("canny_low", "must be a finite number, 0 or above");
+        }
+        if !(self.canny_high.is_finite() && self.canny_high >= self.canny_low) {
+            return bad("canny_high", "must be a finite number, canny_low or above");
+        }
+        if !(0.0..=1.0).contains(&self.min_region_frac) {
+            return bad("min_region_frac", "must be in [0, 1]");
+        }
+        Ok(())
+    }
+}
+
 /// Below this |m00| a polygon counts as enclosing no area (m00 is a multiple of 0.5 for
 /// integer points, so any threshold in (0, 0.5) is equivalent).
 const MIN_AREA: f64 = 1e-9;

@@ -115,6 +115,71 @@ impl AutopilotConfig {
         }
     }
 
+    /// Checks every value a user can set: `Err((field, why))` for the first one out of range.
+    pub fn check(&self) -> Result<(), (String, String)> {
+        let bad = |field: &str, why: &str| Err((field.to_string(), why.to_string()));
+        let gains = [
+            ("heading_kp", self.heading_kp),
+            ("heading_ki", self.heading_ki),
+            ("heading_kd", self.heading_kd),
+            ("turn_kp_factor", self.turn_kp_factor),
+            ("depth_kp", self.depth_kp),
+            ("depth_ki", self.depth_ki),
+            ("depth_kd", self.depth_kd),
+            ("depth_target_m", self.depth_target_m),
+            ("bottom_clearance_m", self.bottom_clearance_m),
+            ("depth_hold_after_in_view_s", self.depth_hold_after_in_view_s),
+            ("heading_enable_after_depth_hold_s", self.heading_enable_after_depth_hold_s),
+            ("lost_grace_s", self.lost_grace_s),
+        ];
+        for (field, v) in gains {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, "must be a finite number, 0 or above");
+            }
+        }
+        for (field, v) in
+            [("command_period_s", self.command_period_s), ("light_flash_period_s", self.light_flash_period_s)]
+        {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, "must be a finite number above 0");
+            }
+        }
+        if let Some(v) = self.lost_flash_after_s {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad("lost_flash_after_s", "must be a finite number, 0 or above");
+            }
+        }
+        let sticks = [
+            ("yaw_limit_r", self.yaw_limit_r, 0),
+            ("straight_x", self.straight_x, -1000),
+            ("turn_x", self.turn_x, -1000),
+            ("lost_r", self.lost_r, -1000),
+        ];
+        for (field, v, lo) in sticks {
+            if !(lo..=1000).contains(&v) {
+                return bad(
+                    field,
+                    if lo == 0 { "must be in [0, 1000] stick units" } else { "must be in [-1000, 1000] stick units" },
+                );
+            }
+        }
+        for (field, v) in [("throttle_min_z", self.throttle_min_z), ("throttle_max_z", self.throttle_max_z)] {
+            if !(0..=1000).contains(&v) {
+                return bad(field, "must be in [0, 1000] stick units (500 is neutral)");
+            }
+        }
+        if !(self.throttle_min_z <= Z_NEUTRAL && Z_NEUTRAL <= self.throttle_max_z) {
+            return bad("throttle_min_z", "throttle_min_z <= 500 <= throttle_max_z must hold (500 is neutral)");
+        }
+        if self.sonar_min_confidence_pct > 100 {
+            return bad("sonar_min_confidence_pct", "must be in [0, 100]");
+        }
+        if self.pid_integral_window == Some(0) {
+            return bad("pid_integral_window", "must be 1 or more samples (leave it out for the whole history)");
+        }
+        Ok(())
+    }
+
     /// The heading PID for straight tracking (output clipped to the yaw limit).
     pub fn heading_pid(&self) -> PidConfig {
         let lim = f64::from(self.yaw_limit_r).abs();
@@ -137,5 +202,28 @@ impl AutopilotConfig {
             .with_output_range(lo, hi)
             .with_integral_limit(lo.abs().max(hi.abs()))
             .with_integral_window(self.pid_integral_window)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_names_the_field() {
+        assert_eq!(AutopilotConfig::paper().check(), Ok(()));
+        assert_eq!(AutopilotConfig::deployed().check(), Ok(()));
+        let field = |c: AutopilotConfig| c.check().unwrap_err().0;
+        let p = AutopilotConfig::paper();
+        assert_eq!(field(AutopilotConfig { heading_kp: f64::NAN, ..p }), "heading_kp");
+        assert_eq!(field(AutopilotConfig { depth_target_m: -1.0, ..p }), "depth_target_m");
+        assert_eq!(field(AutopilotConfig { command_period_s: 0.0, ..p }), "command_period_s");
+        assert_eq!(field(AutopilotConfig { yaw_limit_r: -5, ..p }), "yaw_limit_r");
+        assert_eq!(field(AutopilotConfig { straight_x: 1200, ..p }), "straight_x");
+        assert_eq!(field(AutopilotConfig { throttle_min_z: 900, ..p }), "throttle_min_z");
+        assert_eq!(field(AutopilotConfig { throttle_max_z: 400, ..p }), "throttle_min_z");
+        assert_eq!(field(AutopilotConfig { sonar_min_confidence_pct: 101, ..p }), "sonar_min_confidence_pct");
+        assert_eq!(field(AutopilotConfig { pid_integral_window: Some(0), ..p }), "pid_integral_window");
+        assert_eq!(field(AutopilotConfig { lost_flash_after_s: Some(-1.0), ..p }), "lost_flash_after_s");
     }
 }

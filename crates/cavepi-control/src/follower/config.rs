@@ -143,6 +143,81 @@ impl Default for FollowerConfig {
     }
 }
 
+impl FollowerConfig {
+    /// Checks every value a user can set: `Err((field, why))` for the first one out of range
+    /// (a value the follower would divide by, clamp with or take a root of must be in range
+    /// before the follower runs, so that bad input is an error and never a panic or a NaN).
+    pub fn check(&self) -> Result<(), (String, String)> {
+        let bad = |field: &str, why: &str| Err((field.to_string(), why.to_string()));
+        let positive = [
+            ("lookahead_m", self.lookahead_m),
+            ("cruise_speed_mps", self.cruise_speed_mps),
+            ("turn_in_place_rad", self.turn_in_place_rad),
+            ("max_yaw_rate_rps", self.max_yaw_rate_rps),
+            ("surge_mass_kg", self.surge_mass_kg),
+            ("yaw_inertia_kg_m2", self.yaw_inertia_kg_m2),
+            ("thruster_lever_m", self.thruster_lever_m),
+            ("us_per_stick", self.us_per_stick),
+            ("max_x", self.max_x),
+            ("max_r", self.max_r),
+            ("timeout_s", self.timeout_s),
+            ("fallback_camera_height_m", self.fallback_camera_height_m),
+            ("fit_radius_m", self.fit_radius_m),
+            ("inlier_tolerance_m", self.inlier_tolerance_m),
+        ];
+        for (field, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, "must be a finite number above 0");
+            }
+        }
+        let non_negative = [
+            ("min_lookahead_m", self.min_lookahead_m),
+            ("hold_gain_per_s", self.hold_gain_per_s),
+            ("slow_distance_m", self.slow_distance_m),
+            ("yaw_rate_per_rad", self.yaw_rate_per_rad),
+            ("yaw_rate_gain_per_s", self.yaw_rate_gain_per_s),
+            ("cross_track_ki_per_s2", self.cross_track_ki_per_s2),
+            ("integral_limit_mps", self.integral_limit_mps),
+            ("max_current_mps", self.max_current_mps),
+            ("observer_max_turn_rad", self.observer_max_turn_rad),
+            ("observer_max_heading_rad", self.observer_max_heading_rad),
+            ("surge_drag_lin_n_s_per_m", self.surge_drag_lin_n_s_per_m),
+            ("surge_drag_quad_n_s2_per_m2", self.surge_drag_quad_n_s2_per_m2),
+            ("yaw_damping_n_m_s", self.yaw_damping_n_m_s),
+            ("yaw_drag_quad_n_m_s2", self.yaw_drag_quad_n_m_s2),
+            ("gate_heading_rad", self.gate_heading_rad),
+            ("gate_offset_m", self.gate_offset_m),
+            ("min_corner_angle_rad", self.min_corner_angle_rad),
+            ("corner_gap_m", self.corner_gap_m),
+        ];
+        for (field, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, "must be a finite number, 0 or above");
+            }
+        }
+        for (field, v) in [("camera_x_m", self.camera_x_m), ("camera_above_sonar_m", self.camera_above_sonar_m)] {
+            if !v.is_finite() {
+                return bad(field, "must be a finite number");
+            }
+        }
+        if self.min_lookahead_m > self.lookahead_m {
+            return bad("min_lookahead_m", "must not be above lookahead_m");
+        }
+        for (field, v) in [("corner_speed_frac", self.corner_speed_frac), ("observer_gain", self.observer_gain)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(field, "must be in [0, 1]");
+            }
+        }
+        if !(self.smoothing > 0.0 && self.smoothing <= 1.0) {
+            return bad("smoothing", "must be in (0, 1] (1: no smoothing)");
+        }
+        if self.min_points < 2 {
+            return bad("min_points", "must be 2 or more (a line needs two points)");
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,5 +227,22 @@ mod tests {
         let c: FollowerConfig = serde_json::from_str("{\"lookahead_m\": 0.5}").unwrap();
         assert_eq!(c, FollowerConfig { lookahead_m: 0.5, ..FollowerConfig::default() });
         assert!(serde_json::from_str::<FollowerConfig>("{\"lookahed_m\": 0.5}").is_err());
+    }
+
+    #[test]
+    fn check_names_the_field() {
+        assert_eq!(FollowerConfig::default().check(), Ok(()));
+        let field = |c: FollowerConfig| c.check().unwrap_err().0;
+        let d = FollowerConfig::default();
+        assert_eq!(field(FollowerConfig { cruise_speed_mps: -0.1, ..d }), "cruise_speed_mps");
+        assert_eq!(field(FollowerConfig { max_yaw_rate_rps: f64::NAN, ..d }), "max_yaw_rate_rps");
+        assert_eq!(field(FollowerConfig { max_x: -1.0, ..d }), "max_x");
+        assert_eq!(field(FollowerConfig { max_r: 0.0, ..d }), "max_r");
+        assert_eq!(field(FollowerConfig { corner_speed_frac: 2.0, ..d }), "corner_speed_frac");
+        assert_eq!(field(FollowerConfig { integral_limit_mps: -1.0, ..d }), "integral_limit_mps");
+        assert_eq!(field(FollowerConfig { min_lookahead_m: 0.5, ..d }), "min_lookahead_m");
+        assert_eq!(field(FollowerConfig { smoothing: 0.0, ..d }), "smoothing");
+        assert_eq!(field(FollowerConfig { camera_x_m: f64::INFINITY, ..d }), "camera_x_m");
+        assert_eq!(field(FollowerConfig { min_points: 1, ..d }), "min_points");
     }
 }
