@@ -143,6 +143,7 @@ impl Relay {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the ground station; the test script runs it with --release -- --include-ignored"]
 fn pymavlink_gcs_flies_the_emulator_and_the_failsafe_disarms() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "pymavlink", "pymavlink==2.4.50");
     let sub = UdpSub::bind("127.0.0.1:0", EmulatorConfig::default()).unwrap();

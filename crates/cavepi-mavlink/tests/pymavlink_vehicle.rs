@@ -91,6 +91,7 @@ fn most_in(window_s: f64, period_s: f64) -> usize {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the vehicle; the test script runs it with --release -- --include-ignored"]
 fn pymavlink_vehicle_sees_our_heartbeat_sticks_commands_and_shutdown() {
     let python = python();
     let (child, port, stdout) = start_peer(&python, &["--duration-s", "8"]);
@@ -211,6 +212,7 @@ fn pymavlink_vehicle_sees_our_heartbeat_sticks_commands_and_shutdown() {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the vehicle; the test script runs it with --release -- --include-ignored"]
 fn heartbeat_loss_is_raised_within_the_timeout() {
     let python = python();
     let (child, port, stdout) = start_peer(&python, &["--duration-s", "4", "--hb-stop-s", "1.0"]);
@@ -241,6 +243,7 @@ fn heartbeat_loss_is_raised_within_the_timeout() {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the vehicle; the test script runs it with --release -- --include-ignored"]
 fn unanswered_commands_are_retried_with_a_bound() {
     let python = python();
     let (child, port, stdout) = start_peer(&python, &["--duration-s", "3", "--ignore-commands", "2"]);
@@ -298,6 +301,7 @@ fn check_short_flight(rec: &Value, fly_s: f64) {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the vehicle; the test script runs it with --release -- --include-ignored"]
 fn tcp_link_to_a_pymavlink_tcpin_vehicle() {
     let python = python();
     let (child, port, stdout) = start_peer(&python, &["--link", "tcp", "--duration-s", "5"]);
@@ -307,6 +311,7 @@ fn tcp_link_to_a_pymavlink_tcpin_vehicle() {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the vehicle; the test script runs it with --release -- --include-ignored"]
 fn serial_link_over_a_pseudo_terminal() {
     let python = python();
     let (child, first, stdout) = start_peer_raw(&python, &["--link", "pty", "--duration-s", "5"]);
@@ -324,6 +329,7 @@ fn serial_link_over_a_pseudo_terminal() {
 }
 
 #[test]
+#[ignore = "peer: pymavlink as the vehicle; the test script runs it with --release -- --include-ignored"]
 fn serial_device_that_goes_away_closes_the_link() {
     let python = python();
     let (child, first, stdout) = start_peer_raw(&python, &["--link", "pty", "--duration-s", "1"]);

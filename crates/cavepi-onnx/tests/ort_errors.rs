@@ -95,6 +95,7 @@ fn conv_model(cin: i64, cout: i64, k: i64, p: i64, x_dims: &[&str], y_dims: &[&s
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn missing_file_is_io_error_naming_it() {
     let p = tmp("does-not-exist.onnx");
     let e = load(&p).unwrap_err();
@@ -103,6 +104,7 @@ fn missing_file_is_io_error_naming_it() {
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn corrupt_empty_and_truncated_files_are_errors_not_panics() {
     let p = write("garbage.onnx", b"this is not a protobuf \xff\xff\xff\xff");
     let e = load(&p).unwrap_err();
@@ -126,6 +128,7 @@ fn corrupt_empty_and_truncated_files_are_errors_not_panics() {
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn contract_errors_match_the_tract_backend() {
     let case = |name: &str, bytes: Vec<u8>| {
         let e = load(&write(name, &bytes)).unwrap_err();
@@ -159,6 +162,7 @@ fn contract_errors_match_the_tract_backend() {
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn symbolic_input_size_needs_input_hw() {
     let p = write("sym.onnx", &conv_model(3, 2, 3, 1, &["n", "3", "h", "w"], &["n", "2", "h", "w"]));
     let e = load(&p).unwrap_err();
@@ -176,6 +180,7 @@ fn symbolic_input_size_needs_input_hw() {
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn a_provider_the_library_lacks_is_a_clear_error() {
     ort_peer::ensure();
     let only_cuda = OrtOptions { providers: vec![Provider::Cuda], ..Default::default() };
@@ -193,12 +198,18 @@ fn a_provider_the_library_lacks_is_a_clear_error() {
 const CHILD: &str = "CAVEPI_ORT_TEST_CHILD";
 const GOOD: &str = "CAVEPI_ORT_TEST_GOOD_DYLIB";
 
-/// Run `child_process_case` alone in a fresh process of this test binary with `env`.
-fn run_child(case: &str, env: &[(&str, &str)], clear_path: bool) {
+/// Run `case` in a fresh process of this test binary, with `env`: the process runs the test
+/// `test` alone, which finds `CHILD` set and runs [`child_case`] instead of spawning again.
+/// In the child (`CHILD` set) it runs the case itself.
+fn in_child(test: &str, case: &str, env: &[(&str, &str)], clear_path: bool) {
+    if let Ok(running) = std::env::var(CHILD) {
+        assert_eq!(running, case, "child process of {test} started for another case");
+        return child_case(case);
+    }
     ort_peer::ensure();
     let good = find_onnxruntime().unwrap_or_else(|e| panic!("FAIL: the onnxruntime backend cannot run: {e}"));
     let mut cmd = Command::new(std::env::current_exe().expect("test binary"));
-    cmd.args(["child_process_case", "--exact", "--nocapture", "--test-threads=1"])
+    cmd.args([test, "--exact", "--include-ignored", "--nocapture", "--test-threads=1"])
         .env(CHILD, case)
         .env(GOOD, &good)
         .env_remove("ORT_DYLIB_PATH");
@@ -213,34 +224,51 @@ fn run_child(case: &str, env: &[(&str, &str)], clear_path: bool) {
     println!("--- child {case}:\n{text}");
     assert!(out.status.success(), "child case {case} failed");
     assert!(text.contains(&format!("CHILD {case} OK")), "child case {case} did not run");
+    assert!(text.contains("1 passed"), "the child did not run {test}");
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn library_not_found_at_ort_dylib_path_is_a_clear_error_and_recoverable() {
-    run_child("missing", &[("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")], false);
+    in_child(
+        "library_not_found_at_ort_dylib_path_is_a_clear_error_and_recoverable",
+        "missing",
+        &[("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")],
+        false,
+    );
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn library_that_is_not_onnxruntime_is_a_clear_error() {
     let junk = write("libonnxruntime.so", b"not an ELF file");
-    run_child("junk", &[("ORT_DYLIB_PATH", junk.to_str().unwrap())], false);
+    in_child(
+        "library_that_is_not_onnxruntime_is_a_clear_error",
+        "junk",
+        &[("ORT_DYLIB_PATH", junk.to_str().unwrap())],
+        false,
+    );
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn no_python_with_onnxruntime_is_a_clear_error() {
-    run_child("no-python", &[("CAVEPI_PYTHON", "/nonexistent/python")], true);
+    in_child(
+        "no_python_with_onnxruntime_is_a_clear_error",
+        "no-python",
+        &[("CAVEPI_PYTHON", "/nonexistent/python")],
+        true,
+    );
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn a_second_library_in_one_process_is_refused() {
-    run_child("second", &[], false);
+    in_child("a_second_library_in_one_process_is_refused", "second", &[], false);
 }
 
-/// The body of the child processes above (their environment comes from `run_child`, not from
-/// `ort_peer`); does nothing in a normal test run.
-#[test]
-fn child_process_case() {
-    let Ok(case) = std::env::var(CHILD) else { return };
+/// The body of a child process (its environment comes from [`in_child`], not from `ort_peer`).
+fn child_case(case: &str) {
     let good = PathBuf::from(std::env::var_os(GOOD).expect("good dylib"));
     let with_lib = |p: &Path| OrtOptions { dylib_path: Some(p.to_path_buf()), ..Default::default() };
     let expect_lib_error = |needles: &[&str]| {
@@ -251,7 +279,7 @@ fn child_process_case() {
             assert!(e.to_string().contains(n), "{n:?} not in: {e}");
         }
     };
-    match case.as_str() {
+    match case {
         "missing" => {
             expect_lib_error(&[
                 "ORT_DYLIB_PATH=/nonexistent/libonnxruntime.so",

@@ -121,16 +121,19 @@ fn check_fixture(stem: &str) {
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn ort_tiny_model_agrees_with_pytorch_and_tract() {
     check_fixture("deeplabv3_mnv3l_w025_tiny");
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn ort_full_model_agrees_with_pytorch_and_tract() {
     check_fixture("deeplabv3_mnv3l_full_bncal");
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn both_backends_segment_a_frame_alike_through_the_trait() {
     ort_peer::ensure();
     let model = fixtures_for("tiny").join("deeplabv3_mnv3l_w025_tiny.onnx");
@@ -161,6 +164,7 @@ fn both_backends_segment_a_frame_alike_through_the_trait() {
 }
 
 #[test]
+#[ignore = "peer: the onnxruntime library (Python package); the test script runs it with --release -- --include-ignored"]
 fn ort_reports_its_library_and_provider() {
     let model = fixtures_for("tiny").join("deeplabv3_mnv3l_w025_tiny.onnx");
     let s = ort(&model, SegmenterConfig { threads: Some(2), ..Default::default() });

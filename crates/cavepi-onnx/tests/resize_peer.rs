@@ -7,6 +7,7 @@ use cavepi_core::rng::Rng;
 use cavepi_onnx::image::resize_u8_linear;
 
 #[test]
+#[ignore = "peer: onnxruntime (Python); the test script runs it with --release -- --include-ignored"]
 fn resize_matches_opencv() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
     let dir = cavepi_testkit::temp_dir("cv2-resize");

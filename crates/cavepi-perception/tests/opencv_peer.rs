@@ -321,6 +321,7 @@ fn pt_list(v: &Value) -> Vec<[i32; 2]> {
 }
 
 #[test]
+#[ignore = "peer: OpenCV (Python); the test script runs it with --release -- --include-ignored"]
 fn matches_opencv_postprocess() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
 

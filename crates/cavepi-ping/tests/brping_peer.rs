@@ -37,6 +37,7 @@ fn u64_of(v: &Value, key: &str) -> u64 {
 }
 
 #[test]
+#[ignore = "peer: brping (Python); the test script runs it with --release -- --include-ignored"]
 fn brping_reads_exactly_what_the_emulator_serves() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "brping", "bluerobotics-ping==0.2.5");
 

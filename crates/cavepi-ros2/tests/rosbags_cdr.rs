@@ -102,6 +102,7 @@ fn cases() -> Vec<Value> {
 }
 
 #[test]
+#[ignore = "peer: rosbags (Python); the test script runs it with --release -- --include-ignored"]
 fn rosbags_reads_and_writes_every_message_as_we_do() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "rosbags", "rosbags==0.11.9");
     let dir = cavepi_testkit::temp_dir("rosbags-cdr");

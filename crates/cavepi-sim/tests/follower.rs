@@ -62,7 +62,7 @@ fn ours_laps_the_tank_closer_to_the_line_than_the_papers() {
 /// cannot sway and does nothing horizontally while the depth settles, is carried into the
 /// wall; ours holds station over the line in the start-up phases and crabs into the current.
 #[test]
-#[ignore = "two 140 s missions (about 30 s in release)"]
+#[ignore = "long: two 140 s missions (about 30 s in release); the test script runs it with --release -- --include-ignored"]
 fn ours_laps_the_tank_in_a_cross_current_where_the_papers_does_not() {
     let mut spec = WorldSpec::load("tank-rectangle").unwrap();
     spec.water.current_mps = [0.0, 0.1, 0.0];

@@ -47,6 +47,7 @@ fn twin_masks() -> Vec<(String, GrayImage)> {
 }
 
 #[test]
+#[ignore = "peer: OpenCV (Python); the test script runs it with --release -- --include-ignored"]
 fn deployed_chain_matches_opencv_on_twin_masks() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
     let dir = cavepi_testkit::temp_dir("twin-masks");

@@ -107,6 +107,7 @@ fn tiny_with_stats(hw: [usize; 2]) -> DeepLab {
 }
 
 #[test]
+#[ignore = "peer: onnxruntime (Python); the test script runs it with --release -- --include-ignored"]
 fn export_agrees_with_tract_and_onnxruntime() {
     // the fixture's size, and a non-square one (catches an H/W swap in the final resize)
     let dir = cavepi_testkit::temp_dir("deeplab-export");

@@ -42,6 +42,7 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[test]
+#[ignore = "peer: onnxruntime (Python); the test script runs it with --release -- --include-ignored"]
 fn candle_tract_and_onnxruntime_agree_on_the_export() {
     // not square: catches an H/W swap; 256 x 256: the paper's size, where tract's rewrites of
     // dilated convolutions see other map sizes
@@ -138,6 +139,7 @@ fn bias_shifts_the_margin(net: NetRef<'_>, hw: [usize; 2], delta: f64, tag: &str
 }
 
 #[test]
+#[ignore = "peer: onnxruntime (Python); the test script runs it with --release -- --include-ignored"]
 fn decision_bias_shifts_the_caveline_margin_in_the_export() {
     let hw = [48, 64];
     let lite = trained_net(6, hw);

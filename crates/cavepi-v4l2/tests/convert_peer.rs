@@ -28,6 +28,7 @@ print(cv2.__version__)
 "#;
 
 #[test]
+#[ignore = "peer: OpenCV (Python); the test script runs it with --release -- --include-ignored"]
 fn yuyv_to_rgb_matches_opencv_bit_for_bit() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "cv2, numpy", "numpy opencv-python-headless");
     let dir = cavepi_testkit::temp_dir("v4l2-yuyv-peer");

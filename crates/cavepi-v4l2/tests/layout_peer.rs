@@ -156,6 +156,7 @@ fn rust_values() -> Vec<(String, u64)> {
 }
 
 #[test]
+#[ignore = "peer: a C compiler and the kernel's videodev2.h; the test script runs it with --release -- --include-ignored"]
 fn rust_layouts_match_the_system_videodev2_header() {
     let header = std::path::Path::new("/usr/include/linux/videodev2.h");
     assert!(

@@ -127,6 +127,7 @@ fn detect_writes_masks_overlays_and_one_json_line_per_frame() {
 }
 
 #[test]
+#[ignore = "peer: imageio-ffmpeg (Python); the test script runs it with --release -- --include-ignored"]
 fn detect_reads_a_video_through_ffmpeg() {
     let python = cavepi_testkit::peer_python(env!("CARGO_MANIFEST_DIR"), "imageio_ffmpeg", "imageio-ffmpeg");
     let o = Command::new(&python)
@@ -209,6 +210,7 @@ fn eval_seg_scores_detectors_on_image_mask_pairs() {
 }
 
 #[test]
+#[ignore = "peer: the authors' Python pipeline (OpenCV, onnxruntime); the test script runs it with --release -- --include-ignored"]
 fn bench_times_both_backends_beside_the_python_pipeline() {
     let python = cavepi_testkit::peer_python(
         env!("CARGO_MANIFEST_DIR"),

@@ -104,6 +104,7 @@ fn layout_topics() -> Vec<(String, &'static str)> {
 /// An injected fault is in the twin's record as it starts and ends, and the safety layer's
 /// reaction beside it.
 #[test]
+#[ignore = "peer: rosbags and mcap (Python) read the record; the test script runs it with --release -- --include-ignored"]
 fn the_twins_record_says_when_a_fault_starts_and_ends() {
     let dir = cavepi_testkit::temp_dir("dive-fault");
     let o = Command::new(BIN)
@@ -126,6 +127,7 @@ fn the_twins_record_says_when_a_fault_starts_and_ends() {
 }
 
 #[test]
+#[ignore = "peer: rosbags, mcap and foxglove-sdk (Python); the test script runs it with --release -- --include-ignored"]
 fn rosbags_and_mcap_read_the_dive_record_and_it_matches_the_mission() {
     let dir = cavepi_testkit::temp_dir("dive-record");
     let (a, b, plain) = (dir.join("a"), dir.join("b"), dir.join("plain"));
@@ -228,6 +230,7 @@ fn replay(record: &Path, out: &Path, extra: &[&str]) -> Value {
 }
 
 #[test]
+#[ignore = "peer: rosbags and mcap (Python) read the record; the test script runs it with --release -- --include-ignored"]
 fn a_replay_with_unchanged_settings_decides_as_the_run_did_and_a_changed_gain_shows_where() {
     let dir = cavepi_testkit::temp_dir("dive-replay");
     for preset in ["paper", "cavepi"] {
@@ -285,6 +288,7 @@ fn a_file_that_is_not_a_record_is_named() {
 }
 
 #[test]
+#[ignore = "peer: a Foxglove client (Python); the test script runs it with --release -- --include-ignored"]
 fn a_foxglove_client_receives_images_and_depth_while_the_mission_runs() {
     use std::io::{BufRead, BufReader};
     use std::process::Stdio;

@@ -141,6 +141,7 @@ fn compare(
 }
 
 #[test]
+#[ignore = "peer: the authors' pipeline in Python (OpenCV, onnxruntime); the test script runs it with --release -- --include-ignored"]
 fn deployed_chain_matches_the_reference_pipeline_on_twin_frames() {
     let python = cavepi_testkit::peer_python(
         env!("CARGO_MANIFEST_DIR"),

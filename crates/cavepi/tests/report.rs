@@ -62,6 +62,7 @@ fn svg_ids(r: &Value) -> Vec<String> {
 }
 
 #[test]
+#[ignore = "peer: headless Chromium (Python driver); the test script runs it with --release -- --include-ignored"]
 fn the_report_of_a_sim_run_renders_in_chromium_with_every_image_plot_and_number() {
     let dir = cavepi_testkit::temp_dir("report");
     let d = dir.to_str().unwrap();

@@ -66,6 +66,7 @@ fn follow_samples(csv: &str, keep: impl Fn(&std::collections::HashMap<&str, &str
 }
 
 #[test]
+#[ignore = "long: real-time sitl and run processes, the record read by rosbags (Python); the test script runs it with --release -- --include-ignored"]
 fn two_processes_fly_the_default_mission() {
     let dir = cavepi_testkit::temp_dir("sitl-mission");
     // The yardstick: the in-process twin flying the same world, seed and configuration,
@@ -279,6 +280,7 @@ fn two_processes_fly_the_default_mission() {
 /// twin's frames as it renders them, with no vehicle connected; the twin advertises its frames
 /// and its truth, nothing of the autonomy's.
 #[test]
+#[ignore = "peer: a Foxglove client (Python); the test script runs it with --release -- --include-ignored"]
 fn a_foxglove_client_sees_the_twins_camera_live() {
     let python = cavepi_testkit::peer_python(
         env!("CARGO_MANIFEST_DIR"),
@@ -337,6 +339,7 @@ fn a_foxglove_client_sees_the_twins_camera_live() {
 /// cameras fall behind by different amounts (at a load average of 13 the front one managed
 /// 1.8 frames a second, the down one 2.8); a period of 1 s is about twice that slowest render.
 #[test]
+#[ignore = "long: real-time sitl and run processes, the record read by rosbags (Python); the test script runs it with --release -- --include-ignored"]
 fn both_records_hold_the_front_camera() {
     let dir = cavepi_testkit::temp_dir("sitl-front");
     let mut sitl = start_sitl(
@@ -377,6 +380,7 @@ fn both_records_hold_the_front_camera() {
 }
 
 #[test]
+#[ignore = "long: real-time sitl and run processes, the record read by rosbags (Python); the test script runs it with --release -- --include-ignored"]
 fn killing_sitl_makes_run_shut_down_on_heartbeat_loss() {
     let dir = cavepi_testkit::temp_dir("sitl-fault");
     let mut sitl = start_sitl(&dir.join("sitl"), &[]);

@@ -134,6 +134,7 @@ fn on_the_tanks_tiled_floor_the_survey_does_not_jump_a_tile() {
 /// The survey from a record with lossless frames is the one the mission made while it ran;
 /// with the surge model instead of the camera, another survey that cavern also accepts.
 #[test]
+#[ignore = "peer: Survex's cavern and dump3d; the test script runs it with --release -- --include-ignored"]
 fn a_record_gives_the_survey_the_mission_made_and_cavern_reads_it() {
     let dir = cavepi_testkit::temp_dir("survey-record");
     let out = dir.join("run");

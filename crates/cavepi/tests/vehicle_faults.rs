@@ -83,6 +83,7 @@ fn camera_events(log: &[serde_json::Value]) -> Vec<(f64, String)> {
 }
 
 #[test]
+#[ignore = "long: real-time sitl and run processes; the test script runs it with --release -- --include-ignored"]
 fn a_camera_that_drops_and_comes_back_is_reopened() {
     let dir = cavepi_testkit::temp_dir("vehicle-camera-back");
     let sitl = start_sitl(&dir.join("sitl"));
@@ -121,6 +122,7 @@ fn a_camera_that_drops_and_comes_back_is_reopened() {
 }
 
 #[test]
+#[ignore = "long: real-time sitl and run processes; the test script runs it with --release -- --include-ignored"]
 fn a_camera_that_never_comes_back_shuts_the_vehicle_down() {
     let dir = cavepi_testkit::temp_dir("vehicle-camera-gone");
     let sitl = start_sitl(&dir.join("sitl"));
@@ -146,6 +148,7 @@ fn a_camera_that_never_comes_back_shuts_the_vehicle_down() {
 }
 
 #[test]
+#[ignore = "long: real-time sitl and run processes; the test script runs it with --release -- --include-ignored"]
 fn a_sonar_that_stops_answering_keeps_the_last_good_reading() {
     let dir = cavepi_testkit::temp_dir("vehicle-sonar");
     let sitl = start_sitl(&dir.join("sitl"));
@@ -208,6 +211,7 @@ fn a_sonar_that_stops_answering_keeps_the_last_good_reading() {
 }
 
 #[test]
+#[ignore = "long: real-time sitl and run processes; the test script runs it with --release -- --include-ignored"]
 fn teleop_arms_the_twin_and_drives_it_down_and_round() {
     let dir = cavepi_testkit::temp_dir("vehicle-teleop");
     let mut sitl = start_sitl(&dir.join("sitl"));
