@@ -44,22 +44,7 @@ use crate::rewrite::pass::{
 /// convolution's multiply-adds.
 pub const MAX_KEPT_FRACTION: f64 = 0.5;
 
-/// One convolution the border split replaced.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SplitConv {
-    /// The ONNX node's name (or its first output's name if it has none).
-    pub node: String,
-    /// Input spatial size `[H, W]` at that node.
-    pub feature_hw: [usize; 2],
-    /// Original kernel size `[kh, kw]`.
-    pub kernel: [usize; 2],
-    /// Original dilations `[dh, dw]`.
-    pub dilations: [usize; 2],
-    /// Number of blocks (padding-free convolutions) it became.
-    pub blocks: usize,
-    /// Fraction of the original multiply-adds the blocks compute.
-    pub kept_fraction: f64,
-}
+pub use crate::rewrite::pass::SplitConv;
 
 /// The (rows, columns) tap ranges a sub-kernel keeps.
 type TapKey = ((usize, usize), (usize, usize));
@@ -244,7 +229,7 @@ pub fn split_dilated_borders(proto: &mut pb::ModelProto, input_shape: &[usize], 
             feature_hw: hw,
             kernel: [kh, kw],
             dilations: d,
-            blocks: bh.len() * bw.len(),
+            parts: bh.len() * bw.len(),
             kept_fraction: fraction,
         });
     }

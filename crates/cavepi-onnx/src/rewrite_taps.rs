@@ -37,22 +37,7 @@ use crate::rewrite_borders::{border_plan, BorderPlan};
 /// Convolutions with outputs of more than this many pixels (H x W) are left alone.
 pub const MAX_PIXELS: usize = 1024;
 
-/// One convolution the per-tap split replaced.
-#[derive(Debug, Clone, PartialEq)]
-pub struct TapSplitConv {
-    /// The ONNX node's name (or its first output's name if it has none).
-    pub node: String,
-    /// Input spatial size `[H, W]` at that node.
-    pub feature_hw: [usize; 2],
-    /// Original kernel size `[kh, kw]`.
-    pub kernel: [usize; 2],
-    /// Original dilations `[dh, dw]`.
-    pub dilations: [usize; 2],
-    /// Number of taps that read real input somewhere (the 1x1 convolutions it became).
-    pub taps: usize,
-    /// Fraction of the original multiply-adds they compute.
-    pub kept_fraction: f64,
-}
+pub use crate::rewrite::pass::SplitConv;
 
 /// Outputs `lo..hi` along an axis of `n` read real input through the tap `t` of a kernel `k`
 /// dilated by `d` with "same" padding; they read input `lo + s..hi + s`, with `s` returned too.
@@ -65,7 +50,7 @@ fn tap_range(n: usize, k: usize, d: usize, t: usize) -> Option<(usize, usize, i6
 /// Split, in place, every convolution of `proto`'s main graph that fits the module docs'
 /// conditions into one 1x1 convolution per tap. `input_shape` is the model input's
 /// `N x C x H x W`; `path` only names the file in errors. Returns what it replaced.
-pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], path: &Path) -> Result<Vec<TapSplitConv>> {
+pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], path: &Path) -> Result<Vec<SplitConv>> {
     if !imports_default_opset(proto, 11..) {
         return Ok(vec![]);
     }
@@ -136,12 +121,12 @@ pub fn split_dilated_taps(proto: &mut pb::ModelProto, input_shape: &[usize], pat
         };
         last.output[0] = node.output[0].clone();
         pass.replaced(wname);
-        done.push(TapSplitConv {
+        done.push(SplitConv {
             node: name,
             feature_hw: hw,
             kernel: [kh, kw],
             dilations: d,
-            taps,
+            parts: taps,
             kept_fraction: fraction,
         });
     }

@@ -36,7 +36,7 @@ fn check_fixture(stem: &str) {
     assert_eq!(split[0].dilations, [12, 12]);
     assert_eq!(split[0].feature_hw, [16, 16]);
     assert_eq!(split[0].kernel, [3, 3]);
-    assert_eq!(split[0].blocks, 9);
+    assert_eq!(split[0].parts, 9);
     assert!((split[0].kept_fraction - 0.25).abs() < 1e-12);
 
     let plain = fx.logits(cfg(false, false, 1));
@@ -63,17 +63,8 @@ fn full_model_split_is_exact() {
 
 /// Split fires on `spec` and gives the unsplit logits, on 1 and 2 threads.
 fn assert_split_exact(spec: &ConvSpec, blocks: usize) {
-    let proto = model(spec);
-    let (split, done) = rewritten(&proto, spec.hw, split_dilated_borders);
-    assert_eq!(done.len(), 1, "{done:?}");
-    assert_eq!(done[0].node, "dilated");
-    assert_eq!(done[0].blocks, blocks, "{done:?}");
-    assert!(done[0].kept_fraction <= MAX_KEPT_FRACTION);
-    let graph = split.graph.as_ref().unwrap();
-    assert!(graph.node.iter().all(|n| n.op_type != "Conv" || n.name != "dilated"));
-    assert!(graph.initializer.iter().all(|t| t.name != "w1"), "the replaced kernel is dropped");
-    assert_inputs_not_shadowed(&proto, &split);
-    assert_same_logits(&proto, &split, spec.hw, |on, threads| cfg(false, on, threads), 1e-5);
+    let (_, done) = assert_split_once(spec, blocks, split_dilated_borders, |on, threads| cfg(false, on, threads));
+    assert!(done.kept_fraction <= MAX_KEPT_FRACTION);
 }
 
 /// Split must not fire on `spec`, and must leave the model byte for byte as it was.
@@ -83,17 +74,9 @@ fn assert_not_split(spec: &ConvSpec) {
 
 #[test]
 fn fires_and_is_exact_on_aspp_like_convs() {
-    // The ASPP case: 3x3, rate 12, on 16x16.
-    assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [12, 12]), 9);
-    // No bias, and a rectangular map where only H has bands (W saturates: one centre block).
-    let mut s = ConvSpec::same([16, 10], [3, 3], [12, 12]);
-    s.bias = false;
-    assert_split_exact(&s, 3);
-    // 5x5 at rate 5 on 12x12 (five bands per axis), and different rates per axis.
-    assert_split_exact(&ConvSpec::same([12, 12], [5, 5], [5, 5]), 25);
-    assert_split_exact(&ConvSpec::same([16, 20], [3, 3], [10, 14]), 9);
-    // A 1-wide kernel axis.
-    assert_split_exact(&ConvSpec::same([16, 16], [3, 1], [12, 1]), 3);
+    for (spec, parts) in aspp_like_convs() {
+        assert_split_exact(&spec, parts);
+    }
 }
 
 #[test]
@@ -105,37 +88,11 @@ fn does_not_fire_outside_its_preconditions() {
     assert_not_split(&ConvSpec::same([16, 16], [3, 3], [6, 6]));
     // Saturated (rate >= size): one centre block, the saturated rewrite's job.
     assert_not_split(&ConvSpec::same([16, 16], [3, 3], [24, 24]));
-    // Strided.
-    let mut s = base.clone();
-    s.strides = vec![2, 2];
-    assert_not_split(&s);
-    // Pads that are not "same" (asymmetric, or smaller).
-    let mut s = base.clone();
-    s.pads = vec![12, 12, 11, 12];
-    assert_not_split(&s);
-    let mut s = base.clone();
-    s.pads = vec![6, 6, 6, 6];
-    assert_not_split(&s);
-    // Grouped.
-    let mut s = base.clone();
-    s.group = 2;
-    assert_not_split(&s);
-    // auto_pad set.
-    let mut s = base.clone();
-    s.auto_pad = Some("SAME_UPPER");
-    assert_not_split(&s);
-    // The weight can be overridden by a graph input.
-    let mut s = base.clone();
-    s.weight_is_graph_input = true;
-    assert_not_split(&s);
-    // Even kernel.
-    let mut s = ConvSpec::same([16, 16], [2, 2], [12, 12]);
-    s.pads = vec![6, 6, 6, 6];
-    assert_not_split(&s);
-    // Opset too old for Slice with inputs.
-    let mut s = base.clone();
-    s.opset = 9;
-    assert_not_split(&s);
+    // And what no split applies to (opset 9 is too old for Slice with inputs).
+    for (what, s) in outside_split_preconditions(&base, 9) {
+        println!("not split: {what}");
+        assert_not_split(&s);
+    }
 }
 
 #[test]

@@ -48,7 +48,7 @@ fn check_fixture(stem: &str) {
         assert_eq!(split[1].dilations, [1, 1]);
         assert!((split[1].kept_fraction - (46.0f64 / 48.0).powi(2)).abs() < 1e-12);
         for s in &split {
-            assert_eq!((s.feature_hw, s.kernel, s.taps), ([16, 16], [3, 3], 9), "{s:?}");
+            assert_eq!((s.feature_hw, s.kernel, s.parts), ([16, 16], [3, 3], 9), "{s:?}");
         }
     }
 
@@ -74,18 +74,10 @@ fn full_model_tap_split_is_exact() {
 /// The per-tap split fires on `spec` in `taps` taps and gives the unsplit logits (to
 /// rounding), on 1 and 2 threads.
 fn assert_split_exact(spec: &ConvSpec, taps: usize) {
-    let proto = model(spec);
-    let (split, done) = rewritten(&proto, spec.hw, split_dilated_taps);
-    assert_eq!(done.len(), 1, "{done:?}");
-    assert_eq!(done[0].node, "dilated");
-    assert_eq!(done[0].taps, taps, "{done:?}");
     assert!(spec.hw[0] * spec.hw[1] <= MAX_PIXELS);
+    let (split, _) = assert_split_once(spec, taps, split_dilated_taps, cfg);
     let graph = split.graph.as_ref().unwrap();
-    assert!(graph.node.iter().all(|n| n.op_type != "Conv" || n.name != "dilated"));
     assert_eq!(graph.node.iter().filter(|n| n.op_type == "Conv").count(), 1 + taps);
-    assert!(graph.initializer.iter().all(|t| t.name != "w1"), "the replaced kernel is dropped");
-    assert_inputs_not_shadowed(&proto, &split);
-    assert_same_logits(&proto, &split, spec.hw, cfg, 1e-5);
 }
 
 /// The per-tap split must not fire on `spec`, and must leave the model byte for byte as it was.
@@ -95,17 +87,9 @@ fn assert_not_split(spec: &ConvSpec) {
 
 #[test]
 fn fires_and_is_exact_on_aspp_like_convs() {
-    // The ASPP case: 3x3, rate 12, on 16x16.
-    assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [12, 12]), 9);
-    // No bias, and a rectangular map where W saturates (only the centre column of taps).
-    let mut s = ConvSpec::same([16, 10], [3, 3], [12, 12]);
-    s.bias = false;
-    assert_split_exact(&s, 3);
-    // 5x5 at rate 5 on 12x12 (every tap reads some input), and different rates per axis.
-    assert_split_exact(&ConvSpec::same([12, 12], [5, 5], [5, 5]), 25);
-    assert_split_exact(&ConvSpec::same([16, 20], [3, 3], [10, 14]), 9);
-    // A 1-wide kernel axis.
-    assert_split_exact(&ConvSpec::same([16, 16], [3, 1], [12, 1]), 3);
+    for (spec, parts) in aspp_like_convs() {
+        assert_split_exact(&spec, parts);
+    }
     // Not dilated ("same" 3x3, as the head's), rate 6, and a map of exactly MAX_PIXELS.
     assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [1, 1]), 9);
     assert_split_exact(&ConvSpec::same([16, 16], [3, 3], [6, 6]), 9);
@@ -126,35 +110,9 @@ fn does_not_fire_outside_its_preconditions() {
     assert_not_split(&ConvSpec::same([16, 16], [3, 3], [24, 24]));
     // A 1x1 kernel: one block.
     assert_not_split(&ConvSpec::same([16, 16], [1, 1], [1, 1]));
-    // Strided.
-    let mut s = base.clone();
-    s.strides = vec![2, 2];
-    assert_not_split(&s);
-    // Pads that are not "same" (asymmetric, or smaller).
-    let mut s = base.clone();
-    s.pads = vec![12, 12, 11, 12];
-    assert_not_split(&s);
-    let mut s = base.clone();
-    s.pads = vec![6, 6, 6, 6];
-    assert_not_split(&s);
-    // Grouped.
-    let mut s = base.clone();
-    s.group = 2;
-    assert_not_split(&s);
-    // auto_pad set.
-    let mut s = base.clone();
-    s.auto_pad = Some("SAME_UPPER");
-    assert_not_split(&s);
-    // The weight can be overridden by a graph input.
-    let mut s = base.clone();
-    s.weight_is_graph_input = true;
-    assert_not_split(&s);
-    // Even kernel.
-    let mut s = ConvSpec::same([16, 16], [2, 2], [12, 12]);
-    s.pads = vec![6, 6, 6, 6];
-    assert_not_split(&s);
-    // Opset too old for Pad with inputs.
-    let mut s = base.clone();
-    s.opset = 10;
-    assert_not_split(&s);
+    // And what no split applies to (opset 10 is too old for Pad with inputs).
+    for (what, s) in outside_split_preconditions(&base, 10) {
+        println!("not split: {what}");
+        assert_not_split(&s);
+    }
 }

@@ -13,6 +13,25 @@ use tract_onnx::prelude::*;
 
 use crate::error::{Error, Result};
 
+/// One convolution a split pass replaced (the border split's padding-free blocks, the per-tap
+/// split's 1x1 convolutions).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SplitConv {
+    /// The ONNX node's name (or its first output's name if it has none).
+    pub node: String,
+    /// Input spatial size `[H, W]` at that node.
+    pub feature_hw: [usize; 2],
+    /// Original kernel size `[kh, kw]`.
+    pub kernel: [usize; 2],
+    /// Original dilations `[dh, dw]`.
+    pub dilations: [usize; 2],
+    /// Number of convolutions it became: blocks (border split) or taps that read real input
+    /// somewhere (per-tap split).
+    pub parts: usize,
+    /// Fraction of the original multiply-adds they compute.
+    pub kept_fraction: f64,
+}
+
 /// The version of the default ONNX domain (`""` or `ai.onnx`) that `proto` imports, if any.
 pub(crate) fn default_opset(proto: &pb::ModelProto) -> Option<i64> {
     proto.opset_import.iter().find(|o| is_default_domain(&o.domain)).map(|o| o.version)

@@ -8,6 +8,7 @@
 use std::fmt::Debug;
 use std::path::{Path, PathBuf};
 
+use cavepi_onnx::rewrite_borders::SplitConv;
 use cavepi_onnx::{OnnxSegmenter, SegmenterConfig};
 use prost::Message as _;
 use tract_onnx::pb::{self, attribute_proto::AttributeType, tensor_proto::DataType};
@@ -99,6 +100,30 @@ pub const SYNTHETIC: &str = "synthetic.onnx";
 pub fn rewritten<T>(proto: &pb::ModelProto, hw: [usize; 2], rewrite: Rewrite<T>) -> (pb::ModelProto, Vec<T>) {
     let mut out = proto.clone();
     let done = rewrite(&mut out, &[1, 3, hw[0], hw[1]], Path::new(SYNTHETIC)).expect("rewrite");
+    (out, done)
+}
+
+/// A split pass on `model(spec)` fired once, on the convolution "dilated", in `parts` parts;
+/// the convolution and its kernel are gone, no graph input is written over, and on
+/// `config(on, threads)` the model gives the same logits, on 1 and 2 threads. Returns the
+/// rewritten model and what the pass reported.
+pub fn assert_split_once(
+    spec: &ConvSpec,
+    parts: usize,
+    split: Rewrite<SplitConv>,
+    config: impl Fn(bool, usize) -> SegmenterConfig,
+) -> (pb::ModelProto, SplitConv) {
+    let proto = model(spec);
+    let (out, done) = rewritten(&proto, spec.hw, split);
+    assert_eq!(done.len(), 1, "{done:?}");
+    assert_eq!(done[0].node, "dilated");
+    assert_eq!(done[0].parts, parts, "{done:?}");
+    let graph = out.graph.as_ref().unwrap();
+    assert!(graph.node.iter().all(|n| n.op_type != "Conv" || n.name != "dilated"));
+    assert!(graph.initializer.iter().all(|t| t.name != "w1"), "the replaced kernel is dropped");
+    assert_inputs_not_shadowed(&proto, &out);
+    assert_same_logits(&proto, &out, spec.hw, config, 1e-5);
+    let done = done.into_iter().next().unwrap();
     (out, done)
 }
 
@@ -231,6 +256,49 @@ impl ConvSpec {
     pub fn same_depthwise(hw: [usize; 2], kernel: [usize; 2], d: [i64; 2]) -> Self {
         ConvSpec { channels: 2, group: 2, ..ConvSpec::same(hw, kernel, d) }
     }
+}
+
+/// "Same" convolutions like the ASPP's that both splits fire on, with the number of parts
+/// each becomes, the same for the border split's blocks and the per-tap split's taps: 3x3 at
+/// rate 12 on 16x16; without a bias on 16x10 (W saturates: one block, the centre column of
+/// taps); 5x5 at rate 5 on 12x12 (five bands per axis; every tap reads some input); other
+/// rates per axis; a 1-wide kernel axis.
+pub fn aspp_like_convs() -> Vec<(ConvSpec, usize)> {
+    let mut no_bias = ConvSpec::same([16, 10], [3, 3], [12, 12]);
+    no_bias.bias = false;
+    vec![
+        (ConvSpec::same([16, 16], [3, 3], [12, 12]), 9),
+        (no_bias, 3),
+        (ConvSpec::same([12, 12], [5, 5], [5, 5]), 25),
+        (ConvSpec::same([16, 20], [3, 3], [10, 14]), 9),
+        (ConvSpec::same([16, 16], [3, 1], [12, 1]), 3),
+    ]
+}
+
+/// What no convolution split applies to, as variants of `base` (a "same" 3x3 it splits) with
+/// what each breaks: a stride, pads that are not "same" (asymmetric, or smaller), groups,
+/// `auto_pad`, a weight a graph input can override, an even kernel, and `old_opset` (too old
+/// for the operators the pass writes).
+pub fn outside_split_preconditions(base: &ConvSpec, old_opset: i64) -> Vec<(&'static str, ConvSpec)> {
+    let with = |f: &dyn Fn(&mut ConvSpec)| {
+        let mut s = base.clone();
+        f(&mut s);
+        s
+    };
+    vec![
+        ("strided", with(&|s| s.strides = vec![2, 2])),
+        ("asymmetric pads", with(&|s| s.pads = vec![12, 12, 11, 12])),
+        ("smaller pads", with(&|s| s.pads = vec![6, 6, 6, 6])),
+        ("grouped", with(&|s| s.group = 2)),
+        ("auto_pad", with(&|s| s.auto_pad = Some("SAME_UPPER"))),
+        ("weight a graph input", with(&|s| s.weight_is_graph_input = true)),
+        ("even kernel", {
+            let mut s = ConvSpec::same(base.hw, [2, 2], [12, 12]);
+            s.pads = vec![6, 6, 6, 6];
+            s
+        }),
+        ("old opset", with(&|s| s.opset = old_opset)),
+    ]
 }
 
 /// `input 1x3xHxW -> Conv 1x1 (3 -> C) -> Conv under test (C -> 2) -> output`.
