@@ -70,6 +70,7 @@ fn deterministic_across_thread_counts() {
 
 /// The compute latency is what makes corners overshoot: more latency, more error.
 #[test]
+#[ignore = "long: two 120 s tank missions; the test script runs it with --release -- --include-ignored"]
 fn latency_worsens_tracking() {
     let base = RunConfig { duration_s: Some(120.0), ..RunConfig::default() };
     let slow = RunConfig { perception_latency_s: 1.5, ..base.clone() };

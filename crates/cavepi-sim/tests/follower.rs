@@ -41,6 +41,7 @@ fn controller_is_the_papers_by_default_and_set_by_overrides() {
 /// One lap of the paper's tank each: ours completes it without touching anything, in about
 /// the paper's lap time, with a much smaller tracking error (measured: about -70 %).
 #[test]
+#[ignore = "long: two tank laps; the test script runs it with --release -- --include-ignored"]
 fn ours_laps_the_tank_closer_to_the_line_than_the_papers() {
     let w = World::load("tank-rectangle").unwrap();
     let paper_cfg = RunConfig { stop_after_laps: Some(1), duration_s: Some(170.0), ..RunConfig::default() };

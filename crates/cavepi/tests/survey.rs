@@ -113,6 +113,7 @@ fn the_survey_of_the_built_in_cave_is_within_3_percent_and_cavern_accepts_it() {
 /// only the bound on how far the floor can move between two frames keeps the survey's length
 /// near the distance travelled.
 #[test]
+#[ignore = "long: two 120 s missions; the test script runs it with --release -- --include-ignored"]
 fn on_the_tanks_tiled_floor_the_survey_does_not_jump_a_tile() {
     let dir = cavepi_testkit::temp_dir("survey-tiles");
     let length = |max_speed: &str| -> (f64, f64, Value) {
