@@ -504,20 +504,25 @@ fn sample(
             None => (base, None),
         }
     };
+    // the down camera's render of world `wi` from a pose, and the decoy colour it was painted with
+    let shoot = |wi: usize, pos: Vec3, att: Euler| {
+        let (world, decoy_rgb) = view(wi);
+        let r = render_physical(
+            &world,
+            &cam.pinhole(),
+            &BodyView::down(cam, pos, att),
+            &optics,
+            Some(&motion),
+            Some(noise_seed),
+        );
+        (r, decoy_rgb)
+    };
     let mut shot = None;
     if away {
         // a world and a pose that see no rope; a world too small for that is skipped
         for _ in 0..AWAY_TRIES {
             if let Some((pos, att)) = pose_away(&mut g, &worlds[wi]) {
-                let (world, decoy_rgb) = view(wi);
-                let r = render_physical(
-                    &world,
-                    &cam.pinhole(),
-                    &BodyView::down(cam, pos, att),
-                    &optics,
-                    Some(&motion),
-                    Some(noise_seed),
-                );
+                let (r, decoy_rgb) = shoot(wi, pos, att);
                 if rope_px(&r.rope_mask) == 0 {
                     shot = Some((r, pos, att, decoy_rgb));
                     break;
@@ -531,15 +536,7 @@ fn sample(
         Some(s) => s,
         None => {
             let (pos, att) = pose_on_line(&mut g, &worlds[wi]);
-            let (world, decoy_rgb) = view(wi);
-            let r = render_physical(
-                &world,
-                &cam.pinhole(),
-                &BodyView::down(cam, pos, att),
-                &optics,
-                Some(&motion),
-                Some(noise_seed),
-            );
+            let (r, decoy_rgb) = shoot(wi, pos, att);
             (r, pos, att, decoy_rgb)
         }
     };
